@@ -1,0 +1,560 @@
+"""ANQ: Approximate Nearest-Neighbor Q Learning, as an SB3 off-policy algorithm."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import pathlib
+import time
+import zipfile
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
+
+from sb3_anq.anq.policies import ANQPolicy, contrastive_loss
+from sb3_anq.common.memory import ANQMemory
+from sb3_anq.common.q_iteration import AGGREGATIONS, episode_returns, iterate_q
+
+SelfANQ = TypeVar("SelfANQ", bound="ANQ")
+
+#: Zip members that ANQ adds to SB3's save file (not ``*.pth``: SB3 reads those as state dicts).
+MEMORY_MEMBER = "anq_memory.npz"
+CHECKSUM_MEMBER = "anq_memory.sha256"
+STATE_MEMBER = "anq_state.json"
+FILE_FORMAT_VERSION = 1
+
+
+class ANQ(OffPolicyAlgorithm):
+    """
+    Approximate Nearest-Neighbor Q Learning (ANQ), a white-box, memory-based algorithm for
+    continuous control: "ANQ: Approximate Nearest-Neighbor Q Learning" (NeurIPS 2023 submission).
+    There is no actor network; the policy is its memory of past transitions. Algorithm 1:
+
+    - acting: embed s_t with the Sim-Encoder, SEARCH the ``n_neighbors`` nearest stored rows, take
+      the stored action of the one with the highest q, add Gaussian noise (eq. 8-10);
+    - every ``train_freq`` steps (a learning phase, ``train``): update the Sim-Encoder by
+      contrastive learning on (s_t, s_t+1) pairs, re-embed every row, INDEX, SEARCH the neighbours
+      of every row's s_t+1 once, iterate ``q = r + gamma * mean(q[neighbours])`` over all rows until
+      the largest change is below ``q_tolerance`` (eq. 6-7), UPDATE the q column.
+
+    New rows enter their first policy evaluation with q initialised to the discounted return of
+    their episode from that row on (no bootstrap, the rest of an unfinished episode unknown). Any
+    start converges to the same fixed point (the iteration is a gamma-contraction), but a start close
+    to it needs far fewer sweeps than zeros; rows kept from earlier phases start from their last q.
+
+    The defaults are the paper's settings (section 4.1) where it gives them: learning rate 3e-4,
+    batch 512, Adam, memory of 500,000 rows, HNSW M=16 and ef=10, learning every 40,000 env steps,
+    10 neighbours. Where it is silent the choice is documented below.
+
+    :param policy: the policy (``"MlpPolicy"``, i.e. :class:`ANQPolicy`)
+    :param env: the environment (Box observation and action spaces)
+    :param learning_rate: Sim-Encoder learning rate (paper 3e-4); a float or a schedule
+    :param buffer_size: memory capacity M in rows, oldest dropped first (paper 500,000)
+    :param learning_starts: env steps of uniform random actions before the policy acts; the
+        policy also acts randomly until the first learning phase has built an index
+    :param batch_size: Sim-Encoder minibatch size (paper 512)
+    :param gamma: discount factor, in [0, 1)
+    :param train_freq: env steps (per env, SB3's unit) between learning phases (paper 40,000); a
+        tuple ``(n, "episode")`` counts episodes instead
+    :param gradient_steps: Sim-Encoder minibatches per learning phase (paper: not stated; 100)
+    :param n_neighbors: neighbours retrieved per action choice and per value estimate (paper 10)
+    :param noise_mean: mean of the Gaussian exploration noise, in scaled action units ([-1, 1])
+    :param noise_std: standard deviation of that noise, scaled units (paper: not stated; 0.1)
+    :param action_noise: an SB3 ``ActionNoise`` to use instead of the Gaussian one
+    :param q_tolerance: stop the Q iteration when the largest change of a sweep is below this (> 0)
+    :param max_q_iterations: at most this many sweeps per learning phase
+    :param q_aggregation: how the neighbours' q form v(s_t+1): ``"mean"`` (paper, eq. 6) or ``"max"``
+    :param hnsw_m: HNSW graph degree (paper 16)
+    :param ef_search: HNSW efSearch (paper "ef" 10)
+    :param ef_construction: HNSW efConstruction (FAISS default 40)
+    :param replay_buffer_class: the memory class (default :class:`ANQMemory`)
+    :param replay_buffer_kwargs: extra arguments of the memory
+    :param policy_kwargs: arguments of the policy (``net_arch``, ``embedding_dim``, ``temperature``, ...)
+    :param stats_window_size: episodes averaged in the rollout logs
+    :param tensorboard_log: tensorboard log folder (None: no tensorboard)
+    :param verbose: 0 none, 1 info, 2 debug
+    :param seed: random seed
+    :param device: torch device of the Sim-Encoder (``"auto"``: CUDA when available)
+    :param _init_setup_model: whether to build the networks and memory at creation
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": ANQPolicy}
+    policy: ANQPolicy
+    replay_buffer: ANQMemory
+
+    def __init__(
+        self,
+        policy: str | type[ANQPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 500_000,
+        learning_starts: int = 0,
+        batch_size: int = 512,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 40_000,
+        gradient_steps: int = 100,
+        n_neighbors: int = 10,
+        noise_mean: float = 0.0,
+        noise_std: float = 0.1,
+        action_noise: ActionNoise | None = None,
+        q_tolerance: float = 0.01,
+        max_q_iterations: int = 1000,
+        q_aggregation: str = "mean",
+        hnsw_m: int = 16,
+        ef_search: int = 10,
+        ef_construction: int = 40,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            tau=1.0,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class or ANQMemory,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=False,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+            support_multi_env=True,
+        )
+        self.n_neighbors = n_neighbors
+        self.noise_mean = noise_mean
+        self.noise_std = noise_std
+        self.q_tolerance = q_tolerance
+        self.max_q_iterations = max_q_iterations
+        self.q_aggregation = q_aggregation
+        self.hnsw_m = hnsw_m
+        self.ef_search = ef_search
+        self.ef_construction = ef_construction
+        # Env steps (per env) collected since the last learning phase: learning phases fall on
+        # multiples of train_freq however learn() calls are split, so resumed training is exact.
+        self._steps_since_learning = 0
+        self._n_learning_phases = 0
+        self._evaluated_next_key = 0  # rows with a key from here on have not been evaluated yet
+        self._check_hyperparameters()
+        if _init_setup_model:
+            self._setup_model()
+
+    def _check_hyperparameters(self) -> None:
+        def need(condition: bool, message: str) -> None:
+            if not condition:
+                raise ValueError(message)
+
+        need(int(self.n_neighbors) >= 1, f"n_neighbors must be at least 1, got {self.n_neighbors}.")
+        need(int(self.batch_size) >= 1, f"batch_size must be at least 1, got {self.batch_size}.")
+        need(
+            int(self.buffer_size) >= int(self.batch_size),
+            f"buffer_size ({self.buffer_size}) must be at least batch_size ({self.batch_size}).",
+        )
+        need(
+            int(self.n_neighbors) <= int(self.buffer_size),
+            f"n_neighbors ({self.n_neighbors}) cannot exceed the memory size buffer_size ({self.buffer_size}).",
+        )
+        need(0.0 <= float(self.gamma) < 1.0, f"gamma must lie in [0, 1), got {self.gamma}.")
+        need(float(self.noise_std) >= 0.0, f"noise_std (sigma of the exploration noise) must be >= 0, got {self.noise_std}.")
+        need(float(self.q_tolerance) > 0.0, f"q_tolerance must be > 0, got {self.q_tolerance}.")
+        need(int(self.max_q_iterations) >= 1, f"max_q_iterations must be at least 1, got {self.max_q_iterations}.")
+        need(int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}.")
+        need(self.q_aggregation in AGGREGATIONS, f"q_aggregation must be one of {AGGREGATIONS}, got {self.q_aggregation!r}.")
+        need(int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}.")
+        freq = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else self.train_freq
+        freq = freq[0] if isinstance(freq, tuple) else freq
+        need(int(freq) >= 1, f"train_freq must be at least 1, got {freq}.")
+        for name in ("hnsw_m", "ef_search", "ef_construction"):
+            need(int(getattr(self, name)) >= 1, f"{name} must be at least 1, got {getattr(self, name)}.")
+
+    def _setup_model(self) -> None:
+        self._check_hyperparameters()
+        self.replay_buffer_kwargs = {
+            "hnsw_m": self.hnsw_m,
+            "ef_search": self.ef_search,
+            "ef_construction": self.ef_construction,
+            **(self.replay_buffer_kwargs or {}),
+        }
+        super()._setup_model()
+        if self.action_noise is None and self.noise_std > 0:
+            action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
+            self.action_noise = NormalActionNoise(
+                mean=np.full(action_dim, self.noise_mean, dtype=np.float32),
+                sigma=np.full(action_dim, self.noise_std, dtype=np.float32),
+            )
+        self._attach_memory()
+
+    def _attach_memory(self) -> None:
+        self.policy.memory = self.replay_buffer
+        self.policy.n_neighbors = int(self.n_neighbors)
+        self.policy.action_noise = self.action_noise
+
+    @property
+    def memory(self) -> ANQMemory:
+        """The key-value memory (the same object as ``replay_buffer``)."""
+        return self.replay_buffer
+
+    # ------------------------------------------------------------------ collecting
+    def _sample_action(
+        self,
+        learning_starts: int,
+        action_noise: ActionNoise | None = None,
+        n_envs: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if self.num_timesteps < learning_starts or not self.replay_buffer.is_indexed:
+            unscaled = np.array([self.action_space.sample() for _ in range(n_envs)])
+            scaled = self.policy.scale_action(unscaled)
+        else:
+            assert self._last_obs is not None, "self._last_obs was not set"
+            scaled, _, _, _ = self.policy.choose(self._last_obs)  # type: ignore[arg-type]
+            if action_noise is not None:  # eq. (10): added once, here
+                scaled = np.clip(scaled + action_noise(), -1.0, 1.0)
+        return self.policy.unscale_action(scaled), scaled
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        # The memory keeps the unnormalised observations and rewards (as SB3's buffers do).
+        if self._vec_normalize_env is not None:
+            new_obs_ = self._vec_normalize_env.get_original_obs()
+            reward_ = self._vec_normalize_env.get_original_reward()
+        else:
+            self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
+        next_obs = np.array(new_obs_, dtype=np.float32, copy=True)
+        truncated = np.zeros(len(dones), dtype=bool)
+        for i, done in enumerate(dones):
+            truncated[i] = bool(done and infos[i].get("TimeLimit.truncated", False))
+            if done and infos[i].get("terminal_observation") is not None:
+                terminal = infos[i]["terminal_observation"]
+                if self._vec_normalize_env is not None:
+                    terminal = self._vec_normalize_env.unnormalize_obs(terminal)
+                next_obs[i] = terminal
+        self._check_finite(self._last_original_obs, next_obs, reward_)
+        dones = np.asarray(dones, dtype=bool)
+        step_timesteps = self.num_timesteps - len(dones) + 1 + np.arange(len(dones))
+        replay_buffer.append(  # type: ignore[attr-defined]
+            self._last_original_obs,
+            next_obs,
+            buffer_action,
+            reward_,
+            terminated=dones & ~truncated,
+            truncated=truncated,
+            env_indices=np.arange(len(dones)),
+            timesteps=step_timesteps,
+        )
+        self._last_obs = new_obs  # type: ignore[assignment]
+        if self._vec_normalize_env is not None:
+            self._last_original_obs = new_obs_
+
+    def _check_finite(self, obs: Any, next_obs: np.ndarray, reward: np.ndarray) -> None:
+        for name, values in (("observation", obs), ("next observation", next_obs), ("reward", reward)):
+            values = np.asarray(values, dtype=np.float64).reshape(len(next_obs), -1)
+            bad = ~np.isfinite(values).all(axis=1)
+            if bad.any():
+                env_index = int(np.flatnonzero(bad)[0])
+                raise ValueError(
+                    f"the env returned a NaN or infinite {name} at timestep {self.num_timesteps} "
+                    f"(env index {env_index}); the memory was left as it was before this step. "
+                    "Check the environment, or wrap it to sanitise its outputs."
+                )
+
+    # ------------------------------------------------------------------ the learning loop
+    def learn(
+        self: SelfANQ,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "ANQ",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfANQ:
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        self._attach_memory()  # _setup_learn may have vectorised the action noise
+        callback.on_training_start(locals(), globals())
+        assert self.env is not None and isinstance(self.train_freq, TrainFreq)
+        per_step = self.train_freq.unit == TrainFrequencyUnit.STEP
+        while self.num_timesteps < total_timesteps:
+            train_freq = self.train_freq
+            if per_step:
+                # Stop at the next learning phase or at the end of the budget, whichever comes first.
+                remaining = -(-(total_timesteps - self.num_timesteps) // self.env.num_envs)
+                until_phase = self.train_freq.frequency - self._steps_since_learning
+                train_freq = TrainFreq(max(1, min(remaining, until_phase)), TrainFrequencyUnit.STEP)
+            rollout = self.collect_rollouts(
+                self.env,
+                train_freq=train_freq,
+                action_noise=self.action_noise,
+                callback=callback,
+                learning_starts=self.learning_starts,
+                replay_buffer=self.replay_buffer,
+                log_interval=log_interval,
+            )
+            if per_step:
+                self._steps_since_learning += rollout.episode_timesteps // self.env.num_envs
+                phase_due = self._steps_since_learning >= self.train_freq.frequency
+            else:
+                phase_due = True
+            if not rollout.continue_training:
+                break
+            if phase_due and self.num_timesteps > self.learning_starts and len(self.replay_buffer) > 0:
+                self._steps_since_learning = 0
+                self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)
+        callback.on_training_end()
+        return self
+
+    def _encoder_inputs(self, observations: np.ndarray) -> np.ndarray:
+        """Stored (unnormalised) observations as the policy sees them: through VecNormalize if used."""
+        if self._vec_normalize_env is not None:
+            return self._vec_normalize_env.normalize_obs(observations)  # type: ignore[return-value]
+        return observations
+
+    def train(self, gradient_steps: int, batch_size: int = 512) -> None:
+        """One learning phase of Algorithm 1 over the whole memory."""
+        memory, policy = self.replay_buffer, self.policy
+        timings: dict[str, float] = {}
+        memory.trim()
+
+        # 1. Sim-Encoder: eq. (4), contrastive learning with s_t+1 as the positive of s_t.
+        tic = time.perf_counter()
+        policy.set_training_mode(True)
+        self._update_learning_rate(policy.optimizer)
+        losses = []
+        for _ in range(gradient_steps):
+            slots = memory.sample_slots(batch_size)
+            obs = th.as_tensor(self._encoder_inputs(memory.observations[slots]), device=self.device)
+            next_obs = th.as_tensor(self._encoder_inputs(memory.next_observations[slots]), device=self.device)
+            loss = contrastive_loss(policy.encoder(obs), policy.encoder(next_obs), policy.temperature)
+            policy.optimizer.zero_grad()
+            loss.backward()
+            policy.optimizer.step()
+            losses.append(loss.item())
+        policy.set_training_mode(False)
+        timings["encoder_update"] = time.perf_counter() - tic
+
+        # 2. Re-embed every row (e_t for SEARCH, e_t+1 for the value of s_t+1), then INDEX.
+        tic = time.perf_counter()
+        keys = memory.live_keys()
+        slots = keys % memory.capacity
+        embeddings = policy.embed(self._encoder_inputs(memory.observations[slots]))
+        next_embeddings = policy.embed(self._encoder_inputs(memory.next_observations[slots]))
+        memory.set_embeddings(keys, embeddings)
+        timings["encode"] = time.perf_counter() - tic
+        tic = time.perf_counter()
+        memory.index()
+        timings["index"] = time.perf_counter() - tic
+
+        # 3. SEARCH the neighbours of every s_t+1, once per phase.
+        tic = time.perf_counter()
+        neighbor_keys, _ = memory.search(next_embeddings, self.n_neighbors)
+        neighbor_rows = np.where(neighbor_keys >= 0, np.searchsorted(keys, neighbor_keys), -1)
+        timings["search"] = time.perf_counter() - tic
+
+        # 4. Policy evaluation in memory, eq. (6)-(7), iterated to convergence; then UPDATE.
+        tic = time.perf_counter()
+        q_init = memory.q_values[slots].copy()
+        new_rows = keys >= self._evaluated_next_key  # not yet in any policy evaluation
+        if new_rows.any():
+            returns = episode_returns(
+                memory.episode_ids[slots], memory.episode_steps[slots], memory.rewards[slots], memory.terminated[slots], self.gamma
+            )
+            q_init[new_rows] = returns[new_rows]
+        result = iterate_q(
+            memory.rewards[slots],
+            memory.terminated[slots],
+            neighbor_rows,
+            q_init,
+            gamma=self.gamma,
+            tolerance=self.q_tolerance,
+            max_iterations=self.max_q_iterations,
+            aggregation=self.q_aggregation,
+        )
+        memory.update(keys, result.q_values)
+        self._evaluated_next_key = memory.next_key
+        timings["q_iteration"] = time.perf_counter() - tic
+
+        self._n_updates += gradient_steps
+        self._n_learning_phases += 1
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/learning_phases", self._n_learning_phases)
+        if losses:
+            self.logger.record("train/contrastive_loss", float(np.mean(losses)))
+        self.logger.record("train/q_iterations", result.n_iterations)
+        self.logger.record("train/q_max_change", result.max_change)
+        self.logger.record("train/q_converged", int(result.converged))
+        self.logger.record("train/memory_size", len(memory))
+        self.logger.record("train/mean_q", float(np.mean(result.q_values)))
+        for name, seconds in timings.items():
+            self.logger.record(f"time/learn_{name}_s", seconds)
+
+    # ------------------------------------------------------------------ saving and loading
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Any = None,
+        include: Any = None,
+    ) -> None:
+        """
+        Save the model and its memory (rows, q values, FAISS index) in one zip file. The write is
+        atomic: a temporary file is filled, then renamed over ``path``, so an interrupted save leaves
+        any previous file intact.
+        """
+        buffer = io.BytesIO()
+        super().save(buffer, exclude=exclude, include=include)
+        memory_bytes = self.replay_buffer.to_bytes() if self.replay_buffer is not None else b""
+        state = {
+            "format_version": FILE_FORMAT_VERSION,
+            "rng": _rng_state(),
+            "action_space_rng": _bit_generator_state(self.action_space),
+        }
+        with zipfile.ZipFile(buffer, mode="a") as archive:
+            archive.writestr(MEMORY_MEMBER, memory_bytes)
+            archive.writestr(CHECKSUM_MEMBER, hashlib.sha256(memory_bytes).hexdigest())
+            archive.writestr(STATE_MEMBER, json.dumps(state))
+        data = buffer.getvalue()
+        if isinstance(path, io.BufferedIOBase):
+            path.write(data)
+            return
+        path = pathlib.Path(path)
+        if path.suffix == "":
+            path = path.with_suffix(".zip")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        try:
+            with open(tmp, "wb") as file:
+                file.write(data)
+                file.flush()
+                os.fsync(file.fileno())
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfANQ],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfANQ:
+        """Load a model saved by :meth:`save`, memory included (its checksum is verified)."""
+        raw = _read_bytes(path)
+        memory_bytes, state = _read_anq_members(raw, path)
+        model = super().load(
+            io.BytesIO(raw),
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+        model.replay_buffer.load_bytes(memory_bytes)
+        model._attach_memory()
+        _set_rng_state(state["rng"])
+        _set_bit_generator_state(model.action_space, state.get("action_space_rng"))
+        return model
+
+
+def _read_bytes(path: str | pathlib.Path | io.BufferedIOBase) -> bytes:
+    if isinstance(path, (io.BufferedIOBase, io.RawIOBase)) or hasattr(path, "read"):
+        return path.read()  # type: ignore[union-attr]
+    path = pathlib.Path(path)
+    if not path.exists() and path.suffix != ".zip" and path.with_suffix(path.suffix + ".zip").exists():
+        path = path.with_suffix(path.suffix + ".zip")
+    if not path.exists():
+        raise FileNotFoundError(f"no ANQ model at {path}")
+    return path.read_bytes()
+
+
+def _read_anq_members(raw: bytes, path: Any) -> tuple[bytes, dict[str, Any]]:
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(raw))
+    except zipfile.BadZipFile:
+        raise ValueError(f"{path} is not an ANQ model file: not a zip archive (truncated or corrupted?).") from None
+    with archive:
+        names = set(archive.namelist())
+        missing = {MEMORY_MEMBER, CHECKSUM_MEMBER, STATE_MEMBER, "data"} - names
+        if missing:
+            raise ValueError(
+                f"{path} is not an ANQ model file: it lacks {sorted(missing)} "
+                "(a model of another algorithm, or saved by something other than ANQ.save)."
+            )
+        try:
+            memory_bytes = archive.read(MEMORY_MEMBER)
+            checksum = archive.read(CHECKSUM_MEMBER).decode().strip()
+            state = json.loads(archive.read(STATE_MEMBER).decode())
+        except (zipfile.BadZipFile, OSError, ValueError) as error:
+            raise ValueError(f"{path} is corrupted: {error}") from None
+    if hashlib.sha256(memory_bytes).hexdigest() != checksum:
+        raise ValueError(f"{path} is corrupted: the memory's checksum does not match (the file was damaged after saving).")
+    version = state.get("format_version")
+    if version != FILE_FORMAT_VERSION:
+        raise ValueError(
+            f"{path} was written in ANQ file format {version}; this sb3-anq reads format {FILE_FORMAT_VERSION}."
+        )
+    return memory_bytes, state
+
+
+def _rng_state() -> dict[str, Any]:
+    kind, keys, pos, has_gauss, cached = np.random.get_state()  # type: ignore[misc]
+    return {
+        "numpy": [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)],
+        "torch": th.get_rng_state().tolist(),
+    }
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
+    th.set_rng_state(th.tensor(state["torch"], dtype=th.uint8))
+
+
+def _bit_generator_state(space: spaces.Space) -> dict[str, Any] | None:
+    rng = getattr(space, "_np_random", None)
+    if rng is None:
+        return None
+    return json.loads(json.dumps(rng.bit_generator.state, default=int))
+
+
+def _set_bit_generator_state(space: spaces.Space, state: dict[str, Any] | None) -> None:
+    if state is not None:
+        space.np_random.bit_generator.state = state

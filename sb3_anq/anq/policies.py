@@ -1,0 +1,262 @@
+"""The Sim-Encoder (paper section 3.1) and ANQ's data-driven policy (section 3.4)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.common.utils import is_vectorized_observation
+from torch import nn
+
+from sb3_anq.common.memory import ANQMemory
+
+
+class SimEncoder(nn.Module):
+    """
+    A 4-layer MLP with LayerNorm that maps an observation to a unit-norm embedding.
+
+    :param obs_dim: flattened observation size
+    :param embedding_dim: size of the embedding
+    :param net_arch: widths of the three hidden layers (4 linear layers in all)
+    :param activation_fn: activation after each hidden LayerNorm
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        embedding_dim: int = 64,
+        net_arch: list[int] | tuple[int, ...] = (256, 256, 256),
+        activation_fn: type[nn.Module] = nn.ReLU,
+    ):
+        super().__init__()
+        layers: list[nn.Module] = []
+        last = obs_dim
+        for width in net_arch:
+            layers += [nn.Linear(last, width), nn.LayerNorm(width), activation_fn()]
+            last = width
+        layers.append(nn.Linear(last, embedding_dim))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        # eq. (3): e_t = G_theta(s_t), on the unit sphere so that inner product = cosine similarity
+        return F.normalize(self.net(obs.flatten(start_dim=1)), dim=-1)
+
+
+def contrastive_loss(z_t: th.Tensor, z_next: th.Tensor, temperature: float) -> th.Tensor:
+    """
+    NT-Xent (SimCLR) loss with the one-step-away state as the positive: for each of the 2N unit
+    embeddings the positive is its partner (s_t <-> s_t+1 of the same row), the 2N-2 others of the
+    batch are negatives. Minimising it maximises eq. (4), sim(G(s_t), G(s_t+1)).
+    """
+    n = len(z_t)
+    z = th.cat([z_t, z_next], dim=0)
+    logits = z @ z.T / temperature
+    logits.fill_diagonal_(float("-inf"))
+    targets = th.cat([th.arange(n, 2 * n), th.arange(0, n)]).to(z.device)
+    return F.cross_entropy(logits, targets)
+
+
+def check_observation_space(observation_space: spaces.Space) -> None:
+    """Raise a ``ValueError`` naming the space if the Sim-Encoder cannot take it."""
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(
+            f"ANQ's Sim-Encoder takes a flat Box observation space, got {observation_space}. "
+            "Wrap Dict/Tuple observations with gymnasium.wrappers.FlattenObservation and one-hot encode Discrete ones."
+        )
+    if is_image_space(observation_space, check_channels=False):
+        raise ValueError(
+            f"ANQ's Sim-Encoder is an MLP and does not take image observations ({observation_space}). "
+            "Use a state-vector observation or a wrapper that turns images into features."
+        )
+
+
+class ANQPolicy(BasePolicy):
+    """
+    ANQ's policy: no actor network. It embeds the observation with the Sim-Encoder, SEARCHes the
+    ``n_neighbors`` nearest rows of the memory, and takes the stored action of the neighbour with
+    the highest q (eq. 8-10). The policy is therefore its data: ``memory`` is set by the algorithm.
+
+    :param observation_space: observation space (flat Box)
+    :param action_space: action space (Box)
+    :param lr_schedule: learning-rate schedule of the Sim-Encoder's optimiser
+    :param net_arch: hidden widths of the Sim-Encoder (paper: a 4-layer MLP; default [256, 256, 256])
+    :param embedding_dim: embedding size (default 64)
+    :param activation_fn: activation of the Sim-Encoder
+    :param temperature: temperature of the contrastive loss
+    :param optimizer_class: optimiser of the Sim-Encoder (paper: Adam)
+    :param optimizer_kwargs: extra optimiser arguments
+    """
+
+    memory: ANQMemory | None
+    action_noise: ActionNoise | None
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        net_arch: list[int] | None = None,
+        embedding_dim: int = 64,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        temperature: float = 0.1,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ):
+        check_observation_space(observation_space)
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"ANQ needs a Box (continuous) action space, got {action_space}.")
+        if int(embedding_dim) < 1:
+            raise ValueError(f"embedding_dim must be at least 1, got {embedding_dim}.")
+        if temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}.")
+        super().__init__(
+            observation_space,
+            action_space,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=True,
+        )
+        self.net_arch = list(net_arch) if net_arch is not None else [256, 256, 256]
+        self.embedding_dim = int(embedding_dim)
+        self.activation_fn = activation_fn
+        self.temperature = float(temperature)
+        self.obs_dim = int(np.prod(observation_space.shape))
+        self.encoder = SimEncoder(self.obs_dim, self.embedding_dim, self.net_arch, activation_fn)
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        # Set by the algorithm: the memory searched, how many neighbours, the exploration noise.
+        self.memory = None
+        self.n_neighbors = 10
+        self.action_noise = None
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            net_arch=self.net_arch,
+            embedding_dim=self.embedding_dim,
+            activation_fn=self.activation_fn,
+            temperature=self.temperature,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+        )
+        return data
+
+    def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    # ------------------------------------------------------------------ embedding
+    def embed(self, observations: np.ndarray, batch_size: int = 65536) -> np.ndarray:
+        """Sim-Encoder embeddings ``(n, embedding_dim)`` of a batch of observations (numpy in and out)."""
+        obs = np.asarray(observations, dtype=np.float32).reshape(-1, self.obs_dim)
+        out = np.empty((len(obs), self.embedding_dim), dtype=np.float32)
+        with th.no_grad():
+            for start in range(0, len(obs), batch_size):
+                chunk = th.as_tensor(obs[start : start + batch_size], device=self.device)
+                out[start : start + batch_size] = self.encoder(chunk).cpu().numpy()
+        return out
+
+    # ------------------------------------------------------------------ acting
+    def neighbors(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """SEARCH the memory for the ``n_neighbors`` nearest rows of each observation: ``(keys, similarities)``."""
+        if self.memory is None:
+            raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
+        return self.memory.search(self.embed(observations), self.n_neighbors)
+
+    def choose(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """
+        The deterministic choice, eq. (8)-(9): among the neighbours, the row with the highest q.
+        Before any index exists (nothing learnt yet) the action is uniform random.
+
+        :return: ``(scaled_actions (n, action_dim), chosen_keys (n,), neighbour_keys (n, k),
+            similarities (n, k))``; chosen key ``-1`` where the action was random
+        """
+        assert self.memory is not None
+        keys, sims = self.neighbors(observations)
+        n = len(keys)
+        found = keys >= 0
+        chosen = np.full(n, -1, dtype=np.int64)
+        actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
+        rows_with = found.any(axis=1)
+        if rows_with.any():
+            slots = np.where(found, keys, 0) % self.memory.capacity
+            q = np.where(found, self.memory.q_values[slots], -np.inf)
+            best = np.argmax(q, axis=1)  # eq. (9): n_q = argmax_n q^n (first on ties)
+            best_keys = keys[np.arange(n), best]
+            chosen[rows_with] = best_keys[rows_with]
+            actions[rows_with] = self.memory.actions[best_keys[rows_with] % self.memory.capacity]
+        if not rows_with.all():
+            random = np.array([self.action_space.sample() for _ in range(int((~rows_with).sum()))])
+            actions[~rows_with] = self.scale_action(random)
+        return actions, chosen, keys, sims
+
+    def _noise(self, n: int) -> np.ndarray:
+        assert self.action_noise is not None
+        sample = np.asarray(self.action_noise(), dtype=np.float32)
+        if sample.ndim == 2 and sample.shape[0] == n:
+            return sample
+        if sample.ndim == 1 and n == 1:
+            return sample[None]
+        return np.stack([np.asarray(self.action_noise(), dtype=np.float32).reshape(-1) for _ in range(n)])
+
+    def scaled_action(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
+        """Action in [-1, 1]: the chosen neighbour's, plus the exploration noise once (eq. 10) if not deterministic."""
+        actions, _, _, _ = self.choose(observations)
+        if not deterministic and self.action_noise is not None:
+            actions = np.clip(actions + self._noise(len(actions)), -1.0, 1.0)
+        return actions
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        SB3's ``predict``: the action in the env's bounds. ``deterministic=True`` returns exactly the
+        stored action of the best neighbour; otherwise the exploration noise is added once and the
+        result clipped to the bounds.
+        """
+        obs, vectorized = self.check_observation(observation)
+        actions = self.unscale_action(self.scaled_action(obs, deterministic))
+        actions = actions.reshape((-1, *self.action_space.shape))  # type: ignore[misc]
+        if not vectorized:
+            actions = actions.squeeze(axis=0)
+        return actions, state
+
+    def check_observation(self, observation: Any) -> tuple[np.ndarray, bool]:
+        """Validate shape and values of an observation for ``predict``: ``(batch, vectorized)``."""
+        if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[1], dict):
+            raise ValueError(
+                "predict() got a tuple (obs, info): you are mixing the Gymnasium API `obs, info = env.reset()` "
+                "with the VecEnv API `obs = vec_env.reset()`. Pass the observation only."
+            )
+        if isinstance(observation, dict):
+            raise ValueError("ANQ takes a flat Box observation, got a dict.")
+        obs = np.asarray(observation)
+        if obs.dtype == object or not (np.issubdtype(obs.dtype, np.number) or obs.dtype == bool):
+            raise ValueError(f"observation must be numeric, got dtype {obs.dtype}.")
+        try:
+            vectorized = is_vectorized_observation(obs, self.observation_space)
+        except ValueError as error:
+            raise ValueError(
+                f"observation of shape {obs.shape} does not fit the observation space {self.observation_space} "
+                f"(expected {self.observation_space.shape} or (n_envs, *{self.observation_space.shape})): {error}"
+            ) from None
+        obs = obs.reshape((-1, *self.observation_space.shape)).astype(np.float32)  # type: ignore[misc]
+        if not np.isfinite(obs).all():
+            raise ValueError("observation contains NaN or inf.")
+        return obs, vectorized
+
+    def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        actions = self.scaled_action(observation.cpu().numpy(), deterministic)
+        return th.as_tensor(actions, device=self.device)
+
+
+MlpPolicy = ANQPolicy

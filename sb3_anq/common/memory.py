@@ -1,0 +1,541 @@
+"""The explainable memory module of ANQ (paper section 3.2, Table 1).
+
+A key-value database of transitions ``{k, e_t, s_t, a_t, r_t, s_t+1, q_t}`` with the paper's six
+operations: ``append``, ``trim``, ``get``, ``update``, ``search`` and ``index``. Storage is a set of
+preallocated numpy columns used as a ring buffer; the keys are a global row counter, so the key of a
+row never changes while the row is kept, and slot ``key % capacity`` holds it.
+
+The class doubles as SB3's ``replay_buffer_class`` (it subclasses ``ReplayBuffer`` so SB3's type
+checks pass), which is why it accepts SB3's replay-buffer constructor arguments and implements
+``add`` and ``sample``. It knows nothing of torch modules or of the training loop: embeddings come
+in as arrays, the q values are computed elsewhere and written back with ``update``.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import faiss
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.vec_env import VecNormalize
+
+#: Columns returned by :meth:`ANQMemory.get` (besides ``key``).
+ROW_FIELDS = (
+    "observation",
+    "next_observation",
+    "action",
+    "reward",
+    "terminated",
+    "truncated",
+    "q",
+    "episode_id",
+    "episode_step",
+    "env_index",
+    "timestep",
+)
+
+#: Version of the layout written by :meth:`ANQMemory.state_dict`.
+MEMORY_FORMAT_VERSION = 1
+
+
+class ANQMemory(ReplayBuffer):
+    """
+    Key-value memory of ANQ, backed by a FAISS HNSW index over L2-normalised embeddings
+    (cosine similarity = inner product).
+
+    :param buffer_size: capacity M in rows (transitions, all envs together); the oldest rows are
+        dropped first. Paper: 500,000.
+    :param observation_space: observation space (a ``Box``)
+    :param action_space: action space (a ``Box``); actions are stored scaled to [-1, 1] as SB3 does
+    :param device: torch device of the tensors returned by ``sample`` (SB3 API)
+    :param n_envs: number of parallel envs; rows of one ``add`` call are one per env
+    :param optimize_memory_usage: not supported (must be False); accepted for SB3's signature
+    :param handle_timeout_termination: accepted for SB3's signature; time-limit truncations are
+        always stored in their own column and bootstrap, terminations do not
+    :param hnsw_m: HNSW graph degree M (paper: 16)
+    :param ef_search: HNSW ``efSearch``, candidates kept during a search (paper "ef": 10)
+    :param ef_construction: HNSW ``efConstruction`` used when the index is built (FAISS default 40)
+    :param sim_state_dim: width of an optional per-row simulator state (e.g. MuJoCo qpos, qvel),
+        0 to keep none
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        hnsw_m: int = 16,
+        ef_search: int = 10,
+        ef_construction: int = 40,
+        sim_state_dim: int = 0,
+    ):
+        if optimize_memory_usage:
+            raise ValueError("ANQMemory does not support optimize_memory_usage=True: every row keeps its own s_t+1.")
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(f"ANQMemory needs a Box action space, got {action_space}.")
+        if int(buffer_size) < 1:
+            raise ValueError(f"buffer_size must be at least 1, got {buffer_size}.")
+        for name, value in (("hnsw_m", hnsw_m), ("ef_search", ef_search), ("ef_construction", ef_construction)):
+            if int(value) < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}.")
+        # Only BaseBuffer's constructor: ReplayBuffer's would allocate its own arrays.
+        BaseBuffer.__init__(self, int(buffer_size), observation_space, action_space, device=device, n_envs=n_envs)
+        self.capacity = int(buffer_size)
+        self.optimize_memory_usage = False
+        self.handle_timeout_termination = handle_timeout_termination
+        self.hnsw_m = int(hnsw_m)
+        self.ef_search = int(ef_search)
+        self.ef_construction = int(ef_construction)
+        self.sim_state_dim = int(sim_state_dim)
+        self.reset()
+
+    # ------------------------------------------------------------------ storage
+    def reset(self) -> None:
+        """Drop every row and the index."""
+        cap, obs_shape, act_dim = self.capacity, self.obs_shape, self.action_dim
+        self.keys = np.full(cap, -1, dtype=np.int64)
+        self.alive = np.zeros(cap, dtype=bool)
+        self.observations = np.zeros((cap, *obs_shape), dtype=np.float32)
+        self.next_observations = np.zeros((cap, *obs_shape), dtype=np.float32)
+        self.actions = np.zeros((cap, act_dim), dtype=np.float32)
+        self.rewards = np.zeros(cap, dtype=np.float32)
+        self.terminated = np.zeros(cap, dtype=bool)
+        self.truncated = np.zeros(cap, dtype=bool)
+        self.q_values = np.zeros(cap, dtype=np.float32)
+        self.episode_ids = np.zeros(cap, dtype=np.int64)
+        self.episode_steps = np.zeros(cap, dtype=np.int64)
+        self.env_indices = np.zeros(cap, dtype=np.int32)
+        self.timesteps = np.zeros(cap, dtype=np.int64)
+        self.has_embedding = np.zeros(cap, dtype=bool)
+        self.embeddings: np.ndarray | None = None  # allocated when first set: its width is the encoder's
+        self.sim_states = np.zeros((cap, self.sim_state_dim), dtype=np.float64) if self.sim_state_dim else None
+        self.next_key = 0
+        self.n_live = 0
+        self.pos = 0
+        self.full = False
+        # Provenance of the episode each env is in.
+        self._env_episode_ids = np.arange(self.n_envs, dtype=np.int64)
+        self._env_episode_steps = np.zeros(self.n_envs, dtype=np.int64)
+        self._next_episode_id = self.n_envs
+        self._added_timesteps = 0
+        self._index: faiss.Index | None = None
+        self.index_keys = np.zeros(0, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return self.n_live
+
+    def size(self) -> int:
+        return self.n_live
+
+    @property
+    def is_indexed(self) -> bool:
+        """Whether ``search`` has an index to search (``index()`` was called on a non-empty memory)."""
+        return self._index is not None and self._index.ntotal > 0
+
+    @property
+    def oldest_slot_key(self) -> int:
+        """Smallest key that can still be live (rows before it were overwritten)."""
+        return max(0, self.next_key - self.capacity)
+
+    def live_keys(self) -> np.ndarray:
+        """Keys of all live rows, oldest first."""
+        keys = np.arange(self.oldest_slot_key, self.next_key, dtype=np.int64)
+        return keys[self.alive[keys % self.capacity]]
+
+    def contains(self, keys: np.ndarray) -> np.ndarray:
+        """Boolean mask: which of ``keys`` are live rows."""
+        keys = np.asarray(keys, dtype=np.int64)
+        inside = (keys >= self.oldest_slot_key) & (keys < self.next_key)
+        result = np.zeros(keys.shape, dtype=bool)
+        result[inside] = self.alive[keys[inside] % self.capacity]
+        return result
+
+    def _slots(self, keys: Any) -> np.ndarray:
+        keys = np.asarray(keys, dtype=np.int64)
+        live = self.contains(keys)
+        if not live.all():
+            missing = np.unique(keys[~live])
+            shown = ", ".join(str(k) for k in missing[:10]) + (" ..." if len(missing) > 10 else "")
+            raise KeyError(
+                f"{len(missing)} key(s) are not in memory (trimmed, forgotten or never appended): {shown}. "
+                f"Live keys lie in [{self.oldest_slot_key}, {self.next_key})."
+            )
+        return keys % self.capacity
+
+    # ------------------------------------------------------------------ the six operations
+    def append(
+        self,
+        observations: np.ndarray,
+        next_observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray | None = None,
+        env_indices: np.ndarray | None = None,
+        timesteps: np.ndarray | None = None,
+        q_values: np.ndarray | None = None,
+        sim_states: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """
+        APPEND a batch of rows (batch-first). At capacity the oldest rows are dropped to make room,
+        so the memory never holds more than ``buffer_size`` rows. Nothing is written if any value is
+        NaN or infinite.
+
+        :param actions: actions scaled to [-1, 1]
+        :param env_indices: which env each row came from (default: row i from env ``i % n_envs``)
+        :param timesteps: global env step at which each row was collected
+        :param q_values: initial q (default: the reward; ``train`` overwrites it)
+        :return: the keys of the new rows
+        """
+        obs = np.asarray(observations, dtype=np.float32).reshape((-1, *self.obs_shape))
+        n = len(obs)
+        next_obs = np.asarray(next_observations, dtype=np.float32).reshape((n, *self.obs_shape))
+        acts = np.asarray(actions, dtype=np.float32).reshape((n, self.action_dim))
+        rews = np.asarray(rewards, dtype=np.float32).reshape(n)
+        term = np.asarray(terminated, dtype=bool).reshape(n)
+        trunc = np.zeros(n, dtype=bool) if truncated is None else np.asarray(truncated, dtype=bool).reshape(n)
+        envs = (np.arange(n) % self.n_envs) if env_indices is None else np.asarray(env_indices, dtype=np.int64).reshape(n)
+        if n == 0:
+            return np.zeros(0, dtype=np.int64)
+        if envs.min() < 0 or envs.max() >= self.n_envs:
+            raise ValueError(f"env_indices must lie in [0, {self.n_envs}), got {envs.min()}..{envs.max()}.")
+        if len(np.unique(envs)) != n:
+            raise ValueError("append takes at most one row per env in one call (rows of one env step).")
+        for name, column in (("observation", obs), ("next observation", next_obs), ("action", acts), ("reward", rews)):
+            if not np.isfinite(column).all():
+                bad = np.unique(np.nonzero(~np.isfinite(column.reshape(n, -1)))[0])
+                raise ValueError(f"append refused: {name} of row(s) {bad.tolist()} is NaN or infinite; nothing was written.")
+        if timesteps is None:
+            steps = self._added_timesteps + np.arange(1, n + 1)
+        else:
+            steps = np.asarray(timesteps, dtype=np.int64).reshape(n)
+        if sim_states is not None and self.sim_states is not None:
+            sims = np.asarray(sim_states, dtype=np.float64).reshape(n, self.sim_state_dim)
+        else:
+            sims = None
+
+        keys = np.arange(self.next_key, self.next_key + n, dtype=np.int64)
+        slots = keys % self.capacity
+        if n > self.capacity:
+            raise ValueError(f"append of {n} rows exceeds the capacity {self.capacity}.")
+        # Rows overwritten here are the oldest ones: this is TRIM at capacity.
+        self.n_live -= int(self.alive[slots].sum())
+        self.keys[slots] = keys
+        self.alive[slots] = True
+        self.observations[slots] = obs
+        self.next_observations[slots] = next_obs
+        self.actions[slots] = acts
+        self.rewards[slots] = rews
+        self.terminated[slots] = term
+        self.truncated[slots] = trunc & ~term
+        self.q_values[slots] = rews if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(n)
+        self.episode_ids[slots] = self._env_episode_ids[envs]
+        self.episode_steps[slots] = self._env_episode_steps[envs]
+        self.env_indices[slots] = envs
+        self.timesteps[slots] = steps
+        self.has_embedding[slots] = False
+        if self.sim_states is not None:
+            self.sim_states[slots] = 0.0 if sims is None else sims
+
+        # Episode bookkeeping: a finished episode gives its env a fresh episode id.
+        done = term | trunc
+        self._env_episode_steps[envs] += 1
+        finished = envs[done]
+        if len(finished):
+            self._env_episode_ids[finished] = self._next_episode_id + np.arange(len(finished))
+            self._next_episode_id += len(finished)
+            self._env_episode_steps[finished] = 0
+        self._added_timesteps = int(steps.max())
+        self.next_key += n
+        self.n_live += n
+        self.pos = self.next_key % self.capacity
+        self.full = self.next_key >= self.capacity
+        return keys
+
+    def trim(self, max_rows: int | None = None) -> np.ndarray:
+        """
+        TRIM: keep only the most recent ``max_rows`` live rows (default ``buffer_size``).
+
+        :return: the keys that were dropped
+        """
+        max_rows = self.capacity if max_rows is None else int(max_rows)
+        if max_rows < 0:
+            raise ValueError(f"max_rows must be >= 0, got {max_rows}.")
+        excess = self.n_live - max_rows
+        if excess <= 0:
+            return np.zeros(0, dtype=np.int64)
+        dropped = self.live_keys()[:excess]
+        self.alive[dropped % self.capacity] = False
+        self.n_live -= len(dropped)
+        return dropped
+
+    def forget(self, keys: Any) -> None:
+        """Drop the given rows (all must be live) and rebuild the index if one exists."""
+        slots = self._slots(np.unique(np.asarray(keys, dtype=np.int64)))
+        self.alive[slots] = False
+        self.n_live -= len(slots)
+        if self._index is not None:
+            self.index()
+
+    def get(self, keys: Any) -> dict[str, np.ndarray]:
+        """
+        GET the rows of ``keys`` (any shape). Raises ``KeyError`` naming the keys that are not live.
+
+        :return: a dict with ``key`` and every field of ``ROW_FIELDS`` (plus ``sim_state`` and
+            ``embedding`` when the memory holds them), each shaped ``keys.shape + field shape``.
+        """
+        keys = np.asarray(keys, dtype=np.int64)
+        slots = self._slots(keys)
+        rows = {
+            "key": keys.copy(),
+            "observation": self.observations[slots],
+            "next_observation": self.next_observations[slots],
+            "action": self.actions[slots],
+            "reward": self.rewards[slots],
+            "terminated": self.terminated[slots],
+            "truncated": self.truncated[slots],
+            "q": self.q_values[slots],
+            "episode_id": self.episode_ids[slots],
+            "episode_step": self.episode_steps[slots],
+            "env_index": self.env_indices[slots],
+            "timestep": self.timesteps[slots],
+        }
+        if self.sim_states is not None:
+            rows["sim_state"] = self.sim_states[slots]
+        if self.embeddings is not None:
+            rows["embedding"] = self.embeddings[slots]
+        return rows
+
+    def update(self, keys: Any, q_values: np.ndarray) -> None:
+        """UPDATE the q column of ``keys``."""
+        slots = self._slots(keys)
+        q = np.asarray(q_values, dtype=np.float32).reshape(slots.shape)
+        if not np.isfinite(q).all():
+            raise ValueError("update refused: q values contain NaN or inf.")
+        self.q_values[slots] = q
+
+    def set_embeddings(self, keys: Any, embeddings: np.ndarray) -> None:
+        """Write the embedding column of ``keys`` (L2-normalised here, so inner product is cosine)."""
+        slots = self._slots(keys)
+        emb = np.ascontiguousarray(embeddings, dtype=np.float32).reshape(len(slots), -1)
+        if self.embeddings is None or self.embeddings.shape[1] != emb.shape[1]:
+            self.embeddings = np.zeros((self.capacity, emb.shape[1]), dtype=np.float32)
+            self.has_embedding[:] = False
+        faiss.normalize_L2(emb)
+        self.embeddings[slots] = emb
+        self.has_embedding[slots] = True
+
+    def index(self, hnsw_m: int | None = None, ef_search: int | None = None) -> None:
+        """
+        INDEX: rebuild the HNSW index over the embeddings of the live rows that have one.
+        Rows appended later are searchable only after the next ``index()``.
+        """
+        if hnsw_m is not None:
+            self.hnsw_m = int(hnsw_m)
+        if ef_search is not None:
+            self.ef_search = int(ef_search)
+        keys = self.live_keys()
+        keys = keys[self.has_embedding[keys % self.capacity]]
+        if len(keys) == 0 or self.embeddings is None:
+            self._index, self.index_keys = None, np.zeros(0, dtype=np.int64)
+            return
+        index = faiss.IndexHNSWFlat(self.embeddings.shape[1], self.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+        index.hnsw.efConstruction = self.ef_construction
+        index.add(self.embeddings[keys % self.capacity])
+        index.hnsw.efSearch = self.ef_search
+        self._index, self.index_keys = index, keys
+
+    def search(self, embeddings: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """
+        SEARCH the ``k`` nearest live rows of each query embedding (cosine similarity).
+
+        :param embeddings: ``(n, d)`` queries (normalised here)
+        :return: ``(keys, similarities)``, both ``(n, k)``, best first; ``-1`` / ``-inf`` where
+            fewer than ``k`` live rows were found.
+        """
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got {k}.")
+        queries = np.array(embeddings, dtype=np.float32, ndmin=2, copy=True)
+        n = len(queries)
+        if not self.is_indexed:
+            return np.full((n, k), -1, dtype=np.int64), np.full((n, k), -np.inf, dtype=np.float32)
+        assert self._index is not None
+        faiss.normalize_L2(queries)
+        sims, ids = self._index.search(queries, k)
+        found = ids >= 0
+        keys = np.full((n, k), -1, dtype=np.int64)
+        keys[found] = self.index_keys[ids[found]]
+        live = self.contains(keys) & found
+        keys[~live] = -1
+        sims = np.where(live, sims, -np.inf).astype(np.float32)
+        return keys, sims
+
+    # ------------------------------------------------------------------ SB3 replay-buffer API
+    def add(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """SB3's ``ReplayBuffer.add``: one row per env, truncation read from ``TimeLimit.truncated``."""
+        done = np.asarray(done, dtype=bool).reshape(-1)
+        truncated = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos], dtype=bool)
+        self.append(obs, next_obs, action, reward, done & ~truncated, done & truncated)
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """SB3's ``ReplayBuffer.sample``: uniform over live rows, as torch tensors."""
+        slots = self.sample_slots(batch_size)
+        return self._get_samples(slots, env=env)
+
+    def sample_slots(self, batch_size: int) -> np.ndarray:
+        """Uniformly sampled slots of live rows (uses numpy's global RNG, as SB3 does)."""
+        if self.n_live == 0:
+            raise ValueError("cannot sample from an empty memory.")
+        keys = self.live_keys()
+        return keys[np.random.randint(0, len(keys), size=batch_size)] % self.capacity
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        data = (
+            self._normalize_obs(self.observations[batch_inds], env),
+            self.actions[batch_inds],
+            self._normalize_obs(self.next_observations[batch_inds], env),
+            self.terminated[batch_inds].astype(np.float32).reshape(-1, 1),
+            self._normalize_reward(self.rewards[batch_inds].reshape(-1, 1), env),
+        )
+        return ReplayBufferSamples(*tuple(map(self.to_torch, data)))  # type: ignore[arg-type]
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The live rows (oldest first), the bookkeeping and the serialised index, as numpy arrays."""
+        keys = self.live_keys()
+        slots = keys % self.capacity
+        state: dict[str, np.ndarray] = {
+            "format_version": np.array(MEMORY_FORMAT_VERSION),
+            "capacity": np.array(self.capacity),
+            "obs_shape": np.array(self.obs_shape, dtype=np.int64),
+            "action_dim": np.array(self.action_dim),
+            "n_envs": np.array(self.n_envs),
+            "next_key": np.array(self.next_key),
+            "keys": keys,
+            "observations": self.observations[slots],
+            "next_observations": self.next_observations[slots],
+            "actions": self.actions[slots],
+            "rewards": self.rewards[slots],
+            "terminated": self.terminated[slots],
+            "truncated": self.truncated[slots],
+            "q_values": self.q_values[slots],
+            "episode_ids": self.episode_ids[slots],
+            "episode_steps": self.episode_steps[slots],
+            "env_indices": self.env_indices[slots],
+            "timesteps": self.timesteps[slots],
+            "has_embedding": self.has_embedding[slots],
+            "env_episode_ids": self._env_episode_ids,
+            "env_episode_steps": self._env_episode_steps,
+            "next_episode_id": np.array(self._next_episode_id),
+            "added_timesteps": np.array(self._added_timesteps),
+            "index_keys": self.index_keys,
+            "hnsw": np.array([self.hnsw_m, self.ef_search, self.ef_construction], dtype=np.int64),
+        }
+        if self.embeddings is not None:
+            state["embeddings"] = self.embeddings[slots]
+        if self.sim_states is not None:
+            state["sim_states"] = self.sim_states[slots]
+        if self._index is not None:
+            state["faiss_index"] = faiss.serialize_index(self._index)
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Restore what :meth:`state_dict` wrote. Raises ``ValueError`` if it does not fit this memory."""
+        version = int(state["format_version"])
+        if version != MEMORY_FORMAT_VERSION:
+            raise ValueError(f"memory format version {version} is not supported (this sb3-anq reads {MEMORY_FORMAT_VERSION}).")
+        if tuple(int(x) for x in state["obs_shape"]) != tuple(self.obs_shape) or int(state["action_dim"]) != self.action_dim:
+            raise ValueError(
+                f"saved memory holds observations {tuple(state['obs_shape'])} and {int(state['action_dim'])}-d actions, "
+                f"this memory expects {self.obs_shape} and {self.action_dim}."
+            )
+        keys = np.asarray(state["keys"], dtype=np.int64)
+        next_key = int(state["next_key"])
+        if len(keys) and keys[-1] - keys[0] >= self.capacity:
+            raise ValueError(
+                f"saved memory spans {keys[-1] - keys[0] + 1} keys, more than this memory's capacity {self.capacity}: "
+                "load it with a buffer_size at least as large as when it was saved."
+            )
+        n_envs_saved = int(state["n_envs"])
+        self.reset()
+        slots = keys % self.capacity
+        self.keys[slots] = keys
+        self.alive[slots] = True
+        for name in ("observations", "next_observations", "actions", "rewards", "terminated", "truncated",
+                     "q_values", "episode_ids", "episode_steps", "env_indices", "timesteps", "has_embedding"):
+            getattr(self, name)[slots] = state[name]
+        if "embeddings" in state:
+            self.embeddings = np.zeros((self.capacity, state["embeddings"].shape[1]), dtype=np.float32)
+            self.embeddings[slots] = state["embeddings"]
+        if self.sim_states is not None and "sim_states" in state:
+            self.sim_states[slots] = state["sim_states"]
+        self.next_key = next_key
+        self.n_live = len(keys)
+        self.pos = next_key % self.capacity
+        self.full = next_key >= self.capacity
+        if n_envs_saved == self.n_envs:
+            self._env_episode_ids = np.array(state["env_episode_ids"], dtype=np.int64)
+            self._env_episode_steps = np.array(state["env_episode_steps"], dtype=np.int64)
+            self._next_episode_id = int(state["next_episode_id"])
+        else:  # a different number of envs: every env starts a new episode
+            start = int(state["next_episode_id"])
+            self._env_episode_ids = np.arange(start, start + self.n_envs, dtype=np.int64)
+            self._env_episode_steps = np.zeros(self.n_envs, dtype=np.int64)
+            self._next_episode_id = start + self.n_envs
+        self._added_timesteps = int(state["added_timesteps"])
+        self.hnsw_m, self.ef_search, self.ef_construction = (int(x) for x in state["hnsw"])
+        self.index_keys = np.asarray(state["index_keys"], dtype=np.int64)
+        if "faiss_index" in state:
+            self._index = _deserialize_hnsw(state["faiss_index"], self.ef_search)
+        else:
+            self._index = None
+
+    def to_bytes(self) -> bytes:
+        """The state dict as an uncompressed ``.npz`` file image."""
+        buffer = io.BytesIO()
+        np.savez(buffer, **self.state_dict())
+        return buffer.getvalue()
+
+    def load_bytes(self, data: bytes) -> None:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            self.load_state_dict({name: npz[name] for name in npz.files})
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The FAISS index is a SWIG object: pickle (SB3's save_replay_buffer) carries it serialised.
+        state = self.__dict__.copy()
+        index = state.pop("_index")
+        state["_serialized_index"] = faiss.serialize_index(index) if index is not None else None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        serialized = state.pop("_serialized_index", None)
+        self.__dict__.update(state)
+        self._index = _deserialize_hnsw(serialized, self.ef_search) if serialized is not None else None
+
+
+
+def _deserialize_hnsw(serialized: np.ndarray, ef_search: int) -> faiss.IndexHNSWFlat:
+    # deserialize_index already returns the concrete class; wrapping it again with downcast_index
+    # would leave the only owning Python object to be collected, and the index with it.
+    index = faiss.deserialize_index(np.asarray(serialized, dtype=np.uint8))
+    if not isinstance(index, faiss.IndexHNSW):
+        raise ValueError(f"the saved index is a {type(index).__name__}, not an HNSW index.")
+    index.hnsw.efSearch = int(ef_search)
+    return index

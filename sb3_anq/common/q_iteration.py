@@ -1,0 +1,106 @@
+"""Policy evaluation in memory (paper section 3.3): batch Q iteration over every stored row."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+AGGREGATIONS = ("mean", "max")
+
+
+class QIterationResult(NamedTuple):
+    q_values: np.ndarray  # (n_rows,) the converged q of every row
+    n_iterations: int  # sweeps done
+    max_change: float  # largest |q_new - q_old| of the last sweep
+    converged: bool  # max_change < tolerance
+
+
+def iterate_q(
+    rewards: np.ndarray,
+    terminated: np.ndarray,
+    neighbor_rows: np.ndarray,
+    q_init: np.ndarray,
+    gamma: float,
+    tolerance: float,
+    max_iterations: int,
+    aggregation: str = "mean",
+) -> QIterationResult:
+    """
+    Iterate eq. (6)-(7) over all rows at once until the largest change is below ``tolerance``:
+
+        v(s_t+1) = mean_n q[neighbours of s_t+1]        # eq. (6)
+        q(s_t, a_t) = r_t + gamma * v(s_t+1)            # eq. (7); no bootstrap after a termination
+
+    A time-limit truncation is not a termination: it bootstraps like any other step.
+
+    :param rewards: ``(n,)`` r_t of each row
+    :param terminated: ``(n,)`` True where s_t+1 is terminal
+    :param neighbor_rows: ``(n, k)`` row positions (into the arrays above) of the neighbours of each
+        row's s_t+1, ``-1`` where a neighbour is missing; a row with no neighbour gets v = 0
+    :param q_init: ``(n,)`` starting q (any values: with gamma < 1 the iteration is a contraction,
+        the start only changes how many sweeps are needed)
+    :param aggregation: ``"mean"`` (paper, eq. 6) or ``"max"`` over the neighbours
+    """
+    if aggregation not in AGGREGATIONS:
+        raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}.")
+    rewards = np.asarray(rewards, dtype=np.float64)
+    bootstrap = gamma * (~np.asarray(terminated, dtype=bool))
+    neighbor_rows = np.asarray(neighbor_rows, dtype=np.int64)
+    valid = neighbor_rows >= 0
+    gather = np.where(valid, neighbor_rows, 0)
+    n_valid = valid.sum(axis=1)
+    has_neighbor = n_valid > 0
+    q = np.asarray(q_init, dtype=np.float64).copy()
+    max_change, n_iterations = np.inf, 0
+    while n_iterations < max_iterations:
+        neighbor_q = q[gather]
+        if aggregation == "mean":
+            v = np.where(valid, neighbor_q, 0.0).sum(axis=1) / np.maximum(n_valid, 1)  # eq. (6)
+        else:
+            v = np.where(valid, neighbor_q, -np.inf).max(axis=1)
+            v = np.where(has_neighbor, v, 0.0)
+        q_new = rewards + bootstrap * v  # eq. (7)
+        max_change = float(np.max(np.abs(q_new - q))) if len(q) else 0.0
+        q = q_new
+        n_iterations += 1
+        if max_change < tolerance:
+            break
+    return QIterationResult(q.astype(np.float32), n_iterations, max_change, bool(max_change < tolerance))
+
+
+def episode_returns(
+    episode_ids: np.ndarray,
+    episode_steps: np.ndarray,
+    rewards: np.ndarray,
+    terminated: np.ndarray,
+    gamma: float,
+) -> np.ndarray:
+    """
+    Discounted return from each row to the last stored row of its episode, without bootstrap
+    (a Monte-Carlo lower-bound-like sample of q under the behaviour policy). Vectorised over rows:
+    one numpy step per position-from-the-end, so the cost grows with the episode length, not the
+    number of rows.
+    """
+    n = len(rewards)
+    returns = np.zeros(n, dtype=np.float64)
+    if n == 0:
+        return returns.astype(np.float32)
+    order = np.lexsort((episode_steps, episode_ids))
+    ep = np.asarray(episode_ids)[order]
+    r = np.asarray(rewards, dtype=np.float64)[order]
+    term = np.asarray(terminated, dtype=bool)[order]
+    # Position of each row's episode end in the sorted order, and how many rows follow it.
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+    ends = np.r_[starts[1:], n] - 1
+    end_of_row = np.repeat(ends, np.diff(np.r_[starts, n]))
+    remaining = end_of_row - np.arange(n)
+    # A successor row continues the return only if the step was not terminal.
+    g = r.copy()
+    by_level = np.argsort(remaining, kind="stable")
+    level_bounds = np.searchsorted(remaining[by_level], np.arange(1, remaining.max() + 2))
+    for level in range(1, int(remaining.max()) + 1):
+        rows = by_level[level_bounds[level - 1] : level_bounds[level]]
+        g[rows] = r[rows] + gamma * (~term[rows]) * g[rows + 1]
+    returns[order] = g
+    return returns.astype(np.float32)

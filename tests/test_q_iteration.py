@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+
+from sb3_anq.common.q_iteration import episode_returns, iterate_q
+
+
+def chain(n, terminal_last=True):
+    """Deterministic chain 0 -> 1 -> ... -> n-1; each row's only neighbour of s_t+1 is the next row."""
+    rewards = np.ones(n)
+    neighbors = np.arange(1, n + 1).reshape(n, 1)
+    neighbors[-1] = -1 if terminal_last else n - 1  # the last state loops on itself when not terminal
+    terminated = np.zeros(n, dtype=bool)
+    terminated[-1] = terminal_last
+    return rewards, terminated, neighbors
+
+
+def test_chain_converges_to_analytic_returns():
+    gamma, n = 0.9, 6
+    rewards, terminated, neighbors = chain(n)
+    result = iterate_q(rewards, terminated, neighbors, np.zeros(n), gamma, tolerance=1e-9, max_iterations=100)
+    steps_left = np.arange(n, 0, -1)
+    expected = (1 - gamma**steps_left) / (1 - gamma)
+    np.testing.assert_allclose(result.q_values, expected, rtol=1e-6)
+    assert result.converged and result.n_iterations <= n + 1
+
+
+def test_truncation_bootstraps_termination_does_not():
+    gamma, n = 0.5, 3
+    rewards, _, neighbors = chain(n, terminal_last=False)
+    # Last row truncated (not terminal): it bootstraps from itself, q = 1 / (1 - gamma) = 2.
+    result = iterate_q(rewards, np.zeros(n, bool), neighbors, np.zeros(n), gamma, 1e-10, 1000)
+    np.testing.assert_allclose(result.q_values, [2.0, 2.0, 2.0], rtol=1e-6)
+    # Same rows, last one terminal: no bootstrap there.
+    terminated = np.array([False, False, True])
+    result = iterate_q(rewards, terminated, neighbors, np.zeros(n), gamma, 1e-10, 1000)
+    np.testing.assert_allclose(result.q_values, [1.75, 1.5, 1.0], rtol=1e-6)
+
+
+def test_mean_over_neighbours_and_missing_ones():
+    # Row 0's s_t+1 has neighbours rows 1 and 2 (q fixed by termination at 0 and 10).
+    rewards = np.array([0.0, 0.0, 10.0])
+    terminated = np.array([False, True, True])
+    neighbors = np.array([[1, 2], [-1, -1], [-1, -1]])
+    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 1.0 - 1e-9, 1e-9, 100)
+    np.testing.assert_allclose(result.q_values, [5.0, 0.0, 10.0], rtol=1e-6)
+    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.99, 1e-9, 100, aggregation="max")
+    np.testing.assert_allclose(result.q_values, [9.9, 0.0, 10.0], rtol=1e-6)
+
+
+def test_max_iterations_is_respected():
+    rewards, terminated, neighbors = chain(50)
+    result = iterate_q(rewards, terminated, neighbors, np.zeros(50), 0.99, 1e-12, max_iterations=3)
+    assert result.n_iterations == 3 and not result.converged
+    with pytest.raises(ValueError, match="aggregation"):
+        iterate_q(rewards, terminated, neighbors, np.zeros(50), 0.99, 1e-3, 3, aggregation="median")
+
+
+def test_episode_returns():
+    # two interleaved episodes (as rows of two envs arrive), one ends in a termination
+    episode_ids = np.array([0, 1, 0, 1, 0, 1])
+    episode_steps = np.array([0, 0, 1, 1, 2, 2])
+    rewards = np.array([1.0, 2.0, 1.0, 2.0, 1.0, 2.0])
+    terminated = np.array([False, False, False, False, True, False])
+    g = episode_returns(episode_ids, episode_steps, rewards, terminated, gamma=0.5)
+    np.testing.assert_allclose(g, [1.75, 3.5, 1.5, 3.0, 1.0, 2.0])

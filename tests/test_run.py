@@ -1,0 +1,190 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+from sb3_anq import ANQ
+
+SMALL = dict(buffer_size=5_000, train_freq=500, gradient_steps=5, batch_size=64,
+             policy_kwargs=dict(net_arch=[32, 32, 32], embedding_dim=16))
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "InvertedPendulum-v4"])
+def test_learn_short(env_id):
+    model = ANQ("MlpPolicy", env_id, seed=0, **SMALL)
+    model.learn(1_500)
+    assert model.num_timesteps == 1_500
+    assert len(model.memory) == 1_500
+    assert model.memory is model.replay_buffer
+    assert model.memory.is_indexed
+    assert model._n_learning_phases == 3
+    values = model.logger.name_to_value
+    for key in ("train/contrastive_loss", "train/q_iterations", "train/q_max_change", "train/memory_size",
+                "train/mean_q", "time/learn_encode_s", "time/learn_index_s", "time/learn_search_s",
+                "time/learn_q_iteration_s"):
+        assert key in values, key
+    mean_reward, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=2)
+    assert np.isfinite(mean_reward)
+
+
+def test_deterministic_action_is_a_stored_action():
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=1, **SMALL)
+    model.learn(1_000)
+    obs = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
+    actions, _ = model.predict(obs, deterministic=True)
+    scaled, chosen, keys, _ = model.policy.choose(obs)
+    rows = model.memory.get(chosen)
+    np.testing.assert_array_equal(scaled, rows["action"])  # exactly the stored action
+    np.testing.assert_array_equal(model.policy.unscale_action(rows["action"]), actions)
+    # the chosen row is the neighbour with the highest q
+    neighbour_q = model.memory.get(keys)["q"]
+    np.testing.assert_array_equal(rows["q"], neighbour_q.max(axis=1))
+    # noise is added once: with sigma 0.1 the noisy action stays close to the deterministic one
+    noisy, _ = model.predict(obs, deterministic=False)
+    diff = model.policy.scale_action(noisy) - model.policy.scale_action(actions)
+    assert 0.03 < np.std(diff) < 0.15
+
+
+def test_random_actions_before_first_index():
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    assert not model.memory.is_indexed
+    actions = np.array([model.predict(np.zeros(3, np.float32), deterministic=True)[0] for _ in range(20)])
+    assert actions.std() > 0.3  # uniform on [-2, 2]
+
+
+def test_learning_phases_fall_on_multiples_of_train_freq():
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model.learn(700)  # one phase at 500, 200 steps waiting
+    assert model._n_learning_phases == 1
+    model.learn(300, reset_num_timesteps=False)  # the phase at 1000
+    assert model._n_learning_phases == 2 and model.num_timesteps == 1_000
+
+
+def test_save_load_round_trip(tmp_path):
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model.learn(1_000)
+    model.save(tmp_path / "anq")
+    loaded = ANQ.load(tmp_path / "anq", env=make_vec_env("Pendulum-v1", n_envs=1))
+    obs = np.random.default_rng(0).normal(size=(500, 3)).astype(np.float32)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    assert len(loaded.memory) == len(model.memory)
+    np.testing.assert_array_equal(loaded.memory.get(model.memory.live_keys())["q"],
+                                  model.memory.get(model.memory.live_keys())["q"])
+    loaded.learn(500, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 1_500 and len(loaded.memory) == 1_500 and loaded._n_learning_phases == 3
+
+
+@pytest.mark.parametrize("vec_env_cls", [DummyVecEnv, SubprocVecEnv])
+def test_two_envs(vec_env_cls):
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0, vec_env_cls=vec_env_cls)
+    model = ANQ("MlpPolicy", env, seed=0, **SMALL)
+    model.learn(2_000)
+    env.close()
+    assert len(model.memory) == 2_000
+    rows = model.memory.get(model.memory.live_keys())
+    assert set(rows["env_index"].tolist()) == {0, 1}
+    # each env's rows chain: the next observation of a row is the observation of that env's next row
+    for env_index in (0, 1):
+        mine = rows["env_index"] == env_index
+        obs, next_obs, steps = rows["observation"][mine], rows["next_observation"][mine], rows["episode_step"][mine]
+        same_episode = steps[1:] == steps[:-1] + 1
+        np.testing.assert_allclose(next_obs[:-1][same_episode], obs[1:][same_episode])
+
+
+def test_vec_normalize_stores_raw_observations():
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
+    model = ANQ("MlpPolicy", env, seed=0, **SMALL)
+    model.learn(1_000)
+    rows = model.memory.get(model.memory.live_keys())
+    # raw Pendulum observations: cos, sin in [-1, 1], angular velocity in [-8, 8]
+    assert np.abs(rows["observation"][:, :2]).max() <= 1.0 + 1e-6
+    assert np.abs(rows["observation"][:, 2]).max() > 1.5
+    mean_reward, _ = evaluate_policy(model, env, n_eval_episodes=1)
+    assert np.isfinite(mean_reward)
+
+
+def test_sb3_action_noise_object_is_used():
+    noise = OrnsteinUhlenbeckActionNoise(mean=np.zeros(1), sigma=0.2 * np.ones(1))
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, action_noise=noise, **SMALL)
+    assert model.action_noise is noise and model.policy.action_noise is noise
+    model.learn(600)
+
+
+class NaNAfter(gym.Wrapper):
+    def __init__(self, env, step):
+        super().__init__(env)
+        self.count, self.bad_step = 0, step
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.count += 1
+        if self.count == self.bad_step:
+            obs = obs * np.nan
+        return obs, reward, terminated, truncated, info
+
+
+def test_nan_observation_stops_learning_and_keeps_memory(tmp_path):
+    env = DummyVecEnv([lambda: NaNAfter(gym.make("Pendulum-v1"), 300)])
+    model = ANQ("MlpPolicy", env, seed=0, **SMALL)
+    with pytest.raises(ValueError, match=r"NaN or infinite next observation at timestep 300 \(env index 0\)"):
+        model.learn(1_000)
+    assert len(model.memory) == 299
+    rows = model.memory.get(model.memory.live_keys())
+    assert np.isfinite(rows["observation"]).all() and np.isfinite(rows["next_observation"]).all()
+    model.save(tmp_path / "after_nan.zip")
+    assert len(ANQ.load(tmp_path / "after_nan.zip").memory) == 299
+
+
+@pytest.mark.parametrize(
+    "space, message",
+    [
+        (spaces.Discrete(3), "Box"),
+        (spaces.MultiDiscrete([2, 3]), "Box"),
+    ],
+)
+def test_rejects_non_box_action_spaces(space, message):
+    class Env(gym.Env):
+        observation_space = spaces.Box(-1, 1, (3,), np.float32)
+        action_space = space
+
+    with pytest.raises((ValueError, AssertionError), match=message):
+        ANQ("MlpPolicy", Env(), **SMALL)
+
+
+def test_rejects_image_observations():
+    class ImageEnv(gym.Env):
+        observation_space = spaces.Box(0, 255, (32, 32, 3), np.uint8)
+        action_space = spaces.Box(-1, 1, (1,), np.float32)
+
+    with pytest.raises(ValueError, match="image"):
+        ANQ("MlpPolicy", ImageEnv(), **SMALL)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(n_neighbors=0), "n_neighbors"),
+        (dict(n_neighbors=10_000), "n_neighbors"),
+        (dict(buffer_size=10, batch_size=64), "buffer_size"),
+        (dict(noise_std=-0.1), "noise_std"),
+        (dict(q_tolerance=0.0), "q_tolerance"),
+        (dict(gamma=1.0), "gamma"),
+        (dict(gamma=-0.1), "gamma"),
+        (dict(q_aggregation="median"), "q_aggregation"),
+    ],
+)
+def test_rejects_bad_hyperparameters(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ANQ("MlpPolicy", "Pendulum-v1", **{**SMALL, **kwargs})
+
+
+def test_predict_rejects_wrong_shape():
+    model = ANQ("MlpPolicy", "Pendulum-v1", **SMALL)
+    with pytest.raises(ValueError, match="shape"):
+        model.predict(np.zeros(4, np.float32))
+    with pytest.raises(ValueError, match="tuple"):
+        model.predict((np.zeros(3, np.float32), {}))
