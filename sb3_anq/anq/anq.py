@@ -21,8 +21,9 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
 
 from sb3_anq.anq.policies import ANQPolicy, contrastive_loss
-from sb3_anq.common.memory import ANQMemory
+from sb3_anq.common.memory import ANQMemory, NonFiniteError
 from sb3_anq.common.q_iteration import AGGREGATIONS, episode_returns, iterate_q
+from sb3_anq.explain.sim_state import SimStateReader
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
 
@@ -76,6 +77,8 @@ class ANQ(OffPolicyAlgorithm):
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (FAISS default 40)
+    :param store_sim_state: keep the simulator state (MuJoCo qpos, qvel) of s_t in every memory row,
+        so that retrieved states can be rendered (``sb3_anq.explain``); None: on for MuJoCo envs
     :param replay_buffer_class: the memory class (default :class:`ANQMemory`)
     :param replay_buffer_kwargs: extra arguments of the memory
     :param policy_kwargs: arguments of the policy (``net_arch``, ``embedding_dim``, ``temperature``, ...)
@@ -112,6 +115,7 @@ class ANQ(OffPolicyAlgorithm):
         hnsw_m: int = 16,
         ef_search: int = 10,
         ef_construction: int = 40,
+        store_sim_state: bool | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -156,6 +160,7 @@ class ANQ(OffPolicyAlgorithm):
         self.hnsw_m = hnsw_m
         self.ef_search = ef_search
         self.ef_construction = ef_construction
+        self.store_sim_state = store_sim_state
         # Env steps (per env) collected since the last learning phase: learning phases fall on
         # multiples of train_freq however learn() calls are split, so resumed training is exact.
         self._steps_since_learning = 0
@@ -201,6 +206,11 @@ class ANQ(OffPolicyAlgorithm):
             "ef_construction": self.ef_construction,
             **(self.replay_buffer_kwargs or {}),
         }
+        if "sim_state_dim" not in self.replay_buffer_kwargs:  # a loaded model keeps its saved width
+            dim = SimStateReader(self.env).dim if self.store_sim_state is not False else 0
+            if self.store_sim_state and dim == 0:
+                raise ValueError("store_sim_state=True needs MuJoCo envs (their qpos, qvel); this env has none.")
+            self.replay_buffer_kwargs["sim_state_dim"] = dim
         super()._setup_model()
         if self.action_noise is None and self.noise_std > 0:
             action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
@@ -235,7 +245,19 @@ class ANQ(OffPolicyAlgorithm):
             scaled, _, _, _ = self.policy.choose(self._last_obs)  # type: ignore[arg-type]
             if action_noise is not None:  # eq. (10): added once, here
                 scaled = np.clip(scaled + action_noise(), -1.0, 1.0)
+        if getattr(self.replay_buffer, "sim_state_dim", 0):  # the state of s_t: env.step comes right after this
+            self._last_sim_states = self._read_sim_states()
         return self.policy.unscale_action(scaled), scaled
+
+    def _read_sim_states(self) -> np.ndarray:
+        reader = getattr(self, "_sim_state_reader", None)
+        if reader is None or reader.env is not self.env:
+            reader = self._sim_state_reader = SimStateReader(self.env)
+        states = reader.read()
+        if states is None or states.shape[1] != self.replay_buffer.sim_state_dim:
+            # NaN marks "not captured" (e.g. an env without MuJoCo behind a model that stored states)
+            return np.full((self.env.num_envs, self.replay_buffer.sim_state_dim), np.nan)  # type: ignore[union-attr]
+        return states
 
     def _store_transition(
         self,
@@ -261,34 +283,27 @@ class ANQ(OffPolicyAlgorithm):
                 if self._vec_normalize_env is not None:
                     terminal = self._vec_normalize_env.unnormalize_obs(terminal)
                 next_obs[i] = terminal
-        self._check_finite(self._last_original_obs, next_obs, reward_)
         dones = np.asarray(dones, dtype=bool)
-        step_timesteps = self.num_timesteps - len(dones) + 1 + np.arange(len(dones))
-        replay_buffer.append(  # type: ignore[attr-defined]
-            self._last_original_obs,
-            next_obs,
-            buffer_action,
-            reward_,
-            terminated=dones & ~truncated,
-            truncated=truncated,
-            env_indices=np.arange(len(dones)),
-            timesteps=step_timesteps,
-        )
+        try:
+            replay_buffer.append(  # type: ignore[attr-defined]
+                self._last_original_obs,
+                next_obs,
+                buffer_action,
+                reward_,
+                terminated=dones & ~truncated,
+                truncated=truncated,
+                env_indices=np.arange(len(dones)),
+                timesteps=self.num_timesteps - len(dones) + 1 + np.arange(len(dones)),
+            )
+        except NonFiniteError as error:
+            raise ValueError(
+                f"the env returned a NaN or infinite {error.field} at timestep {self.num_timesteps} "
+                f"(env index {error.rows[0]}); the memory was left as it was before this step. "
+                "Check the environment, or wrap it to sanitise its outputs."
+            ) from None
         self._last_obs = new_obs  # type: ignore[assignment]
         if self._vec_normalize_env is not None:
             self._last_original_obs = new_obs_
-
-    def _check_finite(self, obs: Any, next_obs: np.ndarray, reward: np.ndarray) -> None:
-        for name, values in (("observation", obs), ("next observation", next_obs), ("reward", reward)):
-            values = np.asarray(values, dtype=np.float64).reshape(len(next_obs), -1)
-            bad = ~np.isfinite(values).all(axis=1)
-            if bad.any():
-                env_index = int(np.flatnonzero(bad)[0])
-                raise ValueError(
-                    f"the env returned a NaN or infinite {name} at timestep {self.num_timesteps} "
-                    f"(env index {env_index}); the memory was left as it was before this step. "
-                    "Check the environment, or wrap it to sanitise its outputs."
-                )
 
     # ------------------------------------------------------------------ the learning loop
     def learn(
@@ -418,7 +433,44 @@ class ANQ(OffPolicyAlgorithm):
         for name, seconds in timings.items():
             self.logger.record(f"time/learn_{name}_s", seconds)
 
+    # ------------------------------------------------------------------ explaining
+    def explain(self, observation: np.ndarray) -> Any:
+        """
+        Why does the deterministic policy take its action in ``observation``? Returns an
+        :class:`~sb3_anq.explain.Explanation` (a list of them for a batch) holding the action,
+        exactly ``predict(observation, deterministic=True)``, and the retrieved memory rows it came
+        from, best first. Takes what ``predict`` takes. Before the first index exists the action is
+        random and the explanation says so (``random=True``, no evidence).
+        """
+        from sb3_anq.explain.explanation import explain
+
+        return explain(self.policy, observation)
+
+    def forget(self, keys: Any) -> np.ndarray:
+        """
+        Remove evidence from the policy: drop the memory rows ``keys`` (or, given a boolean mask over
+        ``memory.live_keys()``, the rows it marks) and re-index, so the next choice no longer sees
+        them. Their q values' influence on other rows goes at the next learning phase.
+
+        :return: the keys dropped
+        """
+        live = self.replay_buffer.live_keys()
+        keys = np.asarray(keys)
+        if keys.dtype == bool:
+            if keys.shape != live.shape:
+                raise ValueError(f"a mask for forget must have one entry per live row ({live.shape}), got {keys.shape}.")
+            keys = live[keys]
+        elif keys.size and not np.issubdtype(keys.dtype, np.integer):
+            raise ValueError(f"forget takes integer keys or a boolean mask, got dtype {keys.dtype}.")
+        keys = np.unique(keys.astype(np.int64).reshape(-1))
+        if len(keys):
+            self.replay_buffer.forget(keys)
+        return keys
+
     # ------------------------------------------------------------------ saving and loading
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_sim_state_reader", "_last_sim_states"]
+
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
 

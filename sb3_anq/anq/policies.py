@@ -44,9 +44,65 @@ class SimEncoder(nn.Module):
         layers.append(nn.Linear(last, embedding_dim))
         self.net = nn.Sequential(*layers)
 
+        self._numpy_cache: tuple[tuple[int, ...], list[tuple[Any, ...]]] | None = None
+        self._param_list: list[nn.Parameter] = []
+
     def forward(self, obs: th.Tensor) -> th.Tensor:
         # eq. (3): e_t = G_theta(s_t), on the unit sphere so that inner product = cosine similarity
         return F.normalize(self.net(obs.flatten(start_dim=1)), dim=-1)
+
+    @property
+    def supports_numpy(self) -> bool:
+        return all(type(m) in _NUMPY_ACTIVATIONS for m in self.net if not isinstance(m, (nn.Linear, nn.LayerNorm)))
+
+    def forward_numpy(self, obs: np.ndarray) -> np.ndarray:
+        """
+        The same function as ``forward`` in float32 numpy, without torch's per-call overhead: one
+        env step's query costs tens of microseconds instead of hundreds. The weights are copied out
+        again whenever a parameter changed (torch bumps a tensor's version on in-place updates,
+        which is what optimiser steps and ``load_state_dict`` do).
+        """
+        if self._numpy_cache is None:
+            self._param_list = list(self.parameters())
+        versions = tuple([p._version for p in self._param_list])
+        if self._numpy_cache is None or self._numpy_cache[0] != versions:
+            layers: list[tuple[np.ndarray, ...]] = []
+            for module in self.net:
+                if isinstance(module, nn.Linear):
+                    layers.append(("linear", module.weight.detach().cpu().numpy().T.copy(), module.bias.detach().cpu().numpy().copy()))
+                elif isinstance(module, nn.LayerNorm):
+                    layers.append(("norm", module.weight.detach().cpu().numpy().copy(), module.bias.detach().cpu().numpy().copy(), module.eps))
+                else:
+                    layers.append(("act", _NUMPY_ACTIVATIONS[type(module)]))
+            self._numpy_cache = (versions, layers)
+        x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
+        for layer in self._numpy_cache[1]:
+            if layer[0] == "linear":
+                x = np.dot(x, layer[1])
+                x += layer[2]
+            elif layer[0] == "norm":
+                # Row means as matrix products: much cheaper than numpy reductions on small batches.
+                averaging = np.full((x.shape[1], 1), 1.0 / x.shape[1], dtype=np.float32)
+                x -= np.dot(x, averaging)
+                scale = np.dot(x * x, averaging)
+                scale += np.float32(layer[3])
+                np.sqrt(scale, out=scale)
+                x /= scale
+                x *= layer[1]
+                x += layer[2]
+            else:
+                x = layer[1](x)
+        norm = np.sqrt(np.dot(x * x, np.ones((x.shape[1], 1), dtype=np.float32)))
+        np.maximum(norm, np.float32(1e-12), out=norm)
+        x /= norm
+        return x
+
+
+_NUMPY_ACTIVATIONS = {
+    nn.ReLU: lambda x: np.maximum(x, np.float32(0.0)),
+    nn.Tanh: np.tanh,
+    nn.Identity: lambda x: x,
+}
 
 
 def contrastive_loss(z_t: th.Tensor, z_next: th.Tensor, temperature: float) -> th.Tensor:
@@ -152,13 +208,21 @@ class ANQPolicy(BasePolicy):
 
     # ------------------------------------------------------------------ embedding
     def embed(self, observations: np.ndarray, batch_size: int = 65536) -> np.ndarray:
-        """Sim-Encoder embeddings ``(n, embedding_dim)`` of a batch of observations (numpy in and out)."""
+        """
+        Sim-Encoder embeddings ``(n, embedding_dim)`` of a batch of observations, numpy in and out.
+        The one function used for queries and for the stored rows alike, so both are computed the
+        same way: in numpy on the CPU, through torch where the encoder lives on a GPU.
+        """
         obs = np.asarray(observations, dtype=np.float32).reshape(-1, self.obs_dim)
         out = np.empty((len(obs), self.embedding_dim), dtype=np.float32)
+        use_numpy = self.device.type == "cpu" and self.encoder.supports_numpy
         with th.no_grad():
             for start in range(0, len(obs), batch_size):
-                chunk = th.as_tensor(obs[start : start + batch_size], device=self.device)
-                out[start : start + batch_size] = self.encoder(chunk).cpu().numpy()
+                chunk = obs[start : start + batch_size]
+                if use_numpy:
+                    out[start : start + batch_size] = self.encoder.forward_numpy(chunk)
+                else:
+                    out[start : start + batch_size] = self.encoder(th.as_tensor(chunk, device=self.device)).cpu().numpy()
         return out
 
     # ------------------------------------------------------------------ acting
@@ -178,18 +242,21 @@ class ANQPolicy(BasePolicy):
         """
         assert self.memory is not None
         keys, sims = self.neighbors(observations)
+        capacity = self.memory.capacity
         n = len(keys)
         found = keys >= 0
+        if found.all():  # the usual case, kept lean: it runs once per env step
+            best = np.argmax(self.memory.q_values[keys % capacity], axis=1)  # eq. (9), first on ties
+            chosen = keys[np.arange(n), best]
+            return self.memory.actions[chosen % capacity], chosen, keys, sims
         chosen = np.full(n, -1, dtype=np.int64)
         actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
         rows_with = found.any(axis=1)
         if rows_with.any():
-            slots = np.where(found, keys, 0) % self.memory.capacity
-            q = np.where(found, self.memory.q_values[slots], -np.inf)
-            best = np.argmax(q, axis=1)  # eq. (9): n_q = argmax_n q^n (first on ties)
-            best_keys = keys[np.arange(n), best]
+            q = np.where(found, self.memory.q_values[np.where(found, keys, 0) % capacity], -np.inf)
+            best_keys = keys[np.arange(n), np.argmax(q, axis=1)]
             chosen[rows_with] = best_keys[rows_with]
-            actions[rows_with] = self.memory.actions[best_keys[rows_with] % self.memory.capacity]
+            actions[rows_with] = self.memory.actions[best_keys[rows_with] % capacity]
         if not rows_with.all():
             random = np.array([self.action_space.sample() for _ in range(int((~rows_with).sum()))])
             actions[~rows_with] = self.scale_action(random)

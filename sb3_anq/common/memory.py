@@ -43,6 +43,14 @@ ROW_FIELDS = (
 MEMORY_FORMAT_VERSION = 1
 
 
+class NonFiniteError(ValueError):
+    """``append`` refused rows holding NaN or inf; ``field`` names the column, ``rows`` the rows of the batch."""
+
+    def __init__(self, field: str, rows: list[int]):
+        super().__init__(f"append refused: {field} of row(s) {rows} is NaN or infinite; nothing was written.")
+        self.field, self.rows = field, rows
+
+
 class ANQMemory(ReplayBuffer):
     """
     Key-value memory of ANQ, backed by a FAISS HNSW index over L2-normalised embeddings
@@ -129,6 +137,9 @@ class ANQMemory(ReplayBuffer):
         self._added_timesteps = 0
         self._index: faiss.Index | None = None
         self.index_keys = np.zeros(0, dtype=np.int64)
+        # Whether trim/forget removed rows the index may still return (overwritten rows are caught
+        # by their key alone: it falls below oldest_slot_key).
+        self._rows_dropped_since_index = False
 
     def __len__(self) -> int:
         return self.n_live
@@ -213,7 +224,7 @@ class ANQMemory(ReplayBuffer):
         for name, column in (("observation", obs), ("next observation", next_obs), ("action", acts), ("reward", rews)):
             if not np.isfinite(column).all():
                 bad = np.unique(np.nonzero(~np.isfinite(column.reshape(n, -1)))[0])
-                raise ValueError(f"append refused: {name} of row(s) {bad.tolist()} is NaN or infinite; nothing was written.")
+                raise NonFiniteError(name, bad.tolist())
         if timesteps is None:
             steps = self._added_timesteps + np.arange(1, n + 1)
         else:
@@ -223,12 +234,15 @@ class ANQMemory(ReplayBuffer):
         else:
             sims = None
 
-        keys = np.arange(self.next_key, self.next_key + n, dtype=np.int64)
-        slots = keys % self.capacity
         if n > self.capacity:
             raise ValueError(f"append of {n} rows exceeds the capacity {self.capacity}.")
+        keys = np.arange(self.next_key, self.next_key + n, dtype=np.int64)
+        start = self.next_key % self.capacity
+        # A slice where the rows do not wrap around the ring (almost always): cheaper than fancy indexing.
+        slots: slice | np.ndarray = slice(start, start + n) if start + n <= self.capacity else keys % self.capacity
         # Rows overwritten here are the oldest ones: this is TRIM at capacity.
-        self.n_live -= int(self.alive[slots].sum())
+        if self.full:
+            self.n_live -= int(np.count_nonzero(self.alive[slots]))
         self.keys[slots] = keys
         self.alive[slots] = True
         self.observations[slots] = obs
@@ -249,8 +263,8 @@ class ANQMemory(ReplayBuffer):
         # Episode bookkeeping: a finished episode gives its env a fresh episode id.
         done = term | trunc
         self._env_episode_steps[envs] += 1
-        finished = envs[done]
-        if len(finished):
+        if done.any():
+            finished = envs[done]
             self._env_episode_ids[finished] = self._next_episode_id + np.arange(len(finished))
             self._next_episode_id += len(finished)
             self._env_episode_steps[finished] = 0
@@ -276,6 +290,7 @@ class ANQMemory(ReplayBuffer):
         dropped = self.live_keys()[:excess]
         self.alive[dropped % self.capacity] = False
         self.n_live -= len(dropped)
+        self._rows_dropped_since_index = True
         return dropped
 
     def forget(self, keys: Any) -> None:
@@ -283,6 +298,7 @@ class ANQMemory(ReplayBuffer):
         slots = self._slots(np.unique(np.asarray(keys, dtype=np.int64)))
         self.alive[slots] = False
         self.n_live -= len(slots)
+        self._rows_dropped_since_index = True
         if self._index is not None:
             self.index()
 
@@ -353,6 +369,7 @@ class ANQMemory(ReplayBuffer):
         index.add(self.embeddings[keys % self.capacity])
         index.hnsw.efSearch = self.ef_search
         self._index, self.index_keys = index, keys
+        self._rows_dropped_since_index = False
 
     def search(self, embeddings: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -370,13 +387,18 @@ class ANQMemory(ReplayBuffer):
             return np.full((n, k), -1, dtype=np.int64), np.full((n, k), -np.inf, dtype=np.float32)
         assert self._index is not None
         faiss.normalize_L2(queries)
-        sims, ids = self._index.search(queries, k)
-        found = ids >= 0
-        keys = np.full((n, k), -1, dtype=np.int64)
-        keys[found] = self.index_keys[ids[found]]
-        live = self.contains(keys) & found
-        keys[~live] = -1
-        sims = np.where(live, sims, -np.inf).astype(np.float32)
+        sims = np.empty((n, k), dtype=np.float32)
+        ids = np.empty((n, k), dtype=np.int64)
+        # search_c with preallocated outputs: skips the wrapper's checks and allocations (hot path).
+        self._index.search_c(n, faiss.swig_ptr(queries), k, faiss.swig_ptr(sims), faiss.swig_ptr(ids))
+        keys = self.index_keys[ids]  # ids of -1 pick the last key here; masked just below
+        if self._rows_dropped_since_index:
+            live = (ids >= 0) & self.contains(keys)
+        else:
+            live = (ids >= 0) & (keys >= self.oldest_slot_key)
+        if not live.all():
+            keys[~live] = -1
+            sims[~live] = -np.inf
         return keys, sims
 
     # ------------------------------------------------------------------ SB3 replay-buffer API
