@@ -294,6 +294,7 @@ class ANQ(OffPolicyAlgorithm):
                 truncated=truncated,
                 env_indices=np.arange(len(dones)),
                 timesteps=self.num_timesteps - len(dones) + 1 + np.arange(len(dones)),
+                sim_states=getattr(self, "_last_sim_states", None),
             )
         except NonFiniteError as error:
             raise ValueError(

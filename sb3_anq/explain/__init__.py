@@ -1,0 +1,19 @@
+"""Explanations of ANQ's actions (paper sections 4.2-4.3): evidence, plain-language answers, reports.
+
+``write_report`` (matplotlib) is imported on first use so that importing the algorithm stays light.
+"""
+
+from typing import Any
+
+from sb3_anq.explain.explanation import Evidence, Explanation, explain
+from sb3_anq.explain.fidelity import FidelityResult, fidelity
+
+__all__ = ["Evidence", "Explanation", "FidelityResult", "explain", "fidelity", "write_report"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "write_report":
+        from sb3_anq.explain.report import write_report
+
+        return write_report
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

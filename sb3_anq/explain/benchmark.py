@@ -1,0 +1,103 @@
+"""What explanations cost: ``python -m sb3_anq.explain.benchmark`` (figures quoted in the README).
+
+1. one ``explain`` call vs one ``predict(deterministic=True)`` call, single observation and batch;
+2. the per-step collection cost of keeping the MuJoCo state (``store_sim_state``), DummyVecEnv and
+   SubprocVecEnv;
+3. offscreen render time per frame, MuJoCo's default quality vs the report's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+import warnings
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
+from stable_baselines3.common.vec_env import SubprocVecEnv  # noqa: E402
+
+from sb3_anq import ANQ  # noqa: E402
+from sb3_anq.explain.sim_state import SimStateReader  # noqa: E402
+
+TINY = dict(buffer_size=20_000, batch_size=64, gradient_steps=5, policy_kwargs=dict(net_arch=[256, 256, 256]))
+
+
+def _best_of(fn, repeats: int, rounds: int = 5) -> float:
+    """Seconds per call: the best of ``rounds`` rounds of ``repeats`` calls (least disturbed by other load)."""
+    best = float("inf")
+    for _ in range(rounds):
+        tic = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        best = min(best, (time.perf_counter() - tic) / repeats)
+    return best
+
+
+def explain_vs_predict(env_id: str, steps: int, repeats: int) -> None:
+    model = ANQ("MlpPolicy", env_id, train_freq=steps, seed=0, **TINY)
+    model.learn(steps)
+    obs = model.get_env().reset()
+    batch = np.repeat(obs, 256, axis=0) + np.random.default_rng(0).normal(scale=0.01, size=(256, obs.shape[1])).astype(np.float32)
+    for name, x in (("1 observation", obs[0]), ("batch of 256", batch)):
+        n = repeats if x.ndim == 1 else max(1, repeats // 50)
+        predict = _best_of(lambda: model.predict(x, deterministic=True), n)
+        explain = _best_of(lambda: model.explain(x), n)
+        print(f"{env_id} memory {len(model.memory)} rows, {name}: predict {predict * 1e6:.0f} us, "
+              f"explain {explain * 1e6:.0f} us, ratio {explain / predict:.2f}")
+
+
+def capture_cost(env_id: str, steps: int) -> None:
+    for vec_env_cls, n_envs in ((None, 1), (SubprocVecEnv, 2)):
+        env = make_vec_env(env_id, n_envs=n_envs, seed=0, vec_env_cls=vec_env_cls)
+        reader = SimStateReader(env)
+        env.reset()
+        read = _best_of(reader.read, 2000 if reader.mode == "direct" else 200)
+        kind = type(env).__name__
+        per_step = {}
+        for store in (False, True):
+            model = ANQ("MlpPolicy", env, train_freq=10 * steps, store_sim_state=store, seed=0, **TINY)
+            model.learn(200)  # warm up
+            tic = time.perf_counter()
+            model.learn(steps, reset_num_timesteps=False)
+            per_step[store] = (time.perf_counter() - tic) / (steps // n_envs)
+        print(f"{env_id} {kind} x{n_envs}: one state read {read * 1e6:.1f} us ({reader.mode}, {reader.dim} floats/env); "
+              f"collection per vec step {per_step[False] * 1e6:.0f} us without, {per_step[True] * 1e6:.0f} us with "
+              f"(+{(per_step[True] - per_step[False]) * 1e6:.0f} us, {100 * (per_step[True] / per_step[False] - 1):+.1f}%)")
+        env.close()
+
+
+def render_cost(env_id: str, frames: int) -> None:
+    import gymnasium as gym
+
+    from sb3_anq.explain.report import make_render_env
+
+    for label, fast in (("MuJoCo default", False), ("report", True)):
+        env = make_render_env(env_id, 240, 240, fast=fast) if fast else gym.make(env_id, render_mode="rgb_array", width=240, height=240)
+        env.reset(seed=0)
+        env.render()
+        per_frame = _best_of(env.render, frames, rounds=3)
+        print(f"{env_id} 240x240 render, {label} quality: {per_frame * 1e3:.1f} ms/frame")
+        env.close()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v4")
+    parser.add_argument("--steps", type=int, default=5_000, help="env steps collected for the memory / the capture timing")
+    parser.add_argument("--repeats", type=int, default=500)
+    parser.add_argument("--only", choices=("explain", "capture", "render"), default=None)
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    if args.only in (None, "explain"):
+        explain_vs_predict(args.env, args.steps, args.repeats)
+    if args.only in (None, "capture"):
+        capture_cost(args.env, args.steps)
+    if args.only in (None, "render"):
+        render_cost(args.env, 20)
+
+
+if __name__ == "__main__":
+    main()

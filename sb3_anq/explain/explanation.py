@@ -1,0 +1,190 @@
+"""Answers to "why this action?" (paper section 4.2, Figure 4): the retrieved memory rows behind a choice.
+
+An explanation is built from the very call that acts (``ANQPolicy.choose``), so its action is the
+deterministic policy's action by construction, not a reconstruction of it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from sb3_anq.anq.policies import ANQPolicy
+
+#: What an explanation says when there was no evidence to act on.
+NO_INDEX_REASON = (
+    "my memory has no index yet (no learning phase has run), so I acted uniformly at random; "
+    "there is no evidence, and predict(deterministic=True) is random too"
+)
+NO_NEIGHBOUR_REASON = "no live memory row was found near this state, so I acted uniformly at random"
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """One retrieved memory row: a past state, what was done there and what it led to."""
+
+    rank: int  #: 0 = the most similar
+    key: int  #: memory key (``memory.get(key)`` returns this row while it is kept)
+    similarity: float  #: cosine similarity of its embedding to the query's
+    observation: np.ndarray  #: stored s_t (unnormalised)
+    next_observation: np.ndarray  #: stored s_t+1
+    action: np.ndarray  #: the action taken there, in the env's bounds
+    scaled_action: np.ndarray  #: the same, as stored (scaled to [-1, 1])
+    reward: float  #: r_t
+    q: float  #: q(s_t, a_t) after the last learning phase
+    terminated: bool
+    truncated: bool
+    episode_id: int
+    episode_step: int  #: step within its episode (0 = first)
+    env_index: int
+    timestep: int  #: global env step at which it was collected
+    sim_state: np.ndarray | None = None  #: MuJoCo concat(qpos, qvel) of s_t, if kept
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            out[name] = value.tolist() if isinstance(value, np.ndarray) else value
+        return out
+
+
+@dataclass(frozen=True)
+class Explanation:
+    """
+    The answer to "why did you take this action in this state?".
+
+    ``action`` is exactly ``predict(observation, deterministic=True)``; ``chosen`` is the memory row
+    whose stored action it is (the neighbour with the highest q, eq. 9); ``evidence`` holds all the
+    retrieved neighbours, most similar first. When ``random`` is true there was nothing to retrieve
+    (see ``reason``): the action was uniform random, ``chosen`` is None and ``evidence`` empty.
+    """
+
+    observation: np.ndarray
+    action: np.ndarray
+    evidence: tuple[Evidence, ...]
+    chosen_rank: int | None
+    random: bool = False
+    reason: str = ""
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def chosen(self) -> Evidence | None:
+        """The evidence row the action came from (None when it was random)."""
+        return None if self.chosen_rank is None else self.evidence[self.chosen_rank]
+
+    def __str__(self) -> str:
+        act = _vector(self.action)
+        if self.random or self.chosen is None:
+            return f"Why {act}?\nI have no evidence for it: {self.reason}."
+        best = self.chosen
+        n = len(self.evidence)
+        sims = [e.similarity for e in self.evidence]
+        others = [e.q for e in self.evidence if e.rank != best.rank]
+        lines = [
+            f"Why {act}?",
+            f"I chose this action because in {n} similar past state{'s' if n > 1 else ''} "
+            f"(cosine similarity {max(sims):.3f}" + (f" down to {min(sims):.3f})" if n > 1 else ")")
+            + f" this is what I did in the one that turned out best: memory row {best.key} "
+            f"(episode {best.episode_id}, step {best.episode_step}, collected at timestep {best.timestep}, "
+            f"similarity {best.similarity:.3f}), where it earned a reward of {best.reward:.3f} "
+            f"and is worth q = {best.q:.3f}.",
+        ]
+        if others:
+            lines.append(
+                f"The other {len(others)} similar state{'s' if len(others) > 1 else ''} are worth "
+                f"q = {min(others):.3f} to {max(others):.3f} with the actions taken there:"
+            )
+        else:
+            lines.append("It was the only similar state I found:")
+        lines.append(f"  {'':1}{'rank':>4} {'key':>8} {'similarity':>10} {'q':>10} {'reward':>9} {'episode:step':>13}  action")
+        for e in self.evidence:
+            mark = "*" if e.rank == best.rank else " "
+            lines.append(
+                f"  {mark}{e.rank + 1:>4} {e.key:>8} {e.similarity:>10.4f} {e.q:>10.3f} {e.reward:>9.3f} "
+                f"{f'{e.episode_id}:{e.episode_step}':>13}  {_vector(e.action)}"
+            )
+        lines.append("(* = the row whose action I repeat: the highest q among the neighbours.)")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain lists, numbers and strings (JSON-ready)."""
+        return {
+            "action": self.action.tolist(),
+            "random": self.random,
+            "reason": self.reason,
+            "chosen_rank": self.chosen_rank,
+            "chosen": None if self.chosen is None else self.chosen.to_dict(),
+            "evidence": [e.to_dict() for e in self.evidence],
+            "observation": self.observation.tolist(),
+            "text": str(self),
+        }
+
+    def to_json(self, **kwargs: Any) -> str:
+        return json.dumps(self.to_dict(), **kwargs)
+
+
+def _vector(values: np.ndarray) -> str:
+    return "[" + ", ".join(f"{v:.3f}" for v in np.asarray(values).reshape(-1)) + "]"
+
+
+def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanation]:
+    """
+    Explanations of the deterministic choices of ``policy`` for ``observation`` (one observation,
+    or a batch ``(n, *obs_shape)`` giving a list). The same validation, the same ``choose`` call and
+    the same unscaling as ``predict(observation, deterministic=True)``.
+    """
+    memory = policy.memory
+    if memory is None:
+        raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
+    obs, vectorized = policy.check_observation(observation)
+    scaled, chosen, keys, sims = policy.choose(obs)
+    actions = policy.unscale_action(scaled).reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
+
+    found = keys >= 0
+    rows = memory.get(keys[found])  # one GET for the whole batch
+    rows["action_unscaled"] = policy.unscale_action(rows["action"])
+    indexed = memory.is_indexed
+    explanations = []
+    offset = 0
+    for i in range(len(obs)):
+        columns = np.flatnonzero(found[i])  # best first (a trimmed row may leave a gap)
+        n_found = len(columns)
+        if chosen[i] < 0:
+            explanations.append(
+                Explanation(obs[i], actions[i], (), None, random=True, reason=NO_INDEX_REASON if not indexed else NO_NEIGHBOUR_REASON)
+            )
+            offset += n_found
+            continue
+        evidence = tuple(_evidence(rows, offset + rank, rank, float(sims[i, j])) for rank, j in enumerate(columns))
+        chosen_rank = int(np.flatnonzero(keys[i, columns] == chosen[i])[0])
+        explanations.append(Explanation(obs[i], actions[i], evidence, chosen_rank))
+        offset += n_found
+    return explanations if vectorized else explanations[0]
+
+
+def _evidence(rows: dict[str, np.ndarray], i: int, rank: int, similarity: float) -> Evidence:
+    sim_state = None
+    if "sim_state" in rows and np.isfinite(rows["sim_state"][i]).all():
+        sim_state = rows["sim_state"][i]
+    return Evidence(
+        rank=rank,
+        key=int(rows["key"][i]),
+        similarity=similarity,
+        observation=rows["observation"][i],
+        next_observation=rows["next_observation"][i],
+        action=rows["action_unscaled"][i],
+        scaled_action=rows["action"][i],
+        reward=float(rows["reward"][i]),
+        q=float(rows["q"][i]),
+        terminated=bool(rows["terminated"][i]),
+        truncated=bool(rows["truncated"][i]),
+        episode_id=int(rows["episode_id"][i]),
+        episode_step=int(rows["episode_step"][i]),
+        env_index=int(rows["env_index"][i]),
+        timestep=int(rows["timestep"][i]),
+        sim_state=sim_state,
+    )

@@ -1,0 +1,355 @@
+"""A self-contained HTML report of one episode: what the agent saw, the past states it retrieved,
+what it did there and what they were worth (paper Figures 4 and 5).
+
+MuJoCo states are rendered offscreen (``MUJOCO_GL=egl`` unless set: Mesa's software EGL works with no
+display and no GPU) by setting a stored (qpos, qvel) into a separate env. Envs that cannot be
+rendered that way, and rows stored without a simulator state, are shown as observation vectors.
+Every image is inlined as a base64 PNG: the HTML file is the whole report.
+"""
+
+from __future__ import annotations
+
+import os
+
+# gymnasium reads it when its first renderer is made; with it unset it tries GLFW, which needs a display.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import base64  # noqa: E402
+import html  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import pathlib  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from typing import TYPE_CHECKING, Any  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from sb3_anq.explain.explanation import Explanation  # noqa: E402
+from sb3_anq.explain.sim_state import _is_mujoco  # noqa: E402
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sb3_anq.anq.anq import ANQ
+
+#: Render quality of the report's frames: MuJoCo's default 4096 shadow map and 4x multisampling
+#: cost ~4x the time of these on a CPU (software) renderer, for no visible gain at this size.
+SHADOW_SIZE = 1024
+OFFSCREEN_SAMPLES = 0
+
+CHOSEN_COLOUR = "#d62728"
+OTHER_COLOUR = "#1f77b4"
+
+
+@dataclass(frozen=True)
+class ReportSummary:
+    path: pathlib.Path
+    episode_length: int
+    episode_return: float
+    sampled_steps: tuple[int, ...]
+    n_frames: int  #: images rendered from simulator states
+    render_ms_per_frame: float  #: mean, nan when nothing was rendered
+    seconds: float
+
+
+def make_render_env(env_id: str, width: int = 240, height: int = 240, fast: bool = True, **env_kwargs: Any) -> gym.Env:
+    """An ``rgb_array`` env for offscreen frames; ``fast`` lowers MuJoCo's shadow and multisample quality."""
+    try:
+        env = gym.make(env_id, render_mode="rgb_array", width=width, height=height, **env_kwargs)
+    except TypeError:  # not a MuJoCo env: no width/height arguments
+        env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
+    if fast and _is_mujoco(env.unwrapped):
+        quality = env.unwrapped.model.vis.quality  # read when the renderer is created, at the first render
+        quality.shadowsize = SHADOW_SIZE
+        quality.offsamples = OFFSCREEN_SAMPLES
+    return env
+
+
+class StateRenderer:
+    """Renders MuJoCo simulator states ``concat(qpos, qvel)`` into frames, in an env of its own."""
+
+    def __init__(self, env_id: str, width: int, height: int, **env_kwargs: Any):
+        self.env = make_render_env(env_id, width, height, **env_kwargs)
+        self.unwrapped = self.env.unwrapped
+        if not _is_mujoco(self.unwrapped):
+            self.env.close()
+            raise ValueError(f"{env_id} is not a MuJoCo env: its states cannot be rendered.")
+        self.env.reset(seed=0)
+        self.nq, self.nv = int(self.unwrapped.model.nq), int(self.unwrapped.model.nv)
+        self.seconds = 0.0
+        self.n_frames = 0
+
+    def render(self, sim_state: np.ndarray) -> np.ndarray:
+        state = np.asarray(sim_state, dtype=np.float64).reshape(-1)
+        if state.size != self.nq + self.nv:
+            raise ValueError(f"a simulator state of {state.size} floats does not fit this env (qpos {self.nq} + qvel {self.nv}).")
+        tic = time.perf_counter()
+        self.unwrapped.set_state(state[: self.nq], state[self.nq :])
+        frame = np.asarray(self.env.render())
+        self.seconds += time.perf_counter() - tic
+        self.n_frames += 1
+        return frame
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# ---------------------------------------------------------------------- images
+def _png(image: np.ndarray) -> str:
+    buffer = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buffer, format="png")
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def _figure_png(figure: Figure) -> str:
+    buffer = io.BytesIO()
+    FigureCanvasAgg(figure)
+    figure.savefig(buffer, format="png", dpi=100, bbox_inches="tight")
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+
+
+def _observation_plot(vectors: list[np.ndarray], labels: list[str], colours: list[str]) -> str:
+    """Observation vectors as grouped bars (for states that cannot be rendered)."""
+    figure = Figure(figsize=(4.2, 2.4))
+    ax = figure.add_subplot()
+    dim = len(vectors[0])
+    width = 0.8 / len(vectors)
+    for i, (vector, label, colour) in enumerate(zip(vectors, labels, colours)):
+        ax.bar(np.arange(dim) + i * width - 0.4 + width / 2, vector, width, label=label, color=colour, alpha=0.6 + 0.4 * (i == 0))
+    ax.set_xlabel("observation dimension")
+    ax.axhline(0, color="black", linewidth=0.5)
+    ax.legend(fontsize=6, ncol=2)
+    ax.tick_params(labelsize=7)
+    return _figure_png(figure)
+
+
+def _evidence_plot(explanation: Explanation, shown: list[int]) -> str:
+    """Left: the actions of the shown rows (bars per action dimension); right: every neighbour's q."""
+    figure = Figure(figsize=(6.4, 2.2))
+    ax_action, ax_q = figure.subplots(1, 2, gridspec_kw={"width_ratios": [1.3, 1]})
+    evidence = explanation.evidence
+    dim = len(explanation.action)
+    width = 0.8 / len(shown)
+    for i, rank in enumerate(shown):
+        row = evidence[rank]
+        chosen = rank == explanation.chosen_rank
+        ax_action.bar(np.arange(dim) + i * width - 0.4 + width / 2, row.action, width,
+                      color=CHOSEN_COLOUR if chosen else OTHER_COLOUR, alpha=1.0 if chosen else 0.35 + 0.5 / (i + 1),
+                      label=f"#{rank + 1}" + (" (chosen)" if chosen else ""))
+    ax_action.axhline(0, color="black", linewidth=0.5)
+    ax_action.set_title("actions taken there", fontsize=8)
+    ax_action.set_xlabel("action dimension", fontsize=7)
+    ax_action.set_xticks(np.arange(dim))
+    ax_action.legend(fontsize=6, ncol=2)
+    ranks = np.arange(1, len(evidence) + 1)
+    ax_q.bar(ranks, [e.q for e in evidence], color=[CHOSEN_COLOUR if e.rank == explanation.chosen_rank else OTHER_COLOUR for e in evidence])
+    ax_q.set_title("q of each neighbour (by similarity rank)", fontsize=8)
+    ax_q.set_xticks(ranks)
+    for ax in (ax_action, ax_q):
+        ax.tick_params(labelsize=7)
+    return _figure_png(figure)
+
+
+def _summary_plot(steps: np.ndarray, similarity: np.ndarray, q: np.ndarray, reward: np.ndarray, sampled: tuple[int, ...]) -> str:
+    figure = Figure(figsize=(8, 4.6))
+    axes = figure.subplots(3, 1, sharex=True)
+    for ax, values, label in zip(axes, (similarity, q, reward), ("similarity of the chosen row", "q of the chosen row", "reward")):
+        ax.plot(steps, values, linewidth=1)
+        ax.set_ylabel(label, fontsize=7)
+        ax.tick_params(labelsize=7)
+        for step in sampled:
+            ax.axvline(step, color="grey", linewidth=0.5, linestyle=":")
+    axes[-1].set_xlabel("step of the episode (dotted: the steps shown below)", fontsize=7)
+    figure.suptitle("The evidence over the episode", fontsize=9)
+    return _figure_png(figure)
+
+
+# ---------------------------------------------------------------------- the episode
+def _sim_state_of(env: gym.Env) -> np.ndarray | None:
+    unwrapped = env.unwrapped
+    if not _is_mujoco(unwrapped):
+        return None
+    return np.concatenate((unwrapped.data.qpos, unwrapped.data.qvel))
+
+
+def write_report(
+    model: ANQ,
+    env: str | gym.Env,
+    path: str | pathlib.Path,
+    vec_normalize: VecNormalize | None = None,
+    n_samples: int = 6,
+    top: int = 3,
+    max_steps: int = 1_000,
+    seed: int | None = 0,
+    width: int = 240,
+    height: int = 240,
+    render: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+    env_wrapper: Callable[[gym.Env], gym.Env] | None = None,
+    json_path: str | pathlib.Path | None = None,
+) -> ReportSummary:
+    """
+    Run one episode of the deterministic policy and write an HTML report of it to ``path``.
+
+    :param env: an env id (made with ``env_kwargs``, wrapped by ``env_wrapper``), or a gymnasium env
+        whose observations are what the model was trained on (before any VecNormalize)
+    :param vec_normalize: VecNormalize statistics the model was trained with (observations are
+        normalised with them before ``explain``)
+    :param n_samples: steps of the episode shown in detail (evenly spaced)
+    :param top: retrieved rows shown per step (the most similar ones; the chosen row always)
+    :param render: False: show observation vectors even for MuJoCo envs
+    :param json_path: also write every step's explanation (``Explanation.to_dict``) there
+    """
+    started = time.perf_counter()
+    if n_samples < 1 or top < 1 or max_steps < 1:
+        raise ValueError(f"n_samples, top and max_steps must be at least 1, got {n_samples}, {top}, {max_steps}.")
+    if not model.memory.is_indexed:
+        raise ValueError("this model has no index yet (no learning phase has run): its actions are random and there is no evidence to show.")
+    env_id = env if isinstance(env, str) else (env.spec.id if env.spec is not None else type(env.unwrapped).__name__)
+    live_env = gym.make(env, **(env_kwargs or {})) if isinstance(env, str) else env
+    if env_wrapper is not None and isinstance(env, str):
+        live_env = env_wrapper(live_env)
+    if live_env.observation_space.shape != model.observation_space.shape:
+        raise ValueError(
+            f"the env's observations {live_env.observation_space.shape} do not fit the model's {model.observation_space.shape}: "
+            "make the env the way the model was trained (wrappers, env kwargs)."
+        )
+
+    # 1. The episode, acting on explain(): its action is predict(deterministic=True).
+    obs, _ = live_env.reset(seed=seed)
+    explanations: list[Explanation] = []
+    observations, states, rewards = [], [], []
+    for _ in range(max_steps):
+        states.append(_sim_state_of(live_env))
+        observations.append(np.asarray(obs, dtype=np.float32))
+        policy_obs = vec_normalize.normalize_obs(obs) if vec_normalize is not None else obs
+        explanation = model.explain(policy_obs)
+        explanations.append(explanation)
+        obs, reward, terminated, truncated, _ = live_env.step(explanation.action)
+        rewards.append(float(reward))
+        if terminated or truncated:
+            break
+    if isinstance(env, str):
+        live_env.close()
+    length = len(explanations)
+    sampled = tuple(sorted({int(round(x)) for x in np.linspace(0, length - 1, min(n_samples, length))}))
+
+    # 2. Pictures: the sampled steps and their retrieved states.
+    renderer = None
+    if render and states[0] is not None:
+        renderer = StateRenderer(env_id, width, height, **(env_kwargs or {}))
+    sections = []
+    for step in sampled:
+        sections.append(_step_section(step, explanations[step], observations[step], states[step], rewards[step], renderer, top))
+    if renderer is not None:
+        renderer.close()
+
+    chosen_similarity = np.array([e.chosen.similarity if e.chosen else np.nan for e in explanations])
+    chosen_q = np.array([e.chosen.q if e.chosen else np.nan for e in explanations])
+    summary_png = _summary_plot(np.arange(length), chosen_similarity, chosen_q, np.array(rewards), sampled)
+    episode_return = float(np.sum(rewards))
+    n_frames = renderer.n_frames if renderer is not None else 0
+    render_ms = 1e3 * renderer.seconds / n_frames if renderer is not None and n_frames else float("nan")
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    facts = {
+        "env": env_id,
+        "episode length": length,
+        "episode return": f"{episode_return:.2f}",
+        "random actions (no evidence)": sum(e.random for e in explanations),
+        "memory rows": len(model.memory),
+        "neighbours per choice": model.n_neighbors,
+        "trained for": f"{model.num_timesteps} env steps",
+        "simulator states kept": "yes" if model.memory.sim_state_dim else "no",
+        "VecNormalize": "yes" if vec_normalize is not None else "no",
+    }
+    path.write_text(_page(env_id, facts, summary_png, sections), encoding="utf-8")
+    if json_path is not None:
+        pathlib.Path(json_path).write_text(json.dumps([e.to_dict() for e in explanations]), encoding="utf-8")
+    return ReportSummary(path, length, episode_return, sampled, n_frames, render_ms, time.perf_counter() - started)
+
+
+def _step_section(
+    step: int,
+    explanation: Explanation,
+    observation: np.ndarray,
+    state: np.ndarray | None,
+    reward: float,
+    renderer: StateRenderer | None,
+    top: int,
+) -> str:
+    if explanation.random:
+        return f"<section><h2>Step {step}</h2><pre>{html.escape(str(explanation))}</pre></section>"
+    shown = list(range(min(top, len(explanation.evidence))))
+    if explanation.chosen_rank not in shown:
+        shown.append(explanation.chosen_rank)  # type: ignore[arg-type]
+    cards = []
+    now_caption = f"now (step {step})<br>action {_fmt(explanation.action)}<br>reward {reward:.3f}"
+    if renderer is not None and state is not None:
+        cards.append(_card(_png(renderer.render(state)), now_caption, "now"))
+    vectors, labels, colours = [observation], ["now"], ["black"]
+    for rank in shown:
+        row = explanation.evidence[rank]
+        chosen = rank == explanation.chosen_rank
+        caption = (
+            f"#{rank + 1}{' chosen' if chosen else ''}: key {row.key}<br>similarity {row.similarity:.4f}<br>"
+            f"q {row.q:.3f}, reward {row.reward:.3f}<br>action {_fmt(row.action)}<br>"
+            f"episode {row.episode_id}, step {row.episode_step}<br>timestep {row.timestep}"
+        )
+        if renderer is not None and row.sim_state is not None and row.sim_state.size == renderer.nq + renderer.nv:
+            cards.append(_card(_png(renderer.render(row.sim_state)), caption, "chosen" if chosen else "other"))
+        else:
+            cards.append(_card(None, caption, "chosen" if chosen else "other"))
+            vectors.append(row.observation)
+            labels.append(f"#{rank + 1} key {row.key}")
+            colours.append(CHOSEN_COLOUR if chosen else OTHER_COLOUR)
+    parts = [f"<section><h2>Step {step}</h2>", '<div class="cards">', *cards, "</div>"]
+    if len(vectors) > 1 or renderer is None:  # what could not be drawn as a frame, as vectors
+        parts.append(f'<img class="plot" alt="observations of step {step}" src="{_observation_plot(vectors, labels, colours)}">')
+    parts.append(f'<img class="plot" alt="actions and q of step {step}" src="{_evidence_plot(explanation, shown)}">')
+    parts.append(f"<details><summary>The answer in words</summary><pre>{html.escape(str(explanation))}</pre></details></section>")
+    return "\n".join(parts)
+
+
+def _card(image: str | None, caption: str, kind: str) -> str:
+    picture = f'<img alt="{kind}" src="{image}">' if image is not None else '<div class="noimage">no frame: see the observation plot</div>'
+    return f'<figure class="{kind}">{picture}<figcaption>{caption}</figcaption></figure>'
+
+
+def _fmt(values: np.ndarray) -> str:
+    return html.escape("[" + ", ".join(f"{v:.2f}" for v in np.asarray(values).reshape(-1)) + "]")
+
+
+def _page(env_id: str, facts: dict[str, Any], summary_png: str, sections: list[str]) -> str:
+    rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in facts.items())
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>Why? ANQ on {html.escape(env_id)}</title>
+<style>
+body {{ font-family: sans-serif; max-width: 1200px; margin: 1em auto; color: #222; }}
+table {{ border-collapse: collapse; }} th, td {{ text-align: left; padding: 2px 10px; border-bottom: 1px solid #ddd; }}
+.cards {{ display: flex; flex-wrap: wrap; gap: 8px; }}
+figure {{ margin: 0; padding: 4px; border: 3px solid #ccc; font-size: 11px; width: 240px; }}
+figure img {{ max-width: 100%; }}
+figure.now {{ border-color: #222; }} figure.chosen {{ border-color: {CHOSEN_COLOUR}; }} figure.other {{ border-color: #9ecae1; }}
+.noimage {{ height: 60px; color: #888; }}
+img.plot {{ display: block; margin-top: 6px; }}
+pre {{ font-size: 11px; background: #f6f6f6; padding: 6px; overflow-x: auto; }}
+section {{ margin-top: 1.5em; border-top: 1px solid #aaa; }}
+</style></head><body>
+<h1>Why did the agent act as it did? ANQ on {html.escape(env_id)}</h1>
+<p>ANQ's policy is its memory: in each state it retrieves the most similar past states and repeats
+the action taken in the one worth the most (the highest q). Below, for a few steps of one episode of
+the deterministic policy: the current state (black), the most similar retrieved states (blue) and the
+one whose action was repeated (red), with their actions and q values.</p>
+<table>{rows}</table>
+<img class="plot" alt="summary of the episode" src="{summary_png}">
+{''.join(sections)}
+</body></html>
+"""

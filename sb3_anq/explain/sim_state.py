@@ -1,0 +1,82 @@
+"""Reading the MuJoCo simulator state (qpos, qvel) of the envs behind a VecEnv, so that a memory row
+can be rendered later (paper Figure 5).
+
+Kept free of torch and matplotlib: the algorithm imports it on its collection path.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+
+
+def base_vec_env(env: VecEnv) -> VecEnv:
+    """The innermost VecEnv under any VecEnvWrappers (VecNormalize, VecMonitor, ...)."""
+    while isinstance(env, VecEnvWrapper):
+        env = env.venv
+    return env
+
+
+def _is_mujoco(unwrapped: Any) -> bool:
+    try:
+        from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+    except ImportError:  # gymnasium without the mujoco extra
+        return False
+    return isinstance(unwrapped, MujocoEnv)
+
+
+class SimStateReader:
+    """
+    Reads ``concat(qpos, qvel)`` of every env of a VecEnv, one row per env, before a step.
+
+    - ``DummyVecEnv`` of MuJoCo envs: read directly from each env's ``data`` (a few microseconds).
+    - Other VecEnvs (``SubprocVecEnv``) whose envs have ``state_vector``: one ``env_method`` round
+      trip per step to the workers (see the README for its measured cost).
+    - Anything else: ``dim == 0``, nothing is read.
+
+    :param env: the VecEnv the algorithm collects from (wrappers allowed)
+    """
+
+    def __init__(self, env: VecEnv | None):
+        self.env = env
+        self.mode = "none"
+        self.dim = 0
+        if env is None:
+            return
+        base = base_vec_env(env)
+        self.n_envs = base.num_envs
+        if isinstance(base, DummyVecEnv):
+            self._unwrapped = [e.unwrapped for e in base.envs]
+            if all(_is_mujoco(u) for u in self._unwrapped):
+                self.mode = "direct"
+                self.dim = int(self._unwrapped[0].model.nq + self._unwrapped[0].model.nv)
+        elif _has_state_vector(base):
+            try:
+                first = base.env_method("state_vector", indices=[0])[0]
+            except Exception:  # noqa: BLE001 - a worker that cannot answer: store nothing
+                return
+            self.mode = "env_method"
+            self.dim = int(np.asarray(first).size)
+        self._base = base
+
+    def read(self) -> np.ndarray | None:
+        """``(n_envs, dim)`` float64 states, or None when this env has none."""
+        if self.mode == "direct":
+            return np.stack([np.concatenate((u.data.qpos, u.data.qvel)) for u in self._unwrapped])
+        if self.mode == "env_method":
+            return np.stack([np.asarray(s, dtype=np.float64).reshape(-1) for s in self._base.env_method("state_vector")])
+        return None
+
+
+def _has_state_vector(base: VecEnv) -> bool:
+    try:
+        return bool(base.has_attr("state_vector"))
+    except Exception:  # noqa: BLE001 - a VecEnv that cannot answer has none
+        return False
+
+
+def sim_state_dim(env: VecEnv | None) -> int:
+    """Width of the simulator state the memory should keep for ``env`` (0: not a MuJoCo env)."""
+    return SimStateReader(env).dim
