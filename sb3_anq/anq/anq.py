@@ -78,7 +78,8 @@ class ANQ(OffPolicyAlgorithm):
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (FAISS default 40)
     :param store_sim_state: keep the simulator state (MuJoCo qpos, qvel) of s_t in every memory row,
-        so that retrieved states can be rendered (``sb3_anq.explain``); None: on for MuJoCo envs
+        so that retrieved states can be rendered (``sb3_anq.explain``). None: on for MuJoCo envs in a
+        DummyVecEnv (free), off for SubprocVecEnv (a pipe round trip per step); True: on for both
     :param replay_buffer_class: the memory class (default :class:`ANQMemory`)
     :param replay_buffer_kwargs: extra arguments of the memory
     :param policy_kwargs: arguments of the policy (``net_arch``, ``embedding_dim``, ``temperature``, ...)
@@ -207,7 +208,8 @@ class ANQ(OffPolicyAlgorithm):
             **(self.replay_buffer_kwargs or {}),
         }
         if "sim_state_dim" not in self.replay_buffer_kwargs:  # a loaded model keeps its saved width
-            dim = SimStateReader(self.env).dim if self.store_sim_state is not False else 0
+            # None (auto): only where reading it is free (DummyVecEnv); True: also via SubprocVecEnv's pipes
+            dim = SimStateReader(self.env, bool(self.store_sim_state)).dim if self.store_sim_state is not False else 0
             if self.store_sim_state and dim == 0:
                 raise ValueError("store_sim_state=True needs MuJoCo envs (their qpos, qvel); this env has none.")
             self.replay_buffer_kwargs["sim_state_dim"] = dim
@@ -252,7 +254,7 @@ class ANQ(OffPolicyAlgorithm):
     def _read_sim_states(self) -> np.ndarray:
         reader = getattr(self, "_sim_state_reader", None)
         if reader is None or reader.env is not self.env:
-            reader = self._sim_state_reader = SimStateReader(self.env)
+            reader = self._sim_state_reader = SimStateReader(self.env, bool(self.store_sim_state))
         states = reader.read()
         if states is None or states.shape[1] != self.replay_buffer.sim_state_dim:
             # NaN marks "not captured" (e.g. an env without MuJoCo behind a model that stored states)

@@ -22,7 +22,7 @@ from stable_baselines3.common.vec_env import SubprocVecEnv  # noqa: E402
 from sb3_anq import ANQ  # noqa: E402
 from sb3_anq.explain.sim_state import SimStateReader  # noqa: E402
 
-TINY = dict(buffer_size=20_000, batch_size=64, gradient_steps=5, policy_kwargs=dict(net_arch=[256, 256, 256]))
+TINY = dict(buffer_size=50_000, batch_size=64, gradient_steps=5, policy_kwargs=dict(net_arch=[256, 256, 256]))
 
 
 def _best_of(fn, repeats: int, rounds: int = 5) -> float:
@@ -52,20 +52,28 @@ def explain_vs_predict(env_id: str, steps: int, repeats: int) -> None:
 def capture_cost(env_id: str, steps: int) -> None:
     for vec_env_cls, n_envs in ((None, 1), (SubprocVecEnv, 2)):
         env = make_vec_env(env_id, n_envs=n_envs, seed=0, vec_env_cls=vec_env_cls)
-        reader = SimStateReader(env)
+        reader = SimStateReader(env, allow_round_trip=True)
         env.reset()
         read = _best_of(reader.read, 2000 if reader.mode == "direct" else 200)
         kind = type(env).__name__
-        per_step = {}
-        for store in (False, True):
-            model = ANQ("MlpPolicy", env, train_freq=10 * steps, store_sim_state=store, seed=0, **TINY)
+        models = {}
+        for store in (False, True):  # an env each
+            model_env = make_vec_env(env_id, n_envs=n_envs, seed=0, vec_env_cls=vec_env_cls)
+            models[store] = ANQ("MlpPolicy", model_env, train_freq=100 * steps, store_sim_state=store, seed=0, **TINY)
+        per_step = {False: float("inf"), True: float("inf")}
+        for model in models.values():
             model.learn(200)  # warm up
-            tic = time.perf_counter()
-            model.learn(steps, reset_num_timesteps=False)
-            per_step[store] = (time.perf_counter() - tic) / (steps // n_envs)
+        for _ in range(3):  # alternate, keep the best: the machine's other load hits both alike
+            for store, model in models.items():
+                tic = time.perf_counter()
+                model.learn(steps, reset_num_timesteps=False)
+                per_step[store] = min(per_step[store], (time.perf_counter() - tic) / (steps // n_envs))
+        extra = per_step[True] - per_step[False]
         print(f"{env_id} {kind} x{n_envs}: one state read {read * 1e6:.1f} us ({reader.mode}, {reader.dim} floats/env); "
-              f"collection per vec step {per_step[False] * 1e6:.0f} us without, {per_step[True] * 1e6:.0f} us with "
-              f"(+{(per_step[True] - per_step[False]) * 1e6:.0f} us, {100 * (per_step[True] / per_step[False] - 1):+.1f}%)")
+              f"collection per vec step (random actions) {per_step[False] * 1e6:.0f} us without, {per_step[True] * 1e6:.0f} us "
+              f"with ({extra * 1e6:+.0f} us, {100 * extra / per_step[False]:+.1f}%)")
+        for model in models.values():
+            model.get_env().close()
         env.close()
 
 

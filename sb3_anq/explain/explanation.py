@@ -23,7 +23,7 @@ NO_INDEX_REASON = (
 NO_NEIGHBOUR_REASON = "no live memory row was found near this state, so I acted uniformly at random"
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Evidence:
     """One retrieved memory row: a past state, what was done there and what it led to."""
 
@@ -46,7 +46,7 @@ class Evidence:
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        for name in self.__dataclass_fields__:
+        for name in self.__slots__:
             value = getattr(self, name)
             out[name] = value.tolist() if isinstance(value, np.ndarray) else value
         return out
@@ -145,46 +145,45 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
     actions = policy.unscale_action(scaled).reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
 
     found = keys >= 0
-    rows = memory.get(keys[found])  # one GET for the whole batch
-    rows["action_unscaled"] = policy.unscale_action(rows["action"])
-    indexed = memory.is_indexed
+    rows = memory.get(keys[found])  # one GET for the whole batch, rows in (observation, rank) order
+    all_evidence = _evidence_rows(rows, sims[found], policy)
+    reason = NO_INDEX_REASON if not memory.is_indexed else NO_NEIGHBOUR_REASON
+    n_found = found.sum(axis=1).tolist()
+    chosen_list = chosen.tolist()
     explanations = []
     offset = 0
     for i in range(len(obs)):
-        columns = np.flatnonzero(found[i])  # best first (a trimmed row may leave a gap)
-        n_found = len(columns)
-        if chosen[i] < 0:
-            explanations.append(
-                Explanation(obs[i], actions[i], (), None, random=True, reason=NO_INDEX_REASON if not indexed else NO_NEIGHBOUR_REASON)
-            )
-            offset += n_found
-            continue
-        evidence = tuple(_evidence(rows, offset + rank, rank, float(sims[i, j])) for rank, j in enumerate(columns))
-        chosen_rank = int(np.flatnonzero(keys[i, columns] == chosen[i])[0])
-        explanations.append(Explanation(obs[i], actions[i], evidence, chosen_rank))
-        offset += n_found
+        if chosen_list[i] < 0:
+            explanations.append(Explanation(obs[i], actions[i], (), None, random=True, reason=reason))
+        else:
+            evidence = all_evidence[offset : offset + n_found[i]]
+            chosen_rank = 0
+            for rank, row in enumerate(evidence):
+                row.rank = rank
+                if row.key == chosen_list[i]:
+                    chosen_rank = rank
+            explanations.append(Explanation(obs[i], actions[i], tuple(evidence), chosen_rank))
+        offset += n_found[i]
     return explanations if vectorized else explanations[0]
 
 
-def _evidence(rows: dict[str, np.ndarray], i: int, rank: int, similarity: float) -> Evidence:
-    sim_state = None
-    if "sim_state" in rows and np.isfinite(rows["sim_state"][i]).all():
-        sim_state = rows["sim_state"][i]
-    return Evidence(
-        rank=rank,
-        key=int(rows["key"][i]),
-        similarity=similarity,
-        observation=rows["observation"][i],
-        next_observation=rows["next_observation"][i],
-        action=rows["action_unscaled"][i],
-        scaled_action=rows["action"][i],
-        reward=float(rows["reward"][i]),
-        q=float(rows["q"][i]),
-        terminated=bool(rows["terminated"][i]),
-        truncated=bool(rows["truncated"][i]),
-        episode_id=int(rows["episode_id"][i]),
-        episode_step=int(rows["episode_step"][i]),
-        env_index=int(rows["env_index"][i]),
-        timestep=int(rows["timestep"][i]),
-        sim_state=sim_state,
+def _evidence_rows(rows: dict[str, np.ndarray], similarities: np.ndarray, policy: ANQPolicy) -> list[Evidence]:
+    """One :class:`Evidence` per row of a GET result, the columns converted once for all rows."""
+    n = len(rows["key"])
+    actions = policy.unscale_action(rows["action"])
+    if "sim_state" in rows:
+        states = rows["sim_state"]
+        has_state = np.isfinite(states).all(axis=1).tolist()
+    else:
+        states, has_state = None, [False] * n
+    columns = zip(
+        rows["key"].tolist(), similarities.tolist(), rows["reward"].tolist(), rows["q"].tolist(),
+        rows["terminated"].tolist(), rows["truncated"].tolist(), rows["episode_id"].tolist(),
+        rows["episode_step"].tolist(), rows["env_index"].tolist(), rows["timestep"].tolist(), has_state,
     )
+    observations, next_observations, scaled = rows["observation"], rows["next_observation"], rows["action"]
+    return [
+        Evidence(0, key, sim, observations[i], next_observations[i], actions[i], scaled[i], reward, q, term, trunc,
+                 episode, step, env, timestep, states[i] if state_ok else None)  # type: ignore[index]
+        for i, (key, sim, reward, q, term, trunc, episode, step, env, timestep, state_ok) in enumerate(columns)
+    ]

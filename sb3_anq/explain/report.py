@@ -81,6 +81,7 @@ class StateRenderer:
             self.env.close()
             raise ValueError(f"{env_id} is not a MuJoCo env: its states cannot be rendered.")
         self.env.reset(seed=0)
+        self.env.render()  # creates the GL context: not counted in the per-frame time
         self.nq, self.nv = int(self.unwrapped.model.nq), int(self.unwrapped.model.nv)
         self.seconds = 0.0
         self.n_frames = 0
@@ -166,7 +167,6 @@ def _summary_plot(steps: np.ndarray, similarity: np.ndarray, q: np.ndarray, rewa
         for step in sampled:
             ax.axvline(step, color="grey", linewidth=0.5, linestyle=":")
     axes[-1].set_xlabel("step of the episode (dotted: the steps shown below)", fontsize=7)
-    figure.suptitle("The evidence over the episode", fontsize=9)
     return _figure_png(figure)
 
 
@@ -349,6 +349,7 @@ the action taken in the one worth the most (the highest q). Below, for a few ste
 the deterministic policy: the current state (black), the most similar retrieved states (blue) and the
 one whose action was repeated (red), with their actions and q values.</p>
 <table>{rows}</table>
+<h2>The evidence over the episode</h2>
 <img class="plot" alt="summary of the episode" src="{summary_png}">
 {''.join(sections)}
 </body></html>

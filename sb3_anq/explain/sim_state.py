@@ -32,14 +32,16 @@ class SimStateReader:
     Reads ``concat(qpos, qvel)`` of every env of a VecEnv, one row per env, before a step.
 
     - ``DummyVecEnv`` of MuJoCo envs: read directly from each env's ``data`` (a few microseconds).
-    - Other VecEnvs (``SubprocVecEnv``) whose envs have ``state_vector``: one ``env_method`` round
-      trip per step to the workers (see the README for its measured cost).
+    - Other VecEnvs (``SubprocVecEnv``) whose envs have ``state_vector``, only if
+      ``allow_round_trip``: one ``env_method`` round trip per step to the workers (about +10% per
+      collection step measured, see the README), so ANQ does it only when asked explicitly.
     - Anything else: ``dim == 0``, nothing is read.
 
     :param env: the VecEnv the algorithm collects from (wrappers allowed)
+    :param allow_round_trip: whether to read through ``env_method`` from envs in other processes
     """
 
-    def __init__(self, env: VecEnv | None):
+    def __init__(self, env: VecEnv | None, allow_round_trip: bool = False):
         self.env = env
         self.mode = "none"
         self.dim = 0
@@ -51,8 +53,9 @@ class SimStateReader:
             self._unwrapped = [e.unwrapped for e in base.envs]
             if all(_is_mujoco(u) for u in self._unwrapped):
                 self.mode = "direct"
-                self.dim = int(self._unwrapped[0].model.nq + self._unwrapped[0].model.nv)
-        elif _has_state_vector(base):
+                self._nq = int(self._unwrapped[0].model.nq)
+                self.dim = self._nq + int(self._unwrapped[0].model.nv)
+        elif allow_round_trip and _has_state_vector(base):
             try:
                 first = base.env_method("state_vector", indices=[0])[0]
             except Exception:  # noqa: BLE001 - a worker that cannot answer: store nothing
@@ -64,7 +67,12 @@ class SimStateReader:
     def read(self) -> np.ndarray | None:
         """``(n_envs, dim)`` float64 states, or None when this env has none."""
         if self.mode == "direct":
-            return np.stack([np.concatenate((u.data.qpos, u.data.qvel)) for u in self._unwrapped])
+            states = np.empty((len(self._unwrapped), self.dim))
+            for row, unwrapped in zip(states, self._unwrapped):
+                data = unwrapped.data
+                row[: self._nq] = data.qpos
+                row[self._nq :] = data.qvel
+            return states
         if self.mode == "env_method":
             return np.stack([np.asarray(s, dtype=np.float64).reshape(-1) for s in self._base.env_method("state_vector")])
         return None
@@ -77,6 +85,6 @@ def _has_state_vector(base: VecEnv) -> bool:
         return False
 
 
-def sim_state_dim(env: VecEnv | None) -> int:
-    """Width of the simulator state the memory should keep for ``env`` (0: not a MuJoCo env)."""
-    return SimStateReader(env).dim
+def sim_state_dim(env: VecEnv | None, allow_round_trip: bool = False) -> int:
+    """Width of the simulator state the memory should keep for ``env`` (0: none can be read)."""
+    return SimStateReader(env, allow_round_trip).dim

@@ -1,0 +1,244 @@
+"""Explanations (issue 4): fidelity by construction, evidence = memory rows, reports, forgetting."""
+
+import base64
+import io
+import json
+import os
+import re
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+from PIL import Image
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_anq import ANQ
+from sb3_anq.explain import Explanation, explain, fidelity, write_report
+from sb3_anq.explain.__main__ import get_latest_run_id, main
+
+ENV_ID = "InvertedPendulum-v4"  # its observation is concat(qpos, qvel): the stored sim state must equal s_t
+SMALL = dict(buffer_size=5_000, train_freq=500, gradient_steps=5, batch_size=64,
+             policy_kwargs=dict(net_arch=[32, 32, 32], embedding_dim=16))
+
+
+@pytest.fixture(scope="module")
+def saved_agent(tmp_path_factory):
+    """A tiny trained InvertedPendulum agent, saved once; tests that change it load their own copy."""
+    model = ANQ("MlpPolicy", ENV_ID, seed=0, **SMALL)
+    model.learn(1_500)
+    path = tmp_path_factory.mktemp("agent") / "anq.zip"
+    model.save(path)
+    return model, path
+
+
+def _observations(model, n, seed=0):
+    """States near the ones the agent saw (and some far from them)."""
+    rng = np.random.default_rng(seed)
+    stored = model.memory.get(model.memory.live_keys())["observation"]
+    near = stored[rng.integers(0, len(stored), n)] + rng.normal(scale=0.05, size=(n, stored.shape[1]))
+    near[: n // 10] = rng.normal(scale=3.0, size=(n // 10, stored.shape[1]))
+    return near.astype(np.float32)
+
+
+def _assert_explain_is_predict(model, n, seed=0):
+    obs = _observations(model, n, seed)
+    explanations = model.explain(obs)
+    assert isinstance(explanations, list) and len(explanations) == n
+    assert not any(e.random for e in explanations)
+    predicted, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(np.stack([e.action for e in explanations]), predicted)
+    for single in obs[:200]:  # one observation at a time, as an agent acts
+        explanation = model.explain(single)
+        assert isinstance(explanation, Explanation)
+        np.testing.assert_array_equal(explanation.action, model.predict(single, deterministic=True)[0])
+
+
+def test_explain_action_is_predict_exactly(saved_agent, tmp_path):
+    model, path = saved_agent
+    _assert_explain_is_predict(model, 3_000)
+    loaded = ANQ.load(path, env=make_vec_env(ENV_ID, n_envs=1, seed=1))
+    _assert_explain_is_predict(loaded, 3_000, seed=1)
+    loaded.learn(1_000, reset_num_timesteps=False)  # two more learning phases: new rows, new q, new index
+    assert loaded._n_learning_phases == 5
+    _assert_explain_is_predict(loaded, 3_000, seed=2)
+    result = fidelity(loaded, ENV_ID, n_steps=300, seed=0)
+    assert result.agreement == 1.0 and result.n_checked == 300 and result.n_random == 0
+    assert result.max_abs_difference == 0.0
+
+
+def test_evidence_rows_are_the_memory_rows(saved_agent):
+    model, _ = saved_agent
+    obs = _observations(model, 100, seed=3)
+    keys, sims = model.policy.neighbors(obs)
+    for i, explanation in enumerate(model.explain(obs)):
+        evidence_keys = np.array([e.key for e in explanation.evidence])
+        np.testing.assert_array_equal(evidence_keys, keys[i])  # all retrieved rows, best first
+        np.testing.assert_allclose([e.similarity for e in explanation.evidence], sims[i], rtol=0, atol=1e-6)
+        assert np.all(np.diff([e.similarity for e in explanation.evidence]) <= 1e-6)
+        rows = model.memory.get(evidence_keys)
+        for j, e in enumerate(explanation.evidence):
+            assert e.rank == j
+            np.testing.assert_array_equal(e.observation, rows["observation"][j])
+            np.testing.assert_array_equal(e.next_observation, rows["next_observation"][j])
+            np.testing.assert_array_equal(e.scaled_action, rows["action"][j])
+            np.testing.assert_array_equal(e.action, model.policy.unscale_action(rows["action"][j]))
+            for field, column in (("reward", "reward"), ("q", "q"), ("episode_id", "episode_id"),
+                                  ("episode_step", "episode_step"), ("timestep", "timestep"), ("env_index", "env_index")):
+                assert getattr(e, field) == rows[column][j], field
+            # the simulator state is that of s_t (captured before env.step), i.e. the observation here
+            np.testing.assert_allclose(e.sim_state, rows["sim_state"][j])
+            np.testing.assert_allclose(e.sim_state, e.observation, atol=1e-6)
+        chosen = explanation.chosen
+        assert chosen.q == max(e.q for e in explanation.evidence)  # eq. (9)
+        np.testing.assert_array_equal(explanation.action, chosen.action)
+
+
+def test_plain_language_and_json(saved_agent):
+    model, _ = saved_agent
+    explanation = model.explain(_observations(model, 1, seed=4)[0])
+    text = str(explanation)
+    n = len(explanation.evidence)
+    assert f"because in {n} similar past states" in text
+    assert f"memory row {explanation.chosen.key}" in text and f"q = {explanation.chosen.q:.3f}" in text
+    assert text.count("\n") >= n + 3  # one table line per retrieved row
+    data = json.loads(explanation.to_json())
+    assert data["action"] == explanation.action.tolist()
+    assert data["chosen"]["key"] == explanation.chosen.key and data["chosen_rank"] == explanation.chosen_rank
+    assert [row["key"] for row in data["evidence"]] == [e.key for e in explanation.evidence]
+    assert data["evidence"][0]["observation"] == explanation.evidence[0].observation.tolist()
+    assert data["text"] == text
+
+
+def test_before_the_first_index_the_explanation_says_random():
+    model = ANQ("MlpPolicy", ENV_ID, seed=0, **SMALL)
+    explanation = model.explain(np.zeros(4, np.float32))
+    assert explanation.random and explanation.chosen is None and explanation.evidence == ()
+    assert "no index yet" in str(explanation) and explanation.to_dict()["chosen"] is None
+    assert model.action_space.contains(explanation.action.astype(np.float32))
+    with pytest.raises(ValueError, match="no index"):
+        fidelity(model, ENV_ID, n_steps=10)
+    with pytest.raises(ValueError, match="no index"):
+        write_report(model, ENV_ID, "unused.html")
+
+
+def test_bad_input_gets_a_clear_error(saved_agent):
+    model, _ = saved_agent
+    with pytest.raises(ValueError, match="does not fit the observation space"):
+        model.explain(np.zeros(5, np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        model.explain(np.full(4, np.nan, np.float32))
+    with pytest.raises(ValueError, match="obs, info"):
+        model.explain((np.zeros(4, np.float32), {}))
+    with pytest.raises(ValueError, match="one entry per live row"):
+        model.forget(np.ones(3, dtype=bool))
+    with pytest.raises(ValueError, match="integer keys"):
+        model.forget([0.5])
+    with pytest.raises(KeyError, match="not in memory"):
+        model.forget([10**9])
+    with pytest.raises(TypeError, match="fidelity takes"):
+        fidelity(model, 42)
+
+
+def test_forget_changes_the_decision(saved_agent):
+    model, path = saved_agent
+    model = ANQ.load(path)
+    obs = _observations(model, 50, seed=5)
+    before = model.explain(obs)
+    n_rows = len(model.memory)
+    forgotten = model.forget([before[0].chosen.key])
+    np.testing.assert_array_equal(forgotten, [before[0].chosen.key])
+    assert len(model.memory) == n_rows - 1
+    after = model.explain(obs[0])
+    assert before[0].chosen.key not in [e.key for e in after.evidence]
+    assert after.chosen.key != before[0].chosen.key
+    np.testing.assert_array_equal(after.action, model.predict(obs[0], deterministic=True)[0])
+
+    # a mask over the live rows: forget a whole episode, and nothing of it is evidence any more
+    live = model.memory.live_keys()
+    episode = model.memory.get(before[1].chosen.key)["episode_id"]
+    mask = model.memory.get(live)["episode_id"] == episode
+    dropped = model.forget(mask)
+    np.testing.assert_array_equal(dropped, live[mask])
+    assert not model.memory.contains(dropped).any()
+    for explanation in model.explain(obs):
+        assert all(e.episode_id != episode for e in explanation.evidence)
+    predicted, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(np.stack([e.action for e in model.explain(obs)]), predicted)
+
+
+def test_sim_state_is_optional_and_follows_vec_normalize():
+    off = ANQ("MlpPolicy", ENV_ID, store_sim_state=False, seed=0, **SMALL)
+    assert off.memory.sim_state_dim == 0
+    assert ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL).memory.sim_state_dim == 0  # not MuJoCo: auto off
+    with pytest.raises(ValueError, match="store_sim_state=True needs MuJoCo"):
+        ANQ("MlpPolicy", "Pendulum-v1", store_sim_state=True, **SMALL)
+    # VecNormalize around two envs: the states are those of the raw (stored) observations
+    env = VecNormalize(make_vec_env(ENV_ID, n_envs=2, seed=0))
+    model = ANQ("MlpPolicy", env, seed=0, **SMALL)
+    assert model.memory.sim_state_dim == 4
+    model.learn(1_200)  # 600 steps per env: one learning phase
+    assert model.memory.is_indexed
+    rows = model.memory.get(model.memory.live_keys())
+    np.testing.assert_allclose(rows["sim_state"], rows["observation"], atol=1e-6)
+    assert set(rows["env_index"].tolist()) == {0, 1}
+    explanation = model.explain(env.normalize_obs(rows["observation"][:1]))[0]
+    assert explanation.chosen.sim_state is not None
+
+
+def _images(html_text):
+    sources = re.findall(r'(?:src|href)="([^"]*)"', html_text)
+    assert sources, "the report has no images"
+    images = {}
+    for source in sources:
+        assert source.startswith("data:image/png;base64,"), f"the report references an outside file: {source[:60]}"
+        images.setdefault(source, Image.open(io.BytesIO(base64.b64decode(source.split(",", 1)[1]))))
+    return sources, images
+
+
+def test_report_renders_the_retrieved_states(saved_agent, tmp_path):
+    model, _ = saved_agent
+    summary = write_report(model, ENV_ID, tmp_path / "report.html", n_samples=3, top=2, json_path=tmp_path / "steps.json")
+    text = summary.path.read_text()
+    assert len(summary.sampled_steps) == 3 and summary.episode_length >= 3
+    assert summary.n_frames >= 3 * 3  # now + the 2 most similar (+ the chosen one) per step
+    frames = re.findall(r'<figure class="(now|chosen|other)"><img alt="\w+" src="([^"]+)"', text)
+    assert len(frames) == summary.n_frames
+    _, images = _images(text)
+    for _, source in frames:
+        pixels = np.asarray(images[source].convert("RGB"), dtype=np.float32)
+        assert pixels.shape == (240, 240, 3) and pixels.var() > 0  # a real render, not a blank frame
+    assert sum(kind == "chosen" for kind, _ in frames) == 3
+    assert "similarity" in text and "because in" in text and "The evidence over the episode" in text
+    steps = json.loads((tmp_path / "steps.json").read_text())
+    assert len(steps) == summary.episode_length and steps[0]["chosen"] is not None
+
+
+def test_cli_finds_the_latest_zoo_run_and_vec_normalize(saved_agent, tmp_path, capsys):
+    model, path = saved_agent
+    for run in (1, 3):  # the zoo's layout: logs/anq/{env}_{N}/{env}.zip
+        (tmp_path / "logs" / "anq" / f"{ENV_ID}_{run}").mkdir(parents=True)
+    latest = tmp_path / "logs" / "anq" / f"{ENV_ID}_3"
+    model.save(latest / f"{ENV_ID}.zip")
+    stats = VecNormalize(make_vec_env(ENV_ID, n_envs=1), norm_obs=False)  # identity statistics
+    (latest / ENV_ID).mkdir()
+    stats.save(str(latest / ENV_ID / "vecnormalize.pkl"))
+    assert get_latest_run_id(str(tmp_path / "logs" / "anq"), ENV_ID) == 3
+    out = main(["--algo", "anq", "--env", ENV_ID, "-f", str(tmp_path / "logs"), "--n-samples", "2", "--top", "1", "--no-render"])
+    assert out == latest / f"explain_{ENV_ID}.html"
+    printed = capsys.readouterr()
+    assert "vecnormalize.pkl" in printed.err and "Wrote" in printed.out
+    text = out.read_text()
+    _images(text)
+    assert "no frame: see the observation plot" in text and "VecNormalize</th><td>yes" in text
+    with pytest.raises(FileNotFoundError, match="best_model.zip"):
+        main(["--env", ENV_ID, "-f", str(tmp_path / "logs"), "--load-best"])
+    direct = main(["--model", str(path), "--env", ENV_ID, "-o", str(tmp_path / "direct.html"), "--n-samples", "1", "--top", "1"])
+    assert direct.exists()
+
+
+def test_explain_function_matches_method(saved_agent):
+    model, _ = saved_agent
+    obs = _observations(model, 20, seed=6)
+    assert [e.chosen.key for e in explain(model.policy, obs)] == [e.chosen.key for e in model.explain(obs)]
