@@ -59,6 +59,8 @@ def test_explain_action_is_predict_exactly(saved_agent, tmp_path):
     model, path = saved_agent
     _assert_explain_is_predict(model, 3_000)
     loaded = ANQ.load(path, env=make_vec_env(ENV_ID, n_envs=1, seed=1))
+    keys = model.memory.live_keys()
+    np.testing.assert_array_equal(loaded.memory.get(keys)["sim_state"], model.memory.get(keys)["sim_state"])
     _assert_explain_is_predict(loaded, 3_000, seed=1)
     loaded.learn(1_000, reset_num_timesteps=False)  # two more learning phases: new rows, new q, new index
     assert loaded._n_learning_phases == 5
