@@ -199,7 +199,24 @@ def _images(html_text):
     return sources, images
 
 
+def _need_offscreen_rendering():
+    """Skip where MuJoCo cannot render offscreen (no EGL); in CI (SB3_ANQ_CI=1) fail instead."""
+    from sb3_anq.explain.report import make_render_env
+
+    try:
+        env = make_render_env(ENV_ID, 32, 32)
+        env.reset(seed=0)
+        env.render()
+        env.close()
+    except Exception as error:  # noqa: BLE001 - whatever the GL stack raises
+        message = f"offscreen MuJoCo rendering (MUJOCO_GL={os.environ.get('MUJOCO_GL')}) fails: {error}. Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
+        if os.environ.get("SB3_ANQ_CI"):
+            pytest.fail(message)
+        pytest.skip(message)
+
+
 def test_report_renders_the_retrieved_states(saved_agent, tmp_path):
+    _need_offscreen_rendering()
     model, _ = saved_agent
     summary = write_report(model, ENV_ID, tmp_path / "report.html", n_samples=3, top=2, json_path=tmp_path / "steps.json")
     text = summary.path.read_text()
@@ -218,6 +235,7 @@ def test_report_renders_the_retrieved_states(saved_agent, tmp_path):
 
 
 def test_cli_finds_the_latest_zoo_run_and_vec_normalize(saved_agent, tmp_path, capsys):
+    _need_offscreen_rendering()  # the last report renders
     model, path = saved_agent
     for run in (1, 3):  # the zoo's layout: logs/anq/{env}_{N}/{env}.zip
         (tmp_path / "logs" / "anq" / f"{ENV_ID}_{run}").mkdir(parents=True)
