@@ -7,7 +7,7 @@ deterministic policy's action by construction, not a reconstruction of it.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -63,13 +63,12 @@ class Explanation:
     (see ``reason``): the action was uniform random, ``chosen`` is None and ``evidence`` empty.
     """
 
-    observation: np.ndarray
-    action: np.ndarray
+    observation: np.ndarray  #: as given to ``explain`` (what ``predict`` takes)
+    action: np.ndarray  #: in the env's bounds
     evidence: tuple[Evidence, ...]
     chosen_rank: int | None
     random: bool = False
     reason: str = ""
-    extra: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @property
     def chosen(self) -> Evidence | None:
