@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from typing import Any
 
@@ -26,10 +25,11 @@ from stable_baselines3.common.monitor import Monitor
 from sb3_anq import ANQ
 
 # Small-scale presets: learning phases far more often than the paper's every-40,000 steps, so that a
-# 100k-step budget holds many of them. Everything else is the paper's setting.
+# 100k-step budget holds many of them, and the encoder's inputs standardised (InvertedPendulum-v4
+# seed 0: 754 at 40k steps with it, 142 without). Everything else is the paper's setting.
 PRESETS: dict[str, dict[str, Any]] = {
     "small": dict(buffer_size=100_000, train_freq=2_000, gradient_steps=50, batch_size=512, n_neighbors=10,
-                  noise_std=0.1, gamma=0.99),
+                  noise_std=0.1, gamma=0.99, normalize_observations=True),
     "paper": dict(),  # the class defaults are the paper's settings
 }
 
@@ -56,6 +56,7 @@ class EvalAlong(BaseCallback):
         self.eval_seconds += time.perf_counter() - tic
         train_seconds = time.perf_counter() - self.start - self.eval_seconds
         self.results.append((self.num_timesteps, float(mean), float(std), train_seconds))
+        print(f"  step {self.num_timesteps}: return {mean:.1f} +- {std:.1f} ({train_seconds:.0f} s training)", flush=True)
 
 
 def run(env_id: str, seed: int, n_timesteps: int, preset: str, eval_freq: int, n_eval_episodes: int,
@@ -95,9 +96,17 @@ def main() -> None:
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--target", type=float, default=None, help="return to reach (reported per seed)")
     parser.add_argument("--params", type=json.loads, default={}, help='JSON overrides, e.g. \'{"noise_std": 0.2}\'')
+    parser.add_argument("--threads", type=int, default=1, help="threads for FAISS and torch (0: their defaults)")
     parser.add_argument("--json-out", default=None, help="also write the raw results here")
     args = parser.parse_args()
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if args.threads:
+        # One core per run: benchmarks run side by side, and OpenMP threads that outnumber free
+        # cores spin against each other (FAISS reads OMP_NUM_THREADS only at import).
+        import faiss
+        import torch as th
+
+        faiss.omp_set_num_threads(args.threads)
+        th.set_num_threads(args.threads)
     runs = [run(args.env, seed, args.n_timesteps, args.preset, args.eval_freq, args.n_eval_episodes, args.params)
             for seed in args.seeds]
     print(f"\n{args.env}, preset {args.preset!r} {json.dumps(runs[0]['params'])}, {args.n_eval_episodes} deterministic eval episodes")

@@ -174,3 +174,13 @@ def test_constructor_rejects_bad_arguments():
         ANQMemory(10, OBS, ACT, optimize_memory_usage=True)
     with pytest.raises(ValueError, match="hnsw_m"):
         ANQMemory(10, OBS, ACT, hnsw_m=0)
+
+
+def test_successor_positions_follow_episodes():
+    memory = make_memory(capacity=20, n_envs=2)
+    for step in range(3):  # env 0 ends an episode at step 1
+        memory.append(np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 2)), [0, 0], [step == 1, False], [False, False])
+    keys = memory.live_keys()
+    # rows: 0 (env0 ep a), 1 (env1), 2 (env0 ep a, terminal), 3 (env1), 4 (env0 new ep), 5 (env1)
+    assert memory.successor_positions(keys).tolist() == [2, 3, -1, 5, -1, -1]
+    assert memory.successor_positions(keys[1:]).tolist() == [2, -1, 4, -1, -1]

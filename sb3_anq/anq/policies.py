@@ -43,13 +43,22 @@ class SimEncoder(nn.Module):
             last = width
         layers.append(nn.Linear(last, embedding_dim))
         self.net = nn.Sequential(*layers)
-
+        # Input standardisation (identity unless set_input_statistics is called), kept as buffers
+        # so that it is saved with the weights.
+        self.register_buffer("obs_mean", th.zeros(obs_dim))
+        self.register_buffer("obs_std", th.ones(obs_dim))
         self._numpy_cache: tuple[tuple[int, ...], list[tuple[Any, ...]]] | None = None
         self._param_list: list[nn.Parameter] = []
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
         # eq. (3): e_t = G_theta(s_t), on the unit sphere so that inner product = cosine similarity
-        return F.normalize(self.net(obs.flatten(start_dim=1)), dim=-1)
+        return F.normalize(self.net((obs.flatten(start_dim=1) - self.obs_mean) / self.obs_std), dim=-1)
+
+    def set_input_statistics(self, mean: np.ndarray, std: np.ndarray, min_std: float = 1e-3) -> None:
+        """Standardise inputs with this mean and std (std floored at ``min_std``) before the first layer."""
+        with th.no_grad():
+            self.obs_mean.copy_(th.as_tensor(np.asarray(mean, dtype=np.float32).reshape(-1)))
+            self.obs_std.copy_(th.as_tensor(np.maximum(np.asarray(std, dtype=np.float32).reshape(-1), min_std)))
 
     @property
     def supports_numpy(self) -> bool:
@@ -63,10 +72,10 @@ class SimEncoder(nn.Module):
         which is what optimiser steps and ``load_state_dict`` do).
         """
         if self._numpy_cache is None:
-            self._param_list = list(self.parameters())
+            self._param_list = [*self.parameters(), *self.buffers()]
         versions = tuple([p._version for p in self._param_list])
         if self._numpy_cache is None or self._numpy_cache[0] != versions:
-            layers: list[tuple[np.ndarray, ...]] = []
+            layers: list[tuple[Any, ...]] = [("input", self.obs_mean.cpu().numpy().copy(), self.obs_std.cpu().numpy().copy())]
             for module in self.net:
                 if isinstance(module, nn.Linear):
                     layers.append(("linear", module.weight.detach().cpu().numpy().T.copy(), module.bias.detach().cpu().numpy().copy()))
@@ -77,7 +86,9 @@ class SimEncoder(nn.Module):
             self._numpy_cache = (versions, layers)
         x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
         for layer in self._numpy_cache[1]:
-            if layer[0] == "linear":
+            if layer[0] == "input":
+                x = (x - layer[1]) / layer[2]
+            elif layer[0] == "linear":
                 x = np.dot(x, layer[1])
                 x += layer[2]
             elif layer[0] == "norm":

@@ -44,29 +44,36 @@ def iterate_q(
     """
     if aggregation not in AGGREGATIONS:
         raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}.")
-    rewards = np.asarray(rewards, dtype=np.float64)
-    bootstrap = gamma * (~np.asarray(terminated, dtype=bool))
+    # float32 halves the memory traffic of the gather that dominates each sweep; its rounding
+    # (about 1e-7 of |q|) is far below any useful tolerance.
+    rewards = np.asarray(rewards, dtype=np.float32)
+    bootstrap = (gamma * (~np.asarray(terminated, dtype=bool))).astype(np.float32)
     neighbor_rows = np.asarray(neighbor_rows, dtype=np.int64)
     valid = neighbor_rows >= 0
-    gather = np.where(valid, neighbor_rows, 0)
+    all_valid = bool(valid.all())
+    gather = neighbor_rows if all_valid else np.where(valid, neighbor_rows, 0)
     n_valid = valid.sum(axis=1)
     has_neighbor = n_valid > 0
-    q = np.asarray(q_init, dtype=np.float64).copy()
+    inverse_count = (1.0 / np.maximum(n_valid, 1)).astype(np.float32)
+    q = np.asarray(q_init, dtype=np.float32).copy()
     max_change, n_iterations = np.inf, 0
     while n_iterations < max_iterations:
         neighbor_q = q[gather]
         if aggregation == "mean":
-            v = np.where(valid, neighbor_q, 0.0).sum(axis=1) / np.maximum(n_valid, 1)  # eq. (6)
+            if not all_valid:
+                neighbor_q[~valid] = 0.0
+            v = neighbor_q.sum(axis=1) * inverse_count  # eq. (6)
         else:
-            v = np.where(valid, neighbor_q, -np.inf).max(axis=1)
-            v = np.where(has_neighbor, v, 0.0)
+            if not all_valid:
+                neighbor_q[~valid] = -np.inf
+            v = np.where(has_neighbor, neighbor_q.max(axis=1), np.float32(0.0))
         q_new = rewards + bootstrap * v  # eq. (7)
         max_change = float(np.max(np.abs(q_new - q))) if len(q) else 0.0
         q = q_new
         n_iterations += 1
         if max_change < tolerance:
             break
-    return QIterationResult(q.astype(np.float32), n_iterations, max_change, bool(max_change < tolerance))
+    return QIterationResult(q, n_iterations, max_change, bool(max_change < tolerance))
 
 
 def episode_returns(
