@@ -7,6 +7,7 @@ import io
 import json
 import os
 import pathlib
+import struct
 import time
 import zipfile
 from typing import Any, ClassVar, TypeVar
@@ -19,8 +20,9 @@ from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_anq.anq.policies import ANQPolicy, contrastive_loss
+from sb3_anq.anq.policies import ANQPolicy, check_observation_space, contrastive_loss
 from sb3_anq.common.memory import ANQMemory, NonFiniteError
 from sb3_anq.common.q_iteration import AGGREGATIONS, episode_returns, iterate_q
 from sb3_anq.explain.sim_state import SimStateReader
@@ -199,6 +201,30 @@ class ANQ(OffPolicyAlgorithm):
         for name in ("hnsw_m", "ef_search", "ef_construction"):
             need(int(getattr(self, name)) >= 1, f"{name} must be at least 1, got {getattr(self, name)}.")
 
+    @staticmethod
+    def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
+        """Raise a ``ValueError`` that names the space ANQ cannot take, and what to do instead."""
+        if not isinstance(action_space, spaces.Box):
+            raise ValueError(
+                f"ANQ acts in continuous action spaces only: it needs a gymnasium.spaces.Box action space, got "
+                f"{action_space}. For Discrete, MultiDiscrete or MultiBinary actions use an algorithm made for them "
+                "(e.g. DQN or PPO); combine a Dict or Tuple of continuous actions into one Box with an "
+                "action wrapper around the env."
+            )
+        if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
+            raise ValueError(
+                f"ANQ stores actions scaled to [-1, 1] and needs finite action bounds, got {action_space}. "
+                "Give the env's action space finite bounds (e.g. gymnasium.wrappers.RescaleAction)."
+            )
+        check_observation_space(observation_space)
+
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        # Checked here, before SB3 wraps the env (e.g. transposes images) and asserts on its spaces:
+        # SB3 calls this at construction, in load and in set_env, always before its own checks.
+        ANQ._check_spaces(env.observation_space, env.action_space)
+        return OffPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+
     def _setup_model(self) -> None:
         self._check_hyperparameters()
         self.replay_buffer_kwargs = {
@@ -299,9 +325,11 @@ class ANQ(OffPolicyAlgorithm):
                 sim_states=getattr(self, "_last_sim_states", None),
             )
         except NonFiniteError as error:
+            env_index = error.rows[0]  # one row per env: the row of the batch is the env index
+            timestep = self.num_timesteps - len(dones) + 1 + env_index  # that row's timestep, as stored
             raise ValueError(
-                f"the env returned a NaN or infinite {error.field} at timestep {self.num_timesteps} "
-                f"(env index {error.rows[0]}); the memory was left as it was before this step. "
+                f"the env returned a NaN or infinite {error.field} at timestep {timestep} "
+                f"(env index {env_index}); the memory was left as it was before this step. "
                 "Check the environment, or wrap it to sanitise its outputs."
             ) from None
         self._last_obs = new_obs  # type: ignore[assignment]
@@ -485,8 +513,9 @@ class ANQ(OffPolicyAlgorithm):
     ) -> None:
         """
         Save the model and its memory (rows, q values, FAISS index) in one zip file. The write is
-        atomic: a temporary file is filled, then renamed over ``path``, so an interrupted save leaves
-        any previous file intact.
+        atomic: a temporary file beside it (``.<name>.tmp-<pid>``) is filled and fsynced, then
+        renamed over ``path``, so a crash or a kill during save leaves any previous file intact. A
+        process killed mid-save leaves its temporary file behind; nothing reads it, it can be deleted.
         """
         buffer = io.BytesIO()
         super().save(buffer, exclude=exclude, include=include)
@@ -515,6 +544,7 @@ class ANQ(OffPolicyAlgorithm):
                 file.flush()
                 os.fsync(file.fileno())
             os.replace(tmp, path)
+            _fsync_directory(path.parent)  # the rename itself survives a power cut too
         finally:
             if tmp.exists():
                 tmp.unlink()
@@ -530,19 +560,36 @@ class ANQ(OffPolicyAlgorithm):
         force_reset: bool = True,
         **kwargs: Any,
     ) -> SelfANQ:
-        """Load a model saved by :meth:`save`, memory included (its checksum is verified)."""
+        """
+        Load a model saved by :meth:`save`, memory included. A file that is truncated, damaged (every
+        zip member's CRC-32 and the memory's SHA-256 are checked), not an ANQ file, of another format
+        version, or given with an env whose spaces differ raises a ``ValueError`` naming the file.
+
+        Resuming: with the same env object, ``force_reset=False`` and then
+        ``learn(m, reset_num_timesteps=False)``, training on the CPU continues bit for bit as if it
+        had not stopped (memory, index, q values, Sim-Encoder, Adam and the numpy, torch and
+        action-space RNG states are in the file). Not in the file: the env itself (its state and
+        RNG: a fresh env gives a different future), VecNormalize statistics (``VecNormalize.save``),
+        Python's ``random`` and CUDA RNG states, which ANQ does not draw from.
+        """
         raw = _read_bytes(path)
         memory_bytes, state = _read_anq_members(raw, path)
-        model = super().load(
-            io.BytesIO(raw),
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
-            **kwargs,
-        )
-        model.replay_buffer.load_bytes(memory_bytes)
+        try:
+            model = super().load(
+                io.BytesIO(raw),
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        except (KeyError, ValueError, RuntimeError) as error:  # e.g. an env whose spaces differ
+            raise ValueError(f"cannot load {path}: {error}") from error
+        try:
+            model.replay_buffer.load_bytes(memory_bytes)
+        except (KeyError, ValueError, OSError, zipfile.BadZipFile) as error:
+            raise ValueError(f"cannot load {path}: its memory does not fit this model: {error}") from error
         model._attach_memory()
         _set_rng_state(state["rng"])
         _set_bit_generator_state(model.action_space, state.get("action_space_rng"))
@@ -561,32 +608,75 @@ def _read_bytes(path: str | pathlib.Path | io.BufferedIOBase) -> bytes:
 
 
 def _read_anq_members(raw: bytes, path: Any) -> tuple[bytes, dict[str, Any]]:
+    """
+    ANQ's members of a model file, once the file is known to be whole: every member passes its
+    zip CRC-32, the format version is this one's and the memory matches its SHA-256.
+    """
+    damaged = "(truncated or corrupted?); it cannot be loaded: use an earlier copy of the model."
+    if not _ends_with_its_directory(raw):
+        raise ValueError(f"{path} is not an ANQ model file: not a readable zip archive {damaged}")
     try:
         archive = zipfile.ZipFile(io.BytesIO(raw))
-    except zipfile.BadZipFile:
-        raise ValueError(f"{path} is not an ANQ model file: not a zip archive (truncated or corrupted?).") from None
+    except Exception:  # zipfile raises several types on a damaged directory; any of them means the same
+        raise ValueError(f"{path} is not an ANQ model file: not a readable zip archive {damaged}") from None
     with archive:
         names = set(archive.namelist())
         missing = {MEMORY_MEMBER, CHECKSUM_MEMBER, STATE_MEMBER, "data"} - names
         if missing:
             raise ValueError(
-                f"{path} is not an ANQ model file: it lacks {sorted(missing)} "
-                "(a model of another algorithm, or saved by something other than ANQ.save)."
+                f"{path} is not an ANQ model file: it lacks {sorted(missing)} (a model of another algorithm, "
+                "one saved by something other than ANQ.save, or a damaged file). Load it with the class that saved it."
             )
         try:
+            bad_member = archive.testzip()  # reads every member: a flipped byte anywhere fails its CRC
             memory_bytes = archive.read(MEMORY_MEMBER)
             checksum = archive.read(CHECKSUM_MEMBER).decode().strip()
             state = json.loads(archive.read(STATE_MEMBER).decode())
-        except (zipfile.BadZipFile, OSError, ValueError) as error:
-            raise ValueError(f"{path} is corrupted: {error}") from None
-    if hashlib.sha256(memory_bytes).hexdigest() != checksum:
-        raise ValueError(f"{path} is corrupted: the memory's checksum does not match (the file was damaged after saving).")
+        except Exception as error:  # zlib, zipfile, unicode, json: a damaged member can raise any of them
+            raise ValueError(f"{path} is corrupted ({type(error).__name__}: {error}) {damaged}") from None
+    if bad_member is not None:
+        raise ValueError(f"{path} is corrupted: its member {bad_member!r} fails its CRC check {damaged}")
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is corrupted: {STATE_MEMBER} does not hold a JSON object {damaged}")
     version = state.get("format_version")
     if version != FILE_FORMAT_VERSION:
         raise ValueError(
-            f"{path} was written in ANQ file format {version}; this sb3-anq reads format {FILE_FORMAT_VERSION}."
+            f"{path} was written in ANQ file format {version!r}; this sb3-anq reads format {FILE_FORMAT_VERSION} "
+            "only. Load it with the sb3-anq version that saved it."
         )
+    if hashlib.sha256(memory_bytes).hexdigest() != checksum:
+        raise ValueError(f"{path} is corrupted: the memory does not match its SHA-256 checksum {damaged}")
     return memory_bytes, state
+
+
+def _ends_with_its_directory(raw: bytes) -> bool:
+    """
+    Whether the zip's central directory ends where its end record begins, and that record where the
+    file ends. A cut-off model file fails this; without the check zipfile may read a prefix of it as
+    one of the zips nested inside (``policy.pth``, the memory's ``.npz``).
+    """
+    position = raw.rfind(b"PK\x05\x06", max(0, len(raw) - 22 - 65_535))
+    if position < 0 or len(raw) - position < 22:
+        return False
+    directory_size, directory_offset, comment_length = struct.unpack("<IIH", raw[position + 12 : position + 22])
+    if position + 22 + comment_length != len(raw):
+        return False
+    if 0xFFFFFFFF in (directory_size, directory_offset):  # zip64 (over 4 GiB): left to zipfile's checks
+        return True
+    return directory_offset + directory_size == position
+
+
+def _fsync_directory(directory: pathlib.Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # e.g. Windows cannot open a directory: the rename is as durable as the OS makes it
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _rng_state() -> dict[str, Any]:

@@ -241,7 +241,7 @@ class ANQMemory(ReplayBuffer):
         # A slice where the rows do not wrap around the ring (almost always): cheaper than fancy indexing.
         slots: slice | np.ndarray = slice(start, start + n) if start + n <= self.capacity else keys % self.capacity
         # Rows overwritten here are the oldest ones: this is TRIM at capacity.
-        if self.full:
+        if self.next_key + n > self.capacity:  # not `self.full`: a batch that fills the ring also wraps
             self.n_live -= int(np.count_nonzero(self.alive[slots]))
         self.keys[slots] = keys
         self.alive[slots] = True
@@ -524,8 +524,15 @@ class ANQMemory(ReplayBuffer):
         self._added_timesteps = int(state["added_timesteps"])
         self.hnsw_m, self.ef_search, self.ef_construction = (int(x) for x in state["hnsw"])
         self.index_keys = np.asarray(state["index_keys"], dtype=np.int64)
+        # Only live rows were saved: the index may hold rows trimmed or forgotten since it was built.
+        self._rows_dropped_since_index = not self.contains(self.index_keys).all()
         if "faiss_index" in state:
             self._index = _deserialize_hnsw(state["faiss_index"], self.ef_search)
+            if self._index.ntotal != len(self.index_keys):
+                raise ValueError(
+                    f"saved memory is inconsistent: its index holds {self._index.ntotal} rows but "
+                    f"{len(self.index_keys)} index keys."
+                )
         else:
             self._index = None
 
