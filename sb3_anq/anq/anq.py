@@ -79,6 +79,9 @@ class ANQ(OffPolicyAlgorithm):
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (FAISS default 40)
+    :param normalize_observations: standardise the Sim-Encoder's inputs with the mean and std of
+        the memory's observations, recomputed at each learning phase (not in the paper: False).
+        With ``VecNormalize`` this is redundant.
     :param store_sim_state: keep the simulator state (MuJoCo qpos, qvel) of s_t in every memory row,
         so that retrieved states can be rendered (``sb3_anq.explain``). None: on for MuJoCo envs in a
         DummyVecEnv (free), off for SubprocVecEnv (a pipe round trip per step); True: on for both
@@ -118,6 +121,7 @@ class ANQ(OffPolicyAlgorithm):
         hnsw_m: int = 16,
         ef_search: int = 10,
         ef_construction: int = 40,
+        normalize_observations: bool = False,
         store_sim_state: bool | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -163,6 +167,7 @@ class ANQ(OffPolicyAlgorithm):
         self.hnsw_m = hnsw_m
         self.ef_search = ef_search
         self.ef_construction = ef_construction
+        self.normalize_observations = normalize_observations
         self.store_sim_state = store_sim_state
         # Env steps (per env) collected since the last learning phase: learning phases fall on
         # multiples of train_freq however learn() calls are split, so resumed training is exact.
@@ -391,6 +396,9 @@ class ANQ(OffPolicyAlgorithm):
         memory, policy = self.replay_buffer, self.policy
         timings: dict[str, float] = {}
         memory.trim()
+        if self.normalize_observations:
+            inputs = self._encoder_inputs(memory.observations[memory.live_keys() % memory.capacity])
+            policy.encoder.set_input_statistics(inputs.mean(axis=0), inputs.std(axis=0))
 
         # 1. Sim-Encoder: eq. (4), contrastive learning with s_t+1 as the positive of s_t.
         tic = time.perf_counter()
@@ -414,7 +422,15 @@ class ANQ(OffPolicyAlgorithm):
         keys = memory.live_keys()
         slots = keys % memory.capacity
         embeddings = policy.embed(self._encoder_inputs(memory.observations[slots]))
-        next_embeddings = policy.embed(self._encoder_inputs(memory.next_observations[slots]))
+        # s_t+1 of a row is s_t of the next row of its episode: reuse that embedding (checked, not assumed).
+        successors = memory.successor_positions(keys)
+        reuse = successors >= 0
+        reuse[reuse] = (memory.next_observations[slots[reuse]] == memory.observations[slots[successors[reuse]]]).all(
+            axis=tuple(range(1, memory.observations.ndim))
+        )
+        next_embeddings = np.empty_like(embeddings)
+        next_embeddings[reuse] = embeddings[successors[reuse]]
+        next_embeddings[~reuse] = policy.embed(self._encoder_inputs(memory.next_observations[slots[~reuse]]))
         memory.set_embeddings(keys, embeddings)
         timings["encode"] = time.perf_counter() - tic
         tic = time.perf_counter()

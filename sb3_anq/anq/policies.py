@@ -48,7 +48,8 @@ class SimEncoder(nn.Module):
         self.register_buffer("obs_mean", th.zeros(obs_dim))
         self.register_buffer("obs_std", th.ones(obs_dim))
         self._numpy_cache: tuple[tuple[int, ...], list[tuple[Any, ...]]] | None = None
-        self._param_list: list[nn.Parameter] = []
+        self._param_list: list[th.Tensor] = []
+        self._supports_numpy: bool | None = None
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
         # eq. (3): e_t = G_theta(s_t), on the unit sphere so that inner product = cosine similarity
@@ -62,7 +63,11 @@ class SimEncoder(nn.Module):
 
     @property
     def supports_numpy(self) -> bool:
-        return all(type(m) in _NUMPY_ACTIVATIONS for m in self.net if not isinstance(m, (nn.Linear, nn.LayerNorm)))
+        if self._supports_numpy is None:
+            self._supports_numpy = all(
+                type(m) in _NUMPY_ACTIVATIONS for m in self.net if not isinstance(m, (nn.Linear, nn.LayerNorm))
+            )
+        return self._supports_numpy
 
     def forward_numpy(self, obs: np.ndarray) -> np.ndarray:
         """
@@ -80,10 +85,13 @@ class SimEncoder(nn.Module):
                 if isinstance(module, nn.Linear):
                     layers.append(("linear", module.weight.detach().cpu().numpy().T.copy(), module.bias.detach().cpu().numpy().copy()))
                 elif isinstance(module, nn.LayerNorm):
-                    layers.append(("norm", module.weight.detach().cpu().numpy().copy(), module.bias.detach().cpu().numpy().copy(), module.eps))
+                    width = module.weight.shape[0]
+                    averaging = np.full((width, 1), 1.0 / width, dtype=np.float32)
+                    layers.append(("norm", module.weight.detach().cpu().numpy().copy(), module.bias.detach().cpu().numpy().copy(), module.eps, averaging))
                 else:
                     layers.append(("act", _NUMPY_ACTIVATIONS[type(module)]))
             self._numpy_cache = (versions, layers)
+            self._numpy_ones = np.ones((self.net[-1].out_features, 1), dtype=np.float32)
         x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
         for layer in self._numpy_cache[1]:
             if layer[0] == "input":
@@ -93,7 +101,7 @@ class SimEncoder(nn.Module):
                 x += layer[2]
             elif layer[0] == "norm":
                 # Row means as matrix products: much cheaper than numpy reductions on small batches.
-                averaging = np.full((x.shape[1], 1), 1.0 / x.shape[1], dtype=np.float32)
+                averaging = layer[4]
                 x -= np.dot(x, averaging)
                 scale = np.dot(x * x, averaging)
                 scale += np.float32(layer[3])
@@ -103,7 +111,7 @@ class SimEncoder(nn.Module):
                 x += layer[2]
             else:
                 x = layer[1](x)
-        norm = np.sqrt(np.dot(x * x, np.ones((x.shape[1], 1), dtype=np.float32)))
+        norm = np.sqrt(np.dot(x * x, self._numpy_ones))
         np.maximum(norm, np.float32(1e-12), out=norm)
         x /= norm
         return x
@@ -225,6 +233,8 @@ class ANQPolicy(BasePolicy):
         same way: in numpy on the CPU, through torch where the encoder lives on a GPU.
         """
         obs = np.asarray(observations, dtype=np.float32).reshape(-1, self.obs_dim)
+        if len(obs) <= batch_size and self.encoder.supports_numpy and self.device.type == "cpu":
+            return self.encoder.forward_numpy(obs)  # the per-step path: no torch call at all
         out = np.empty((len(obs), self.embedding_dim), dtype=np.float32)
         use_numpy = self.device.type == "cpu" and self.encoder.supports_numpy
         with th.no_grad():
@@ -329,7 +339,10 @@ class ANQPolicy(BasePolicy):
             ) from None
         obs = obs.reshape((-1, *self.observation_space.shape)).astype(np.float32)  # type: ignore[misc]
         if not np.isfinite(obs).all():
-            raise ValueError("observation contains NaN or inf.")
+            raise ValueError(
+                "observation contains NaN or inf: ANQ cannot embed it. Check the env's output (or the "
+                "VecNormalize statistics) before calling predict/explain."
+            )
         return obs, vectorized
 
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:

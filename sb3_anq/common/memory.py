@@ -170,6 +170,20 @@ class ANQMemory(ReplayBuffer):
         result[inside] = self.alive[keys[inside] % self.capacity]
         return result
 
+    def successor_positions(self, keys: np.ndarray) -> np.ndarray:
+        """
+        For each of ``keys`` (live, sorted), the position in ``keys`` of the row that follows it in
+        its episode (same episode, next step), or -1 (episode end, or the next row not stored).
+        """
+        keys = np.asarray(keys, dtype=np.int64)
+        slots = keys % self.capacity
+        episodes, steps = self.episode_ids[slots], self.episode_steps[slots]
+        order = np.lexsort((steps, episodes))
+        follows = (episodes[order][1:] == episodes[order][:-1]) & (steps[order][1:] == steps[order][:-1] + 1)
+        successors = np.full(len(keys), -1, dtype=np.int64)
+        successors[order[:-1][follows]] = order[1:][follows]
+        return successors
+
     def _slots(self, keys: Any) -> np.ndarray:
         keys = np.asarray(keys, dtype=np.int64)
         live = self.contains(keys)
