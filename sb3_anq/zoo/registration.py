@@ -1,0 +1,62 @@
+"""What ANQ adds to each RL Zoo module when it loads (called by the start-up hook, see ``_hook.py``)."""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from types import ModuleType
+from typing import Any
+
+from sb3_anq.zoo import ALGO_NAME, hyperparams_path
+
+
+def on_zoo_module(module: ModuleType) -> None:
+    """Register ANQ in ``module`` if it is one of the zoo modules that need it; idempotent."""
+    name = module.__name__
+    if name == "rl_zoo3.utils":
+        from sb3_anq import ANQ
+
+        module.ALGOS.setdefault(ALGO_NAME, ANQ)
+    elif name == "rl_zoo3.hyperparams_opt":
+        from sb3_anq.zoo.hyperparams_opt import convert_anq_params, sample_anq_params
+
+        module.HYPERPARAMS_SAMPLER.setdefault(ALGO_NAME, sample_anq_params)
+        converters = getattr(module, "HYPERPARAMS_CONVERTER", None)  # rl-zoo3 >= 2.4 has one
+        if converters is not None:
+            converters.setdefault(ALGO_NAME, convert_anq_params)
+    elif name == "rl_zoo3.exp_manager":
+        _patch_experiment_manager(module.ExperimentManager)
+
+
+def _patch_experiment_manager(manager: type) -> None:
+    """
+    Two small additions to ``ExperimentManager``, both only for ``--algo anq``:
+
+    - without ``-conf``, read this project's ``hyperparams/anq.yml`` (the zoo only looks inside its
+      own package);
+    - give each Optuna trial the run's budget as the user attribute ``n_timesteps``, so that the
+      sampler keeps ``train_freq`` small enough for several learning phases to happen.
+    """
+    if getattr(manager, "_sb3_anq_patched", False):
+        return
+    original_init = manager.__init__
+    original_objective = manager.objective
+    init_signature = inspect.signature(original_init)
+
+    @functools.wraps(original_init)
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        original_init(self, *args, **kwargs)
+        if self.algo == ALGO_NAME:
+            bound = init_signature.bind(self, *args, **kwargs)
+            if bound.arguments.get("config") is None:
+                self.config = str(hyperparams_path())
+
+    @functools.wraps(original_objective)
+    def objective(self: Any, trial: Any) -> float:
+        if self.algo == ALGO_NAME:
+            trial.set_user_attr("n_timesteps", int(self.n_timesteps))
+        return original_objective(self, trial)
+
+    manager.__init__ = __init__
+    manager.objective = objective
+    manager._sb3_anq_patched = True

@@ -1,0 +1,374 @@
+"""
+The RL Zoo commands a user types, run as subprocesses with tiny budgets: train (zoo log layout,
+checkpoints, evaluations, tensorboard, progress bar, VecNormalize), enjoy, record_video, continue
+training, the `rl_zoo3` console script, -optimize, and distributed tuning with two workers on a
+journal file and on a PostgreSQL server that this module starts. Plus the start-up hook itself:
+no torch at interpreter start, a broken install is harmless, the search space and anq.yml.
+
+The hook must be installed in the interpreter running the tests (`pip install -e ".[zoo,test]"`).
+Where the machine lacks EGL or PostgreSQL the tests that need them are skipped, except in CI
+(`SB3_ANQ_CI=1`, set by .ci/run, which installs both), where a skip would hide a gap.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import glob
+import inspect
+import os
+import pathlib
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import zipfile
+
+import numpy as np
+import pytest
+import yaml
+
+optuna = pytest.importorskip("optuna")
+pytest.importorskip("rl_zoo3")
+
+from stable_baselines3.common.noise import NormalActionNoise  # noqa: E402
+
+from sb3_anq import ANQ  # noqa: E402
+from sb3_anq.zoo import hyperparams_path  # noqa: E402
+from sb3_anq.zoo.hyperparams_opt import convert_anq_params, sample_anq_params  # noqa: E402
+
+IN_CI = os.environ.get("SB3_ANQ_CI") == "1"
+# Tiny ANQ: a learning phase every 500 steps on a small encoder.
+TINY = ["train_freq:500", "buffer_size:5000", "gradient_steps:5", "batch_size:64",
+        "policy_kwargs:dict(net_arch=[32, 32], embedding_dim=16)"]
+TINY_TUNING = ["buffer_size:5000", "gradient_steps:5", "batch_size:64",
+               "policy_kwargs:dict(net_arch=[32, 32])"]
+
+
+def skip_or_fail(reason: str) -> None:
+    if IN_CI:
+        pytest.fail(f"{reason} (CI installs it: see .ci/run)")
+    pytest.skip(reason)
+
+
+def zoo_env(**extra: str) -> dict[str, str]:
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
+    return {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **extra}
+
+
+def run(command: list[str], cwd: pathlib.Path, timeout: float = 240, env: dict[str, str] | None = None
+        ) -> subprocess.CompletedProcess:
+    result = subprocess.run(command, cwd=cwd, env=env or zoo_env(), capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == 0, (
+        f"`{' '.join(command)}` exited with {result.returncode}\n--- stdout\n{result.stdout[-4000:]}"
+        f"\n--- stderr\n{result.stderr[-4000:]}"
+    )
+    return result
+
+
+def zoo(*args: str, cwd: pathlib.Path, **kwargs) -> subprocess.CompletedProcess:
+    return run([sys.executable, "-m", *args], cwd, **kwargs)
+
+
+def memory_rows(model_zip: pathlib.Path) -> int:
+    with zipfile.ZipFile(model_zip) as archive:
+        assert "anq_memory.npz" in archive.namelist(), f"{model_zip} carries no memory"
+    return len(ANQ.load(model_zip).memory)
+
+
+# ---------------------------------------------------------------------------------------- training
+@pytest.fixture(scope="module")
+def hopper_run(tmp_path_factory) -> tuple[pathlib.Path, subprocess.CompletedProcess]:
+    """One zoo training run that the enjoy, video and continue-training tests reuse."""
+    workdir = tmp_path_factory.mktemp("zoo")
+    result = zoo(
+        "rl_zoo3.train", "--algo", "anq", "--env", "Hopper-v4", "-n", "1500", "--seed", "0",
+        "--eval-freq", "500", "--eval-episodes", "2", "--save-freq", "1000", "-tb", "tb", "--progress",
+        "-params", *TINY, "normalize:True",
+        cwd=workdir,
+    )
+    return workdir, result
+
+
+def test_train_writes_the_zoo_layout(hopper_run):
+    workdir, result = hopper_run
+    run_dir = workdir / "logs" / "anq" / "Hopper-v4_1"
+    # The default lookup found this project's anq.yml (no -conf).
+    assert f"Loading hyperparameters from: {hyperparams_path()}" in result.stdout
+    config = yaml.load((run_dir / "Hopper-v4" / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert config["train_freq"] == 500 and config["buffer_size"] == 5000  # -params overrides
+    assert config["learning_rate"] == pytest.approx(3e-4) and config["n_neighbors"] == 10  # from anq.yml
+    args = yaml.load((run_dir / "Hopper-v4" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert args["algo"] == "anq" and args["n_timesteps"] == 1500
+    assert (run_dir / "Hopper-v4" / "vecnormalize.pkl").is_file()
+
+    model = ANQ.load(run_dir / "Hopper-v4.zip")
+    assert model.num_timesteps == 1500 and len(model.memory) == 1500 and model.memory.is_indexed
+    assert model.train_freq.frequency == 500 and model.n_neighbors == 10
+    # A checkpoint carries the memory: SB3 calls callbacks after env.step and before storing that
+    # step's transition, so the checkpoint at step 1000 holds 999 rows (as a SAC checkpoint would).
+    assert memory_rows(run_dir / "rl_model_1000_steps.zip") == 999
+    assert (run_dir / "best_model.zip").is_file()
+    evaluations = np.load(run_dir / "evaluations.npz")
+    assert evaluations["timesteps"].tolist() == [500, 1000, 1500]
+    assert evaluations["results"].shape == (3, 2)
+    assert glob.glob(str(workdir / "tb" / "Hopper-v4" / "ANQ_1" / "events.out.tfevents.*"))
+    assert "1,500/1,500" in result.stdout + result.stderr  # --progress
+
+
+def test_enjoy_plays_the_trained_agent(hopper_run):
+    workdir, _ = hopper_run
+    result = zoo("rl_zoo3.enjoy", "--algo", "anq", "--env", "Hopper-v4", "-f", "logs/", "--no-render", "-n", "400",
+                 cwd=workdir)
+    assert "logs/anq/Hopper-v4_1/Hopper-v4.zip" in result.stdout
+    assert "Loading running average" in result.stdout  # the VecNormalize statistics of training
+    episodes = [line for line in result.stdout.splitlines() if line.startswith("Episode Reward:")]
+    assert episodes, result.stdout[-2000:]
+    assert "Mean reward:" in result.stdout
+
+
+def test_record_video_offscreen(hopper_run):
+    if ctypes.util.find_library("EGL") is None:
+        skip_or_fail("no EGL library for MuJoCo offscreen rendering (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0)")
+    workdir, _ = hopper_run
+    env = zoo_env()
+    for name in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY"):
+        env.pop(name, None)  # as on a headless machine, with nothing set by the user
+    zoo("rl_zoo3.record_video", "--algo", "anq", "--env", "Hopper-v4", "-f", "logs/", "-n", "40", "-o", "videos",
+        cwd=workdir, env=env)
+    videos = list((workdir / "videos").glob("final-model-anq-Hopper-v4-*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000
+
+
+def test_continue_training(hopper_run):
+    workdir, _ = hopper_run
+    zoo("rl_zoo3.train", "--algo", "anq", "--env", "Hopper-v4", "-n", "500", "--seed", "1", "--eval-freq", "-1",
+        "-i", "logs/anq/Hopper-v4_1/Hopper-v4.zip", "-params", *TINY, "normalize:True",
+        cwd=workdir)
+    continued = ANQ.load(workdir / "logs" / "anq" / "Hopper-v4_2" / "Hopper-v4.zip")
+    # The memory of the first run plus the 500 new steps, and the encoder it was loaded with.
+    assert len(continued.memory) == 2000
+    assert continued.policy.net_arch == [32, 32]
+    first = ANQ.load(workdir / "logs" / "anq" / "Hopper-v4_1" / "Hopper-v4.zip")
+    keys = first.memory.live_keys()
+    assert np.array_equal(continued.memory.get(keys)["observation"], first.memory.get(keys)["observation"])
+
+
+def test_console_script(tmp_path):
+    script = shutil.which("rl_zoo3", path=str(pathlib.Path(sys.executable).parent))
+    assert script is not None, "the rl_zoo3 console script is not installed next to this Python"
+    # With the zoo's own exploration noise settings: the zoo builds an action_noise, ANQ uses it.
+    run([script, "train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "600", "--eval-freq", "-1",
+         "-params", *TINY, "noise_type:'normal'", "noise_std:0.3"], tmp_path)
+    model_zip = tmp_path / "logs" / "anq" / "Pendulum-v1_1" / "Pendulum-v1.zip"
+    assert memory_rows(model_zip) == 600
+    noise = ANQ.load(model_zip).action_noise
+    assert isinstance(noise, NormalActionNoise) and np.allclose(noise._sigma, 0.3)
+
+
+# ---------------------------------------------------------------------------------------- tuning
+def tuning_command(*extra: str, seed: int = 0) -> list[str]:
+    return ["rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-optimize", "--n-timesteps", "1000",
+            "--eval-episodes", "1", "--n-startup-trials", "1", "--no-optim-plots", "--seed", str(seed),
+            *extra, "-params", *TINY_TUNING]
+
+
+def check_trials(trials: list, n: int) -> None:
+    assert len(trials) == n
+    for trial in trials:
+        assert trial.state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED), trial
+        assert {"n_neighbors", "noise_std", "embedding_dim", "learning_rate", "one_minus_gamma", "train_freq",
+                "q_tolerance", "ef_search"} <= set(trial.params)
+        assert trial.user_attrs["n_timesteps"] == 1000
+        # train_freq is capped at budget / 4 so that 4 learning phases fit, but not below 500 steps.
+        assert trial.params["train_freq"] == 500
+
+
+def test_optimize(tmp_path):
+    result = zoo(*tuning_command("--n-trials", "2"), cwd=tmp_path)
+    assert "Best trial:" in result.stdout
+    reports = list((tmp_path / "logs" / "anq").glob("report_Pendulum-v1_2-trials-1000-tpe-median_*.pkl"))
+    assert len(reports) == 1
+    import pickle
+
+    study = pickle.loads(reports[0].read_bytes())
+    check_trials(study.trials, 2)
+    assert reports[0].with_suffix(".csv").is_file()
+
+
+def run_two_workers(storage: str, study_name: str, cwd: pathlib.Path) -> None:
+    commands = [[sys.executable, "-m", *tuning_command("--n-trials", "1", "--storage", storage, "--study-name",
+                                                       study_name, seed=seed)] for seed in (1, 2)]
+    workers = [subprocess.Popen(command, cwd=cwd, env=zoo_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True) for command in commands]
+    for worker in workers:
+        output, _ = worker.communicate(timeout=300)
+        assert worker.returncode == 0, output[-4000:]
+        assert "Best trial:" in output
+
+
+def test_distributed_tuning_journal_file(tmp_path):
+    storage = str(tmp_path / "optuna" / "anq-pendulum.log")
+    run_two_workers(storage, "anq-pendulum", tmp_path)
+    journal = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
+    study = optuna.load_study(study_name="anq-pendulum", storage=journal)
+    check_trials(study.trials, 2)
+    # Train with a trial's parameters (the zoo's --trial-id goes through HYPERPARAMS_CONVERTER; it
+    # ignores --trial-id 0, hence trial 1).
+    zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "500", "--eval-freq", "-1",
+        "--storage", storage, "--study-name", "anq-pendulum", "--trial-id", "1",
+        "-params", "buffer_size:5000", "gradient_steps:5", "batch_size:64", cwd=tmp_path)
+    # (-optimize also made run folders, one per worker: the trained model is in the latest.)
+    runs = sorted((tmp_path / "logs" / "anq").glob("Pendulum-v1_*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
+    model = ANQ.load(runs[-1] / "Pendulum-v1.zip")
+    trial = study.trials[1].params
+    assert model.n_neighbors == trial["n_neighbors"] and model.ef_search == trial["ef_search"]
+    assert model.gamma == pytest.approx(1 - trial["one_minus_gamma"])
+    assert model.policy.embedding_dim == trial["embedding_dim"]
+
+
+@pytest.fixture(scope="module")
+def postgres_url():
+    """A throw-away PostgreSQL server on 127.0.0.1 (run as the `postgres` user when we are root)."""
+    try:
+        import psycopg2  # noqa: F401
+    except ImportError:
+        skip_or_fail("no PostgreSQL driver (pip install psycopg2-binary)")
+    binaries = sorted(glob.glob("/usr/lib/postgresql/*/bin"), key=lambda p: int(pathlib.Path(p).parent.name))
+    bindir = binaries[-1] if binaries else (os.path.dirname(shutil.which("initdb") or "") or None)
+    if bindir is None or not os.path.exists(os.path.join(bindir, "pg_ctl")):
+        skip_or_fail("no PostgreSQL server binaries (Debian: postgresql)")
+    datadir = tempfile.mkdtemp(prefix="sb3-anq-pg-")  # under /tmp, which the postgres user can reach
+    as_user: list[str] = []
+    if os.geteuid() == 0:  # PostgreSQL refuses to run as root
+        as_user = ["runuser", "-u", "postgres", "--"]
+        shutil.chown(datadir, user="postgres")
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    pgdata = os.path.join(datadir, "data")
+    logfile = os.path.join(datadir, "server.log")
+
+    def pg(*args: str) -> None:
+        result = subprocess.run([*as_user, *args], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout}\n{result.stderr}"
+
+    pg(os.path.join(bindir, "initdb"), "-D", pgdata, "-U", "postgres", "-A", "trust", "--no-sync")
+    pg(os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-l", logfile, "-w", "-t", "60",
+       "-o", f"-c listen_addresses=127.0.0.1 -p {port} -k {datadir} -c fsync=off", "start")
+    try:
+        yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
+    finally:
+        subprocess.run([*as_user, os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-m", "immediate", "-w", "stop"],
+                       capture_output=True, timeout=60)
+        shutil.rmtree(datadir, ignore_errors=True)
+
+
+def test_distributed_tuning_postgresql(tmp_path, postgres_url):
+    # As for several machines: create the study once, then start the workers on it.
+    optuna.create_study(study_name="anq-pendulum", storage=postgres_url, direction="maximize")
+    run_two_workers(postgres_url, "anq-pendulum", tmp_path)
+    study = optuna.load_study(study_name="anq-pendulum", storage=postgres_url)
+    check_trials(study.trials, 2)
+    assert {trial.number for trial in study.trials} == {0, 1}
+
+
+# ---------------------------------------------------------------------------------------- the hook
+def python(code: str, **env: str) -> subprocess.CompletedProcess:
+    # Run outside the source tree: `-c` puts the working directory first on sys.path.
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env=zoo_env(**env), cwd=tempfile.gettempdir())
+
+
+def test_hook_is_installed_and_imports_no_torch_at_start_up():
+    result = python("import sys; print(any(getattr(f, 'sb3_anq_zoo_hook', False) for f in sys.meta_path));"
+                    "print(sorted(m for m in ('torch', 'sb3_anq', 'rl_zoo3', 'numpy') if m in sys.modules))")
+    assert result.returncode == 0 and result.stderr == ""
+    assert result.stdout.split("\n")[:2] == ["True", "[]"], "the hook is not installed (reinstall sb3-anq)"
+
+
+def test_zoo_sees_anq_and_the_search_space():
+    result = python("import rl_zoo3.exp_manager as e, rl_zoo3.hyperparams_opt as h, rl_zoo3.utils as u;"
+                    "print(u.ALGOS['anq'].__name__, h.HYPERPARAMS_SAMPLER['anq'].__name__,"
+                    " h.HYPERPARAMS_CONVERTER['anq'].__name__, u.__loader__.__class__.__name__)")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["ANQ", "sample_anq_params", "convert_anq_params", "SourceFileLoader"]
+
+
+def test_a_broken_install_does_not_break_python(tmp_path):
+    # A hook module that raises, shadowing the installed one: `python` must start silently.
+    (tmp_path / "_sb3_anq_zoo_hook.py").write_text("raise RuntimeError('broken hook')\n")
+    result = python("print('ok')", PYTHONPATH=str(tmp_path))
+    assert (result.returncode, result.stdout, result.stderr) == (0, "ok\n", "")
+    # A broken sb3_anq: the zoo still works for its own algorithms and says why `anq` is missing.
+    broken = tmp_path / "broken"
+    (broken / "sb3_anq" / "zoo").mkdir(parents=True)
+    (broken / "sb3_anq" / "__init__.py").write_text("raise ImportError('simulated broken install')\n")
+    result = python("import rl_zoo3.utils as u; print('sac' in u.ALGOS, 'anq' in u.ALGOS)", PYTHONPATH=str(broken))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "True False"
+    assert "sb3-anq could not register ANQ with the RL Zoo" in result.stderr
+    assert "simulated broken install" in result.stderr
+
+
+# ---------------------------------------------------------------------------------------- the files
+def test_search_space_caps_train_freq_by_budget_and_builds_anq():
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    for budget in (2_000, 100_000, 10_000_000):
+        trial = study.ask()
+        trial.set_user_attr("n_timesteps", budget)
+        params = sample_anq_params(trial, n_actions=1, n_envs=1, additional_args={})
+        assert 500 <= params["train_freq"] <= max(500, min(40_000, budget // 4))
+        assert 0.9 <= params["gamma"] < 1.0
+        assert convert_anq_params(trial.params) == params  # what --trial-id reloads
+        model = ANQ("MlpPolicy", "Pendulum-v1", buffer_size=1_000, batch_size=64, **params)
+        assert model.policy.embedding_dim == params["policy_kwargs"]["embedding_dim"]
+        assert model.n_neighbors == params["n_neighbors"] and model.ef_search == params["ef_search"]
+        study.tell(trial, 0.0)
+
+
+ZOO_KEYS = {"n_timesteps", "policy", "env_wrapper", "normalize", "n_envs", "noise_type", "frame_stack",
+            "callback", "vec_env_wrapper", "monitor_kwargs", "env_kwargs"}
+TASKS = ["Hopper", "Walker2d", "HalfCheetah", "Ant", "Swimmer", "InvertedPendulum", "InvertedDoublePendulum",
+         "Reacher", "Humanoid"]
+
+
+def test_hyperparams_file():
+    entries = yaml.safe_load(hyperparams_path().read_text())
+    expected = {f"{task}-v{version}" for task in TASKS for version in (4, 5)} | {"Pendulum-v1",
+                                                                                 "MountainCarContinuous-v0"}
+    assert expected <= set(entries)
+    anq_arguments = set(inspect.signature(ANQ).parameters)
+    for env_id, entry in entries.items():
+        assert {"n_timesteps", "policy"} <= set(entry), env_id
+        unknown = set(entry) - anq_arguments - ZOO_KEYS
+        assert not unknown, f"{env_id}: not ANQ arguments: {unknown}"
+    # The paper's four tasks use the paper's settings, which are the ANQ defaults.
+    defaults = {name: p.default for name, p in inspect.signature(ANQ).parameters.items()}
+    for task in ("Hopper", "Walker2d", "HalfCheetah", "Ant"):
+        for version in (4, 5):
+            entry = entries[f"{task}-v{version}"]
+            for name in ("learning_rate", "batch_size", "buffer_size", "hnsw_m", "ef_search", "train_freq",
+                         "n_neighbors"):
+                assert entry.get(name, defaults[name]) == defaults[name], (task, name)
+            assert entry["n_timesteps"] == 1e7  # the paper's budget
+
+
+def test_hyperparams_file_is_in_the_installed_package_or_the_source_tree():
+    path = hyperparams_path()
+    package = pathlib.Path(__import__("sb3_anq").__file__).resolve().parent
+    assert path in (package / "zoo" / "hyperparams" / "anq.yml", package.parent / "hyperparams" / "anq.yml")
+
+
+def test_fast_offscreen_rendering_wrapper():
+    import gymnasium as gym
+
+    from sb3_anq.zoo.wrappers import FastOffscreenRendering
+
+    offscreen = FastOffscreenRendering(gym.make("InvertedPendulum-v4", render_mode="rgb_array"))
+    quality = offscreen.unwrapped.model.vis.quality
+    assert (quality.shadowsize, quality.offsamples) == (1024, 0)
+    training = FastOffscreenRendering(gym.make("InvertedPendulum-v4"))
+    default = gym.make("InvertedPendulum-v4").unwrapped.model.vis.quality
+    assert training.unwrapped.model.vis.quality.shadowsize == default.shadowsize
+    FastOffscreenRendering(gym.make("Pendulum-v1", render_mode="rgb_array"))  # not MuJoCo: passed through
