@@ -25,11 +25,13 @@ from stable_baselines3.common.monitor import Monitor
 from sb3_anq import ANQ
 
 # Small-scale presets: learning phases far more often than the paper's every-40,000 steps, so that a
-# 100k-step budget holds many of them, and the encoder's inputs standardised (InvertedPendulum-v4
-# seed 0: 754 at 40k steps with it, 142 without). Everything else is the paper's setting.
+# 100k-step budget holds many of them. Everything else is the paper's setting. (Standardising the
+# encoder's inputs, normalize_observations=True, learnt faster early on InvertedPendulum-v4 seed 0,
+# 754 against 142 at 40k steps, but never reached 950 by 100k where the plain setting reached 1000
+# at 70k; it is left out.)
 PRESETS: dict[str, dict[str, Any]] = {
     "small": dict(buffer_size=100_000, train_freq=2_000, gradient_steps=50, batch_size=512, n_neighbors=10,
-                  noise_std=0.1, gamma=0.99, normalize_observations=True),
+                  noise_std=0.1, gamma=0.99),
     "paper": dict(),  # the class defaults are the paper's settings
 }
 

@@ -188,3 +188,12 @@ def test_predict_rejects_wrong_shape():
         model.predict(np.zeros(4, np.float32))
     with pytest.raises(ValueError, match="tuple"):
         model.predict((np.zeros(3, np.float32), {}))
+
+
+def test_save_and_load_replay_buffer_relinks_policy(tmp_path):
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model.learn(1_000)
+    model.save_replay_buffer(tmp_path / "memory.pkl")
+    fresh = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    fresh.load_replay_buffer(tmp_path / "memory.pkl")
+    assert fresh.policy.memory is fresh.memory and len(fresh.memory) == 1_000 and fresh.memory.is_indexed

@@ -258,6 +258,11 @@ class ANQ(OffPolicyAlgorithm):
         self.policy.n_neighbors = int(self.n_neighbors)
         self.policy.action_noise = self.action_noise
 
+    def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer`` (a pickled memory), then the policy searches the loaded memory."""
+        super().load_replay_buffer(path, truncate_last_traj)
+        self._attach_memory()
+
     @property
     def memory(self) -> ANQMemory:
         """The key-value memory (the same object as ``replay_buffer``)."""
