@@ -45,19 +45,38 @@ def raw_env_steps_per_second(env_id: str, n_steps: int, seed: int = 0) -> float:
     return n_steps / (time.perf_counter() - tic)
 
 
-def fill_memory(model: ANQ, env_id: str, n_rows: int, seed: int = 0) -> None:
-    """Append ``n_rows`` random-action transitions of ``env_id`` to the model's memory."""
+_TRANSITIONS: dict[tuple[str, int], dict[str, np.ndarray]] = {}
+
+
+def random_transitions(env_id: str, n_rows: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``n_rows`` transitions of ``env_id`` under uniform random actions (collected once per process)."""
+    cached = next((t for (env, n), t in _TRANSITIONS.items() if env == env_id and n >= n_rows), None)
+    if cached is not None:
+        return {name: column[:n_rows] for name, column in cached.items()}
     env = gym.make(env_id)
     obs, _ = env.reset(seed=seed)
     env.action_space.seed(seed)
-    memory = model.memory
+    columns: dict[str, list] = {name: [] for name in ("obs", "next_obs", "action", "reward", "terminated", "truncated")}
     for _ in range(n_rows):
         action = env.action_space.sample()
         next_obs, reward, terminated, truncated, _ = env.step(action)
-        memory.append(obs[None], next_obs[None], model.policy.scale_action(action)[None], [reward], [terminated], [truncated])
+        for name, value in zip(columns, (obs, next_obs, action, reward, terminated, truncated)):
+            columns[name].append(value)
         obs = next_obs
         if terminated or truncated:
             obs, _ = env.reset()
+    _TRANSITIONS[(env_id, n_rows)] = {name: np.asarray(values) for name, values in columns.items()}
+    return _TRANSITIONS[(env_id, n_rows)]
+
+
+def fill_memory(model: ANQ, env_id: str, n_rows: int, seed: int = 0) -> None:
+    """Append ``n_rows`` random-action transitions of ``env_id`` to the model's memory."""
+    t = random_transitions(env_id, n_rows, seed)
+    scaled = model.policy.scale_action(t["action"]).astype(np.float32)
+    append = model.memory.append
+    for i in range(n_rows):
+        append(t["obs"][i : i + 1], t["next_obs"][i : i + 1], scaled[i : i + 1], t["reward"][i : i + 1],
+               t["terminated"][i : i + 1], t["truncated"][i : i + 1])
 
 
 def timed_learn(model, n_steps: int) -> float:
@@ -148,6 +167,7 @@ def main() -> None:
     print("| what | steps/s | ratio to raw env |\n|---|---:|---:|")
     raw = raw_env_steps_per_second(args.env, args.collect_steps)
     anq = ANQ("MlpPolicy", args.env, buffer_size=collect_rows + args.collect_steps, train_freq=10**9, gradient_steps=0, seed=0)
+    anq.set_logger(_quiet_logger())
     fill_memory(anq, args.env, collect_rows)
     anq.train(gradient_steps=0, batch_size=anq.batch_size)  # index the memory
     anq_speed = timed_learn(anq, args.collect_steps)
