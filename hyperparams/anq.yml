@@ -64,9 +64,10 @@ Reacher-v5: *mujoco
 Humanoid-v4: *paper
 Humanoid-v5: *paper
 
-# Small-scale preset.
+# Small-scale preset (benchmarks/learning.py's "small"; measured in the README's Results:
+# InvertedPendulum-v4 reached >= 950 within 100k steps on 2 of 3 seeds).
 InvertedPendulum-v4: &small-mujoco
-  n_timesteps: !!float 3e4
+  n_timesteps: !!float 1e5
   policy: 'MlpPolicy'
   buffer_size: 100000
   train_freq: 2000
