@@ -65,7 +65,7 @@ Humanoid-v4: *paper
 Humanoid-v5: *paper
 
 # Small-scale preset (benchmarks/learning.py's "small"; measured in the README's Results:
-# InvertedPendulum-v4 reached >= 950 within 100k steps on 2 of 3 seeds).
+# InvertedPendulum-v4 reached >= 950 within 100k steps on 1 of 3 seeds, best returns 902, 680, 1000).
 InvertedPendulum-v4: &small-mujoco
   n_timesteps: !!float 1e5
   policy: 'MlpPolicy'
