@@ -1,0 +1,436 @@
+"""ANQ against the RL Zoo's algorithms, side by side: every job through ``rl_zoo3.train``.
+
+    python -m benchmarks.compare --envs Hopper-v4 HalfCheetah-v4 --algos ppo trpo anq sac \\
+        --n-timesteps 200000 --seeds 0 1 2 --match-wall-clock sac=anq
+
+For every (env, algo, seed) this runs ``python -m rl_zoo3.train --algo ALGO --env ENV -n N --seed S
+--eval-freq F --eval-episodes 10 --n-eval-envs 1`` with the algorithm's own zoo hyperparameters (the
+zoo's file; its ``default`` entry where the env has none, which the table says), through
+``benchmarks.zoo_job``, which adds only wall-clock bookkeeping (training time excluding
+evaluation) and the optional time budget. Same evaluation protocol for every algorithm: the zoo's
+``EvalCallback`` on a separate eval env, deterministic actions.
+
+Scheduling: up to ``--jobs`` jobs at once (default: the number of cores), each with one thread. A
+job that fails is reported (its log is kept) and the others go on. Finished jobs are recorded in
+``<runs>/<env>/<algo>/seed<S>/done.json`` with the settings they ran with: running the same command
+again skips them, so a sweep that was interrupted resumes where it stopped (a job that was
+interrupted is moved aside and run again; a job whose settings changed is moved aside and rerun).
+
+Equal wall-clock: ``--time-budget SECONDS`` gives every algorithm the same training wall-clock
+(``--n-timesteps`` stays the cap); ``--match-wall-clock sac=anq`` gives each SAC job the training
+wall-clock that ANQ took on the same env and seed (SAC jobs then wait for those ANQ jobs).
+
+Writes per env, under ``--out``: ``<env>/evaluations.csv`` (every evaluation: algo, seed, timestep,
+training seconds, mean and std return), ``<env>/summary.md`` (the table) and
+``<env>/curves_steps.png`` / ``<env>/curves_wallclock.png`` (mean over seeds, shaded +- std).
+``--report-only`` rebuilds those from the runs without training. ``--variant anq-tf5k=anq`` with
+``--hyperparams anq-tf5k:train_freq:5000`` runs a second configuration of one zoo algo under its
+own label (an ablation column).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.published import published
+
+
+@dataclass
+class Job:
+    env: str
+    algo: str
+    seed: int
+    run_dir: Path
+    settings: dict
+    zoo_algo: str = ""  # the zoo's --algo; differs from ``algo`` (the label) for a --variant
+    wait_for: "Job | None" = None  # equal wall-clock: the job whose training time is this one's budget
+    status: str = "pending"  # pending, running, done, failed, skipped
+    message: str = ""
+    process: "subprocess.Popen | None" = field(default=None, repr=False)
+    started: float = 0.0
+
+    @property
+    def name(self) -> str:
+        return f"{self.algo} {self.env} seed {self.seed}"
+
+    @property
+    def timing_file(self) -> Path:
+        return self.run_dir / "timing.csv"
+
+    @property
+    def done_file(self) -> Path:
+        return self.run_dir / "done.json"
+
+
+def zoo_hyperparams_entry(algo: str, env: str) -> str:
+    """Which entry of the zoo's hyperparameter file the zoo will use: the env's own or ``default``."""
+    import yaml
+
+    if algo == "anq":
+        from sb3_anq.zoo import hyperparams_path
+
+        path = Path(hyperparams_path())
+    else:
+        import rl_zoo3
+
+        path = Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml"
+    if not path.exists():
+        return "?"
+    entries = yaml.safe_load(path.read_text())
+    return "own entry" if env in entries else ("default" if "default" in entries else "missing")
+
+
+def parse_params(values: list[str]) -> dict[str, list[str]]:
+    """``anq:train_freq:2000`` -> {"anq": ["train_freq:2000"]}: extra zoo ``-params`` per algo."""
+    params: dict[str, list[str]] = {}
+    for value in values:
+        algo, sep, rest = value.partition(":")
+        if not sep or ":" not in rest:
+            raise SystemExit(f"--hyperparams expects ALGO:KEY:VALUE (e.g. anq:train_freq:2000), got {value!r}")
+        params.setdefault(algo, []).append(rest)
+    return params
+
+
+def parse_variants(values: list[str], algos: list[str]) -> dict[str, str]:
+    """``anq-tf5k=anq`` -> {"anq-tf5k": "anq"}: a label for the same zoo algo with other -params."""
+    variants: dict[str, str] = {}
+    for value in values:
+        label, sep, algo = value.partition("=")
+        if not sep or not label or not algo or label == algo:
+            raise SystemExit(f"--variant expects LABEL=ALGO (e.g. anq-tf5k=anq), got {value!r}")
+        if label not in algos:
+            raise SystemExit(f"--variant {value!r}: add {label!r} to --algos to run it")
+        variants[label] = algo
+    return variants
+
+
+def build_jobs(args: argparse.Namespace) -> list[Job]:
+    extra = parse_params(args.hyperparams)
+    variants = parse_variants(args.variant, args.algos)
+    matches: dict[str, str] = {}
+    for value in args.match_wall_clock:
+        algo, sep, ref = value.partition("=")
+        if not sep or algo not in args.algos or ref not in args.algos or algo == ref:
+            raise SystemExit(f"--match-wall-clock expects ALGO=REF with both in --algos, got {value!r}")
+        matches[algo] = ref
+    for algo in extra:
+        if algo not in args.algos:
+            raise SystemExit(f"--hyperparams names {algo!r}, which is not in --algos {args.algos}")
+    jobs: dict[tuple[str, str, int], Job] = {}
+    for algo in args.algos:
+        for env in args.envs:
+            for seed in args.seeds:
+                settings = {
+                    "n_timesteps": args.n_timesteps,
+                    "eval_freq": args.eval_freq,
+                    "eval_episodes": args.eval_episodes,
+                    "params": extra.get(algo, []),
+                    "time_budget": args.time_budget,
+                    "match_wall_clock": matches.get(algo),
+                }
+                if algo in variants:
+                    settings["zoo_algo"] = variants[algo]
+                jobs[(algo, env, seed)] = Job(env, algo, seed, args.runs / env / algo / f"seed{seed}", settings,
+                                              zoo_algo=variants.get(algo, algo))
+    for (algo, env, seed), job in jobs.items():
+        if algo in matches:
+            job.wait_for = jobs[(matches[algo], env, seed)]
+            # the budget comes from the reference run: if that one is rerun with other settings, so is this
+            job.settings["match_wall_clock"] = {"algo": matches[algo], "settings": job.wait_for.settings}
+    return list(jobs.values())
+
+
+def move_aside(path: Path, why: str) -> None:
+    target = path.with_name(f"{path.name}.{why}-{time.strftime('%Y%m%d-%H%M%S')}")
+    shutil.move(str(path), str(target))
+    print(f"  moved {path} to {target.name} ({why})", flush=True)
+
+
+def check_done(job: Job) -> bool:
+    """True if this job already finished with the same settings (resume); moves stale runs aside."""
+    if not job.run_dir.exists():
+        return False
+    if job.done_file.exists():
+        done = json.loads(job.done_file.read_text())
+        if done.get("settings") == job.settings:
+            job.status = "done"
+            return True
+        move_aside(job.run_dir, "other-settings")
+    else:
+        move_aside(job.run_dir, "interrupted")
+    return False
+
+
+def job_command(job: Job, time_budget: float | None, threads: int) -> list[str]:
+    cmd = [sys.executable, "-m", "benchmarks.zoo_job", "--timing-file", str(job.timing_file)]
+    if time_budget is not None:
+        cmd += ["--time-budget", f"{time_budget:.3f}"]
+    cmd += ["--", "--algo", job.zoo_algo or job.algo, "--env", job.env, "-n", str(job.settings["n_timesteps"]),
+            "--seed", str(job.seed), "--eval-freq", str(job.settings["eval_freq"]),
+            "--eval-episodes", str(job.settings["eval_episodes"]), "--n-eval-envs", "1",
+            "--num-threads", str(threads), "-f", str(job.run_dir / "logs"), "--log-interval", "-1"]
+    if job.settings["params"]:
+        cmd += ["-params", *job.settings["params"]]
+    return cmd
+
+
+def start(job: Job, threads: int) -> None:
+    budget = job.settings["time_budget"]
+    if job.wait_for is not None:
+        ref = json.loads((job.wait_for.run_dir / "timing.json").read_text())
+        budget = ref["train_seconds"] if budget is None else min(budget, ref["train_seconds"])
+    job.run_dir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH")]))
+    log = open(job.run_dir / "output.log", "w")
+    job.settings_budget = budget  # type: ignore[attr-defined]
+    job.process = subprocess.Popen(job_command(job, budget, threads), stdout=log, stderr=subprocess.STDOUT, env=env)
+    job.status = "running"
+    job.started = time.time()
+    note = f" (wall-clock budget {budget:.0f} s)" if budget is not None else ""
+    print(f"[{time.strftime('%H:%M:%S')}] start {job.name}{note}", flush=True)
+
+
+def finish(job: Job) -> None:
+    rc = job.process.returncode
+    took = time.time() - job.started
+    summary_file = job.run_dir / "timing.json"
+    if rc == 0 and summary_file.exists():
+        summary = json.loads(summary_file.read_text())
+        record = {"settings": job.settings, "summary": summary, "wall_seconds": round(took, 1),
+                  "time_budget_used": getattr(job, "settings_budget", None)}
+        job.done_file.write_text(json.dumps(record, indent=1))
+        job.status = "done"
+        print(f"[{time.strftime('%H:%M:%S')}] done  {job.name}: {summary['timesteps']} steps, "
+              f"{summary['train_seconds']:.0f} s training, {took:.0f} s in all", flush=True)
+    else:
+        tail = (job.run_dir / "output.log").read_text(errors="replace").strip().splitlines()[-5:]
+        job.status = "failed"
+        job.message = f"exit code {rc}" + (f": {tail[-1]}" if tail else "")
+        print(f"[{time.strftime('%H:%M:%S')}] FAILED {job.name} ({job.message}); log: {job.run_dir / 'output.log'}",
+              flush=True)
+
+
+def run_all(jobs: list[Job], n_parallel: int, threads: int) -> None:
+    pending = [job for job in jobs if not check_done(job)]
+    print(f"{len(jobs) - len(pending)} of {len(jobs)} jobs already done; running {len(pending)}, "
+          f"{n_parallel} at a time", flush=True)
+    running: list[Job] = []
+    try:
+        while pending or running:
+            for job in list(running):
+                if job.process.poll() is not None:
+                    running.remove(job)
+                    finish(job)
+            for job in list(pending):
+                if job.wait_for is not None and job.wait_for.status in ("failed", "skipped"):
+                    pending.remove(job)
+                    job.status = "skipped"
+                    job.message = f"needs {job.wait_for.name}, which failed"
+                    print(f"skip {job.name}: {job.message}", flush=True)
+            ready = [job for job in pending if job.wait_for is None or job.wait_for.status == "done"]
+            while ready and len(running) < n_parallel:
+                job = ready.pop(0)
+                pending.remove(job)
+                start(job, threads)
+                running.append(job)
+            if not ready and not running and pending:
+                raise RuntimeError(f"no job can start: {[j.name for j in pending]}")
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        for job in running:
+            job.process.terminate()
+        raise
+
+
+# ---------------------------------------------------------------- report
+
+
+def load_evaluations(jobs: list[Job]) -> list[dict]:
+    rows = []
+    for job in jobs:
+        if job.status != "done" or not job.timing_file.exists():
+            continue
+        with open(job.timing_file) as f:
+            for row in csv.DictReader(f):
+                rows.append({"env": job.env, "algo": job.algo, "seed": job.seed,
+                             "timestep": int(row["timestep"]), "train_seconds": float(row["train_seconds"]),
+                             "mean_return": float(row["mean_return"]), "std_return": float(row["std_return"]),
+                             "n_episodes": int(row["n_episodes"])})
+    return rows
+
+
+def per_seed_curves(rows: list[dict], env: str, algo: str) -> list[list[dict]]:
+    seeds = sorted({r["seed"] for r in rows if r["env"] == env and r["algo"] == algo})
+    return [sorted((r for r in rows if r["env"] == env and r["algo"] == algo and r["seed"] == s),
+                   key=lambda r: r["timestep"]) for s in seeds]
+
+
+def fmt(values: list[float], digits: int = 0) -> str:
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+
+
+def value_at(curve: list[dict], timestep: int) -> float | None:
+    """Return of the last evaluation at or before ``timestep``."""
+    before = [r for r in curve if r["timestep"] <= timestep]
+    return before[-1]["mean_return"] if before else None
+
+
+def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict], n_timesteps: int,
+                  fraction: float, variants: dict[str, str], params: dict[str, list[str]]) -> str:
+    at = int(n_timesteps * fraction)
+
+    def params_text(algo: str) -> str:
+        return "".join(f", {p}" for p in params.get(algo, []))
+
+    lines = [
+        f"| algo | zoo hyperparameters | seeds done | env steps | final return | return at {at // 1000}k steps "
+        f"| best return | training wall-clock s | env steps/s | published (RL Zoo) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for algo in algos:
+        algo_jobs = [j for j in jobs if j.env == env and j.algo == algo]
+        done = [j for j in algo_jobs if j.status == "done"]
+        summaries = [json.loads(j.done_file.read_text())["summary"] for j in done]
+        curves = [c for c in per_seed_curves(rows, env, algo) if c]
+        finals = [c[-1]["mean_return"] for c in curves]
+        at_fraction = [v for v in (value_at(c, at) for c in curves if c[-1]["timestep"] >= at) if v is not None]
+        best = [max(r["mean_return"] for r in c) for c in curves]
+        steps = [s["timesteps"] for s in summaries]
+        seconds = [s["train_seconds"] for s in summaries]
+        speed = [s["timesteps"] / s["train_seconds"] for s in summaries if s["train_seconds"] > 0]
+        budget = ""
+        if any(s.get("stopped_by_budget") for s in summaries):
+            budget = " (time budget)"
+        failed = [j for j in algo_jobs if j.status in ("failed", "skipped")]
+        seeds_text = f"{len(done)}/{len(algo_jobs)}" + (f" ({len(failed)} failed)" if failed else "")
+        lines.append(
+            f"| {algo} | {zoo_hyperparams_entry(variants.get(algo, algo), env)}{params_text(algo)} | {seeds_text} | {fmt(steps)}{budget} | {fmt(finals)} "
+            f"| {fmt(at_fraction)} | {fmt(best)} | {fmt(seconds)} | {fmt(speed)} | {published(env, algo)} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_curves(env: str, algos: list[str], rows: list[dict], out_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for x_key, x_label, file_name in (("timestep", "env steps", "curves_steps.png"),
+                                      ("train_seconds", "training wall-clock (s, evaluation excluded)",
+                                       "curves_wallclock.png")):
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        for algo in algos:
+            curves = [c for c in per_seed_curves(rows, env, algo) if c]
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)  # evaluations that every seed has, by index
+            x = np.array([[c[i][x_key] for i in range(n)] for c in curves]).mean(axis=0)
+            y = np.array([[c[i]["mean_return"] for i in range(n)] for c in curves])
+            mean, std = y.mean(axis=0), y.std(axis=0)
+            ax.plot(x, mean, label=f"{algo} ({len(curves)} seeds)")
+            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+        ax.set_xlabel(x_label)
+        ax.set_ylabel("eval return (10 deterministic episodes)")
+        ax.set_title(env)
+        if x_key == "train_seconds":
+            ax.set_xscale("symlog", linthresh=10)
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out_dir / file_name, dpi=110)
+        plt.close(fig)
+
+
+def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
+    for job in jobs:
+        if job.status == "pending" and job.done_file.exists():
+            job.status = "done"
+    rows = load_evaluations(jobs)
+    for env in args.envs:
+        out_dir = args.out / env
+        out_dir.mkdir(parents=True, exist_ok=True)
+        env_rows = [r for r in rows if r["env"] == env]
+        with open(out_dir / "evaluations.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["algo", "seed", "timestep", "train_seconds", "mean_return",
+                                                   "std_return", "n_episodes"])
+            writer.writeheader()
+            for r in sorted(env_rows, key=lambda r: (r["algo"], r["seed"], r["timestep"])):
+                writer.writerow({k: r[k] for k in writer.fieldnames})
+        table = summary_table(env, args.algos, jobs, rows, args.n_timesteps, args.fraction,
+                              parse_variants(args.variant, args.algos), parse_params(args.hyperparams))
+        failures = [f"- {j.name}: {j.status}, {j.message}" for j in jobs if j.env == env and j.status in
+                    ("failed", "skipped")]
+        header = (f"## {env}\n\nBudget {args.n_timesteps} env steps"
+                  + (f", wall-clock budget {args.time_budget:.0f} s" if args.time_budget else "")
+                  + "".join(f", {m} at {r}'s wall-clock (same env and seed)" for m, r in
+                            (v.split("=") for v in args.match_wall_clock))
+                  + f"; evaluation every {args.eval_freq} steps, {args.eval_episodes} deterministic episodes on a "
+                  f"separate env; returns are mean ± std over seeds of each seed's evaluation mean. "
+                  f"Wall-clock excludes evaluation. Published column: RL Zoo benchmark, one run, not measured here.\n")
+        extra = "\n\nFailed or skipped jobs:\n" + "\n".join(failures) if failures else ""
+        (out_dir / "summary.md").write_text(header + "\n" + table + extra + "\n")
+        plot_curves(env, args.algos, env_rows, out_dir)
+        print(f"\n{header}\n{table}{extra}\n(wrote {out_dir}/evaluations.csv, summary.md, curves_*.png)")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.compare", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", nargs="+", required=True)
+    parser.add_argument("--algos", nargs="+", default=["anq", "ppo", "trpo", "sac"],
+                        help="run in this order (any zoo algo; anq is sb3-anq's)")
+    parser.add_argument("--n-timesteps", type=int, default=200_000, help="env steps per job (the cap under a time budget)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--eval-freq", type=int, default=20_000)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--time-budget", type=float, default=None, help="same training wall-clock (s) for every algo")
+    parser.add_argument("--match-wall-clock", nargs="*", default=[], metavar="ALGO=REF",
+                        help="give ALGO the training wall-clock REF took on the same env and seed")
+    parser.add_argument("--hyperparams", nargs="*", default=[], metavar="ALGO:KEY:VALUE",
+                        help="extra zoo -params for one algo, e.g. anq:train_freq:2000")
+    parser.add_argument("--variant", nargs="*", default=[], metavar="LABEL=ALGO",
+                        help="LABEL in --algos runs zoo algo ALGO (with its own --hyperparams), e.g. anq-tf5k=anq")
+    parser.add_argument("--fraction", type=float, default=0.5, help="the table also gives the return at this fraction of the budget")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="jobs at once (default: number of cores)")
+    parser.add_argument("--threads", type=int, default=1, help="threads per job")
+    parser.add_argument("--runs", type=Path, default=Path("logs/compare"), help="where the zoo runs go")
+    parser.add_argument("--out", type=Path, default=Path("results/compare"), help="where tables, CSVs and plots go")
+    parser.add_argument("--report-only", action="store_true", help="only rebuild the tables and plots")
+    args = parser.parse_args(argv)
+    if args.n_timesteps <= 0 or args.eval_freq <= 0 or args.eval_episodes <= 0 or args.jobs <= 0:
+        raise SystemExit("--n-timesteps, --eval-freq, --eval-episodes and --jobs must be positive")
+    if not 0 < args.fraction <= 1:
+        raise SystemExit(f"--fraction must be in (0, 1], got {args.fraction}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    jobs = build_jobs(args)
+    if not args.report_only:
+        run_all(jobs, args.jobs, args.threads)
+    write_report(args, jobs)
+    failed = [j for j in jobs if j.status in ("failed", "skipped")]
+    if failed:
+        print(f"\n{len(failed)} job(s) failed or were skipped: " + "; ".join(f"{j.name} ({j.message})" for j in failed))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,125 @@
+"""The comparison harness (benchmarks.compare / benchmarks.zoo_job): scheduling, resume, failures, report."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks import compare
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def args_for(tmp_path: Path, *extra: str):
+    parser_args = ["--envs", "Pendulum-v1", "--algos", "anq", "sac", "--n-timesteps", "600", "--seeds", "0",
+                   "--eval-freq", "300", "--eval-episodes", "2", "--runs", str(tmp_path / "runs"),
+                   "--out", str(tmp_path / "out"), *extra]
+    return parser_args
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(SystemExit, match="ALGO:KEY:VALUE"):
+        compare.parse_params(["anq:train_freq"])
+    with pytest.raises(SystemExit, match="ALGO=REF"):
+        compare.main(["--envs", "Pendulum-v1", "--algos", "sac", "--match-wall-clock", "sac=anq", "--report-only"])
+    with pytest.raises(SystemExit, match="not in --algos"):
+        compare.main(["--envs", "Pendulum-v1", "--algos", "sac", "--hyperparams", "anq:gamma:0.9", "--report-only"])
+
+
+def test_variant_runs_the_same_zoo_algo_under_its_own_label(tmp_path):
+    args = _parse(args_for(tmp_path, "--algos", "anq", "anq-tf5k", "--variant", "anq-tf5k=anq",
+                           "--hyperparams", "anq-tf5k:train_freq:5000"))
+    jobs = {j.algo: j for j in compare.build_jobs(args)}
+    cmd = compare.job_command(jobs["anq-tf5k"], None, 1)
+    assert cmd[cmd.index("--algo") + 1] == "anq" and cmd[-2:] == ["-params", "train_freq:5000"]
+    assert jobs["anq-tf5k"].run_dir.parent.name == "anq-tf5k"
+    assert "-params" not in compare.job_command(jobs["anq"], None, 1)
+    with pytest.raises(SystemExit, match="add 'x' to --algos"):
+        compare.parse_variants(["x=anq"], ["anq"])
+
+
+def write_fake_run(job: compare.Job, returns: list[float], seconds: list[float], timesteps: list[int]) -> None:
+    job.run_dir.mkdir(parents=True)
+    with open(job.timing_file, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["timestep", "train_seconds", "eval_seconds", "mean_return", "std_return", "n_episodes"])
+        for t, s, r in zip(timesteps, seconds, returns):
+            writer.writerow([t, s, 0.1, r, 1.0, 2])
+    summary = {"timesteps": timesteps[-1], "train_seconds": seconds[-1], "eval_seconds": 0.2,
+               "time_budget": None, "stopped_by_budget": False}
+    (job.run_dir / "timing.json").write_text(json.dumps(summary))
+    job.done_file.write_text(json.dumps({"settings": job.settings, "summary": summary}))
+
+
+def test_resume_skips_done_jobs_and_moves_stale_ones_aside(tmp_path):
+    parser_args = args_for(tmp_path, "--seeds", "0", "1", "--match-wall-clock", "sac=anq")
+    args = _parse(parser_args)
+    jobs = compare.build_jobs(args)
+    by_name = {(j.algo, j.seed): j for j in jobs}
+    assert by_name[("sac", 0)].wait_for is by_name[("anq", 0)]
+    write_fake_run(by_name[("anq", 0)], [-1500, -900], [1.0, 2.0], [300, 600])
+    by_name[("anq", 1)].run_dir.mkdir(parents=True)  # an interrupted job: no done.json
+    assert compare.check_done(by_name[("anq", 0)])
+    assert not compare.check_done(by_name[("anq", 1)])
+    assert not by_name[("anq", 1)].run_dir.exists()
+    assert len(list(by_name[("anq", 1)].run_dir.parent.glob("seed1.interrupted-*"))) == 1
+
+    # Other settings for anq: its finished run is moved aside (kept, not deleted), and the sac job
+    # that takes its budget from it changes its settings too.
+    args2 = _parse(parser_args + ["--hyperparams", "anq:gamma:0.9"])
+    jobs2 = {(j.algo, j.seed): j for j in compare.build_jobs(args2)}
+    assert jobs2[("sac", 0)].settings != by_name[("sac", 0)].settings
+    assert not compare.check_done(jobs2[("anq", 0)])
+    assert len(list(jobs2[("anq", 0)].run_dir.parent.glob("seed0.other-settings-*"))) == 1
+
+
+def test_report_from_runs(tmp_path):
+    args = _parse(args_for(tmp_path, "--seeds", "0", "1"))
+    jobs = compare.build_jobs(args)
+    for job in jobs:
+        write_fake_run(job, [-1500 + 100 * job.seed, -900 + 100 * job.seed], [1.0, 2.0], [300, 600])
+    compare.write_report(args, jobs)
+    out = tmp_path / "out" / "Pendulum-v1"
+    rows = list(csv.DictReader(open(out / "evaluations.csv")))
+    assert len(rows) == 8 and {r["algo"] for r in rows} == {"anq", "sac"}
+    table = (out / "summary.md").read_text()
+    anq_line = next(line for line in table.splitlines() if line.startswith("| anq"))
+    assert "-850 ± 50" in anq_line  # final returns -900 and -800
+    assert "300 ± 0" in anq_line  # env steps per second: 600 steps in 2 s
+    sac_line = next(line for line in table.splitlines() if line.startswith("| sac"))
+    assert "-157 (20k, v1)" in sac_line  # the published reference column
+    assert (out / "curves_steps.png").stat().st_size > 1000
+    assert (out / "curves_wallclock.png").stat().st_size > 1000
+
+
+def test_sweep_through_the_zoo_with_a_failure_and_equal_wall_clock(tmp_path):
+    """Real jobs through rl_zoo3.train: anq trains, sac gets anq's wall-clock, a broken ppo job fails alone."""
+    cmd = [sys.executable, "-m", "benchmarks.compare", *args_for(tmp_path), "--algos", "anq", "sac", "ppo",
+           "--match-wall-clock", "sac=anq", "--hyperparams", "anq:train_freq:300", "anq:gradient_steps:2",
+           "ppo:no_such_param:1", "--jobs", "2"]
+    result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "FAILED ppo Pendulum-v1 seed 0" in result.stdout
+    assert "no_such_param" in result.stdout
+    run = tmp_path / "runs" / "Pendulum-v1"
+    anq = json.loads((run / "anq" / "seed0" / "done.json").read_text())["summary"]
+    sac = json.loads((run / "sac" / "seed0" / "done.json").read_text())["summary"]
+    assert anq["timesteps"] == 600 and not anq["stopped_by_budget"]
+    assert sac["stopped_by_budget"] and sac["time_budget"] == pytest.approx(anq["train_seconds"], abs=1e-3)
+    assert sac["train_seconds"] >= anq["train_seconds"]
+    timing = list(csv.DictReader(open(run / "anq" / "seed0" / "timing.csv")))
+    assert [int(r["timestep"]) for r in timing] == [300, 600]
+    table = (tmp_path / "out" / "Pendulum-v1" / "summary.md").read_text()
+    assert "ppo Pendulum-v1 seed 0: failed" in table
+    # Running it again resumes: nothing left to do but the failed job.
+    again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert "2 of 3 jobs already done" in again.stdout
+
+
+def _parse(argv: list[str]):
+    return compare.parse_args(argv)
