@@ -326,7 +326,7 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
     return "\n".join(lines)
 
 
-def plot_curves(env: str, algos: list[str], rows: list[dict], out_dir: Path) -> None:
+def plot_curves(env: str, algos: list[str], rows: list[dict], out_dir: Path, n_episodes: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -344,10 +344,10 @@ def plot_curves(env: str, algos: list[str], rows: list[dict], out_dir: Path) -> 
             x = np.array([[c[i][x_key] for i in range(n)] for c in curves]).mean(axis=0)
             y = np.array([[c[i]["mean_return"] for i in range(n)] for c in curves])
             mean, std = y.mean(axis=0), y.std(axis=0)
-            ax.plot(x, mean, label=f"{algo} ({len(curves)} seeds)")
+            ax.plot(x, mean, marker="o", markersize=3, label=f"{algo} ({len(curves)} seeds)")
             ax.fill_between(x, mean - std, mean + std, alpha=0.2)
         ax.set_xlabel(x_label)
-        ax.set_ylabel("eval return (10 deterministic episodes)")
+        ax.set_ylabel(f"eval return (mean of {n_episodes} deterministic episodes)")
         ax.set_title(env)
         if x_key == "train_seconds":
             ax.set_xscale("symlog", linthresh=10)
@@ -386,7 +386,7 @@ def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
                   f"Wall-clock excludes evaluation. Published column: RL Zoo benchmark, one run, not measured here.\n")
         extra = "\n\nFailed or skipped jobs:\n" + "\n".join(failures) if failures else ""
         (out_dir / "summary.md").write_text(header + "\n" + table + extra + "\n")
-        plot_curves(env, args.algos, env_rows, out_dir)
+        plot_curves(env, args.algos, env_rows, out_dir, args.eval_episodes)
         print(f"\n{header}\n{table}{extra}\n(wrote {out_dir}/evaluations.csv, summary.md, curves_*.png)")
 
 
