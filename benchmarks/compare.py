@@ -300,8 +300,8 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
 
     lines = [
         f"| algo | zoo hyperparameters | seeds done | env steps | final return | return at {at // 1000}k steps "
-        f"| best return | training wall-clock s | env steps/s | published (RL Zoo) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| best return | training wall-clock s | env steps/s | peak RSS MiB | published (RL Zoo) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for algo in algos:
         algo_jobs = [j for j in jobs if j.env == env and j.algo == algo]
@@ -314,6 +314,7 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
         steps = [s["timesteps"] for s in summaries]
         seconds = [s["train_seconds"] for s in summaries]
         speed = [s["timesteps"] / s["train_seconds"] for s in summaries if s["train_seconds"] > 0]
+        rss = [s["peak_rss_mib"] for s in summaries if "peak_rss_mib" in s]
         budget = ""
         if any(s.get("stopped_by_budget") for s in summaries):
             budget = " (time budget)"
@@ -321,7 +322,7 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
         seeds_text = f"{len(done)}/{len(algo_jobs)}" + (f" ({len(failed)} failed)" if failed else "")
         lines.append(
             f"| {algo} | {zoo_hyperparams_entry(variants.get(algo, algo), env)}{params_text(algo)} | {seeds_text} | {fmt(steps)}{budget} | {fmt(finals)} "
-            f"| {fmt(at_fraction)} | {fmt(best)} | {fmt(seconds)} | {fmt(speed)} | {published(env, algo)} |"
+            f"| {fmt(at_fraction)} | {fmt(best)} | {fmt(seconds)} | {fmt(speed)} | {fmt(rss)} | {published(env, algo)} |"
         )
     return "\n".join(lines)
 

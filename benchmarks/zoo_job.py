@@ -11,12 +11,12 @@ wraps the zoo's ``EvalCallback._on_step`` to
   reported for training excludes evaluation: every algorithm pays the same protocol, but the
   protocol's cost is not part of any algorithm's speed;
 - append one CSV row per evaluation: ``timestep, train_seconds, eval_seconds, mean_return,
-  std_return, n_episodes``;
+  std_return, n_episodes, rss_mib`` (resident memory at that evaluation);
 - stop training once the training wall-clock reaches ``--time-budget`` seconds (the equal
   wall-clock comparison), after one last evaluation at the step where it stopped.
 
 At the end it writes ``<timing-file stem>.json`` with the totals (timesteps, seconds, whether the
-budget stopped it).
+budget stopped it, peak resident memory).
 """
 
 from __future__ import annotations
@@ -31,7 +31,22 @@ from pathlib import Path
 
 import numpy as np
 
-FIELDS = ("timestep", "train_seconds", "eval_seconds", "mean_return", "std_return", "n_episodes")
+FIELDS = ("timestep", "train_seconds", "eval_seconds", "mean_return", "std_return", "n_episodes", "rss_mib")
+
+
+def rss_mib() -> float:
+    """Resident memory of this process now, MiB (Linux /proc; NaN elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError):
+        return float("nan")
+
+
+def peak_rss_mib() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
 
 class _Clock:
@@ -57,7 +72,7 @@ class _Clock:
         with open(self.timing_file, "a", newline="") as f:
             csv.writer(f).writerow(
                 [timestep, f"{self.train_seconds():.3f}", f"{eval_seconds:.3f}",
-                 f"{np.mean(rewards):.4f}", f"{np.std(rewards):.4f}", len(rewards)]
+                 f"{np.mean(rewards):.4f}", f"{np.std(rewards):.4f}", len(rewards), f"{rss_mib():.1f}"]
             )
 
     def summary(self) -> dict:
@@ -67,6 +82,7 @@ class _Clock:
             "eval_seconds": round(self.eval_seconds, 3),
             "time_budget": self.time_budget,
             "stopped_by_budget": self.stopped_by_budget,
+            "peak_rss_mib": round(peak_rss_mib(), 1),
         }
 
 
