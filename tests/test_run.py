@@ -175,6 +175,10 @@ def test_rejects_image_observations():
         (dict(gamma=1.0), "gamma"),
         (dict(gamma=-0.1), "gamma"),
         (dict(q_aggregation="median"), "q_aggregation"),
+        (dict(q_lower_bound="mc"), "q_lower_bound"),
+        (dict(noise_std_final=-1.0), "noise_std_final"),
+        (dict(noise_std_final=0.0, action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), np.ones(1))),
+         "noise_std_final"),
     ],
 )
 def test_rejects_bad_hyperparameters(kwargs, message):
@@ -197,3 +201,28 @@ def test_save_and_load_replay_buffer_relinks_policy(tmp_path):
     fresh = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
     fresh.load_replay_buffer(tmp_path / "memory.pkl")
     assert fresh.policy.memory is fresh.memory and len(fresh.memory) == 1_000 and fresh.memory.is_indexed
+
+
+def test_trajectory_bound_and_noise_decay_in_a_run(tmp_path):
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, q_lower_bound="trajectory", noise_std=0.2,
+                noise_std_final=0.0, **SMALL)
+    model.learn(2_000)
+    # noise stepped down at each phase: after the last one (at 2000 of 2000 steps) it is the final value
+    assert model._n_learning_phases == 4
+    assert np.allclose(model.action_noise._sigma, 0.0, atol=1e-6)
+    assert model.policy.action_noise is model.action_noise
+    # every q is at least its row's own-trajectory return bootstrapped by the chain end's q
+    from sb3_anq.common.q_iteration import trajectory_terms
+
+    memory = model.memory
+    keys = memory.live_keys()
+    slots = keys % memory.capacity
+    partial, discount, end = trajectory_terms(memory.successor_positions(keys), memory.rewards[slots], model.gamma)
+    q = memory.q_values[slots]
+    has_bound = end != np.arange(len(keys))
+    assert has_bound.sum() > len(keys) // 2
+    assert (q[has_bound] >= partial[has_bound] + discount[has_bound] * q[end[has_bound]] - 2 * model.q_tolerance).all()
+    model.save(tmp_path / "m.zip")
+    loaded = ANQ.load(tmp_path / "m.zip")
+    assert loaded.q_lower_bound == "trajectory" and loaded.noise_std_final == 0.0
+    assert np.allclose(loaded.action_noise._sigma, 0.0, atol=1e-6)

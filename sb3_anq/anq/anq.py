@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.policies import ANQPolicy, check_observation_space, contrastive_loss
 from sb3_anq.common.memory import ANQMemory, NonFiniteError
-from sb3_anq.common.q_iteration import AGGREGATIONS, episode_returns, iterate_q
+from sb3_anq.common.q_iteration import AGGREGATIONS, LOWER_BOUNDS, episode_returns, iterate_q
 from sb3_anq.explain.sim_state import SimStateReader
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
@@ -76,6 +76,13 @@ class ANQ(OffPolicyAlgorithm):
     :param q_tolerance: stop the Q iteration when the largest change of a sweep is below this (> 0)
     :param max_q_iterations: at most this many sweeps per learning phase
     :param q_aggregation: how the neighbours' q form v(s_t+1): ``"mean"`` (paper, eq. 6) or ``"max"``
+    :param q_lower_bound: ``"none"`` (paper: eq. 7 alone) or ``"trajectory"``: each sweep takes
+        ``q = max(r + gamma v, G)`` with G the discounted return along the row's own stored
+        trajectory to its last stored row, bootstrapped there by that row's q (the Monte-Carlo return
+        where the episode terminated; GEM/MFEC-style). Moves reward back along a whole trajectory in
+        one sweep; every q still comes from memory rows only. Not in the paper.
+    :param noise_std_final: None (paper: constant noise) or the ``noise_std`` reached at the end of
+        the ``learn()`` budget, decayed linearly and stepped at each learning phase. Not in the paper.
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (FAISS default 40)
@@ -118,6 +125,8 @@ class ANQ(OffPolicyAlgorithm):
         q_tolerance: float = 0.01,
         max_q_iterations: int = 1000,
         q_aggregation: str = "mean",
+        q_lower_bound: str = "none",
+        noise_std_final: float | None = None,
         hnsw_m: int = 16,
         ef_search: int = 10,
         ef_construction: int = 40,
@@ -164,6 +173,9 @@ class ANQ(OffPolicyAlgorithm):
         self.q_tolerance = q_tolerance
         self.max_q_iterations = max_q_iterations
         self.q_aggregation = q_aggregation
+        self.q_lower_bound = q_lower_bound
+        self.noise_std_final = noise_std_final
+        self._own_noise = action_noise is None  # ANQ builds its NormalActionNoise(noise_mean, noise_std)
         self.hnsw_m = hnsw_m
         self.ef_search = ef_search
         self.ef_construction = ef_construction
@@ -199,6 +211,11 @@ class ANQ(OffPolicyAlgorithm):
         need(int(self.max_q_iterations) >= 1, f"max_q_iterations must be at least 1, got {self.max_q_iterations}.")
         need(int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}.")
         need(self.q_aggregation in AGGREGATIONS, f"q_aggregation must be one of {AGGREGATIONS}, got {self.q_aggregation!r}.")
+        need(self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}.")
+        need(
+            self.noise_std_final is None or float(self.noise_std_final) >= 0.0,
+            f"noise_std_final must be None (constant noise) or >= 0, got {self.noise_std_final}.",
+        )
         need(int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}.")
         freq = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else self.train_freq
         freq = freq[0] if isinstance(freq, tuple) else freq
@@ -245,7 +262,12 @@ class ANQ(OffPolicyAlgorithm):
                 raise ValueError("store_sim_state=True needs MuJoCo envs (their qpos, qvel); this env has none.")
             self.replay_buffer_kwargs["sim_state_dim"] = dim
         super()._setup_model()
-        if self.action_noise is None and self.noise_std > 0:
+        if self.noise_std_final is not None and not self._own_noise:
+            raise ValueError(
+                "noise_std_final decays ANQ's own Gaussian noise (noise_std); it cannot schedule a user's "
+                f"action_noise ({type(self.action_noise).__name__}). Pass one or the other."
+            )
+        if self.action_noise is None and (self.noise_std > 0 or self.noise_std_final is not None):
             action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
             self.action_noise = NormalActionNoise(
                 mean=np.full(action_dim, self.noise_mean, dtype=np.float32),
@@ -450,6 +472,7 @@ class ANQ(OffPolicyAlgorithm):
 
         # 4. Policy evaluation in memory, eq. (6)-(7), iterated to convergence; then UPDATE.
         tic = time.perf_counter()
+        trajectory = self.q_lower_bound == "trajectory"
         q_init = memory.q_values[slots].copy()
         new_rows = keys >= self._evaluated_next_key  # not yet in any policy evaluation
         if new_rows.any():
@@ -466,11 +489,17 @@ class ANQ(OffPolicyAlgorithm):
             tolerance=self.q_tolerance,
             max_iterations=self.max_q_iterations,
             aggregation=self.q_aggregation,
+            successors=successors if trajectory else None,
         )
         memory.update(keys, result.q_values)
         self._evaluated_next_key = memory.next_key
         timings["q_iteration"] = time.perf_counter() - tic
 
+        if self.noise_std_final is not None and isinstance(self.action_noise, NormalActionNoise):
+            # Linear decay over the learn() budget, stepped at each learning phase.
+            sigma = self.noise_std_final + (self.noise_std - self.noise_std_final) * self._current_progress_remaining
+            self.action_noise._sigma[:] = sigma
+            self.logger.record("train/noise_std", float(sigma))
         self._n_updates += gradient_steps
         self._n_learning_phases += 1
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")

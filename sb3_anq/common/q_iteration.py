@@ -7,6 +7,7 @@ from typing import NamedTuple
 import numpy as np
 
 AGGREGATIONS = ("mean", "max")
+LOWER_BOUNDS = ("none", "trajectory")
 
 
 class QIterationResult(NamedTuple):
@@ -25,6 +26,7 @@ def iterate_q(
     tolerance: float,
     max_iterations: int,
     aggregation: str = "mean",
+    successors: np.ndarray | None = None,
 ) -> QIterationResult:
     """
     Iterate eq. (6)-(7) over all rows at once until the largest change is below ``tolerance``:
@@ -41,6 +43,11 @@ def iterate_q(
     :param q_init: ``(n,)`` starting q (any values: with gamma < 1 the iteration is a contraction,
         the start only changes how many sweeps are needed)
     :param aggregation: ``"mean"`` (paper, eq. 6) or ``"max"`` over the neighbours
+    :param successors: ``(n,)`` position of the row that follows each row in its stored episode, -1
+        at the last stored row (``ANQMemory.successor_positions``). Given, each sweep also takes the
+        trajectory lower bound: ``q = max(r + gamma * v, G)`` with ``G`` the discounted return along
+        the row's own stored trajectory to its last stored row, bootstrapped there by that row's q
+        (see ``trajectory_terms``). Not given: the paper's eq. (7) alone.
     """
     if aggregation not in AGGREGATIONS:
         raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}.")
@@ -56,6 +63,10 @@ def iterate_q(
     has_neighbor = n_valid > 0
     inverse_count = (1.0 / np.maximum(n_valid, 1)).astype(np.float32)
     q = np.asarray(q_init, dtype=np.float32).copy()
+    if successors is not None:
+        partial, discount, end_rows = trajectory_terms(successors, rewards, gamma)
+        bounded = np.flatnonzero(end_rows != np.arange(len(q)))
+        partial, discount, end_rows = partial[bounded], discount[bounded], end_rows[bounded]
     max_change, n_iterations = np.inf, 0
     while n_iterations < max_iterations:
         neighbor_q = q[gather]
@@ -68,12 +79,42 @@ def iterate_q(
                 neighbor_q[~valid] = -np.inf
             v = np.where(has_neighbor, neighbor_q.max(axis=1), np.float32(0.0))
         q_new = rewards + bootstrap * v  # eq. (7)
+        if successors is not None:
+            # max of two gamma-contractions (the bound's coefficient gamma**length <= gamma): still one
+            q_new[bounded] = np.maximum(q_new[bounded], partial + discount * q[end_rows])
         max_change = float(np.max(np.abs(q_new - q))) if len(q) else 0.0
         q = q_new
         n_iterations += 1
         if max_change < tolerance:
             break
     return QIterationResult(q, n_iterations, max_change, bool(max_change < tolerance))
+
+
+def trajectory_terms(successors: np.ndarray, rewards: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    For every row t, along the chain of its stored successors to the last stored row E of the chain:
+    ``partial[t] = sum_{i=t}^{E-1} gamma**(i-t) r_i``, ``discount[t] = gamma**(E-t)`` and ``end[t] = E``,
+    so that ``G_t = partial[t] + discount[t] * q[E]`` is the discounted return of what actually followed
+    row t, bootstrapped at the chain's end by q (E's own q is ``r_E`` where E terminated: then G is
+    the Monte-Carlo return). A row that ends its chain has ``end[t] == t`` and no bound.
+
+    Pointer doubling: ``log2`` of the longest chain vectorised steps, not one per step.
+    """
+    n = len(successors)
+    succ = np.asarray(successors, dtype=np.int64)
+    has_next = succ >= 0
+    end = np.where(has_next, succ, np.arange(n))
+    partial = np.where(has_next, np.asarray(rewards, dtype=np.float64), 0.0)
+    discount = np.where(has_next, float(gamma), 1.0)
+    while n:
+        moving = end[end] != end
+        if not moving.any():
+            break
+        nxt = end[moving]
+        partial[moving] = partial[moving] + discount[moving] * partial[nxt]
+        discount[moving] = discount[moving] * discount[nxt]
+        end[moving] = end[nxt]
+    return partial.astype(np.float32), discount.astype(np.float32), end
 
 
 def episode_returns(
