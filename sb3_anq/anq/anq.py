@@ -282,7 +282,9 @@ class ANQ(OffPolicyAlgorithm):
             assert self._last_obs is not None, "self._last_obs was not set"
             scaled, _, _, _ = self.policy.choose(self._last_obs)  # type: ignore[arg-type]
             if action_noise is not None:  # eq. (10): added once, here
-                scaled = np.clip(scaled + action_noise(), -1.0, 1.0)
+                scaled = scaled + action_noise()
+                np.minimum(scaled, 1.0, out=scaled)  # np.clip, in fewer microseconds
+                np.maximum(scaled, -1.0, out=scaled)
         if getattr(self.replay_buffer, "sim_state_dim", 0):  # the state of s_t: env.step comes right after this
             self._last_sim_states = self._read_sim_states()
         return self.policy.unscale_action(scaled), scaled

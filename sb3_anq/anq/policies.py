@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -16,6 +17,10 @@ from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
 from sb3_anq.common.memory import ANQMemory
+
+
+#: Batches up to this size are embedded with the numpy forward on the CPU, larger ones with torch.
+NUMPY_MAX_BATCH = 64
 
 
 class SimEncoder(nn.Module):
@@ -72,54 +77,104 @@ class SimEncoder(nn.Module):
     def forward_numpy(self, obs: np.ndarray) -> np.ndarray:
         """
         The same function as ``forward`` in float32 numpy, without torch's per-call overhead: one
-        env step's query costs tens of microseconds instead of hundreds. The weights are copied out
-        again whenever a parameter changed (torch bumps a tensor's version on in-place updates,
-        which is what optimiser steps and ``load_state_dict`` do).
+        env step's query costs tens of microseconds instead of hundreds. Meant for small batches
+        (numpy's matrix products are slower than torch's on big ones: ``ANQPolicy.embed`` picks).
+
+        The weights are copied out again whenever a parameter changed (torch bumps a tensor's
+        version on in-place updates, which is what optimiser steps and ``load_state_dict`` do), and
+        folded so that fewer numpy calls remain: the input standardisation goes into the first
+        layer's weights and LayerNorm's mean subtraction into the weights of the layer before it
+        (centring the outputs of a linear map is itself linear). Equal to ``forward`` up to float
+        rounding.
         """
-        if self._numpy_cache is None:
+        if not self._param_list:
             self._param_list = [*self.parameters(), *self.buffers()]
         versions = tuple([p._version for p in self._param_list])
         if self._numpy_cache is None or self._numpy_cache[0] != versions:
-            layers: list[tuple[Any, ...]] = [("input", self.obs_mean.cpu().numpy().copy(), self.obs_std.cpu().numpy().copy())]
-            for module in self.net:
-                if isinstance(module, nn.Linear):
-                    layers.append(("linear", module.weight.detach().cpu().numpy().T.copy(), module.bias.detach().cpu().numpy().copy()))
-                elif isinstance(module, nn.LayerNorm):
-                    width = module.weight.shape[0]
-                    averaging = np.full((width, 1), 1.0 / width, dtype=np.float32)
-                    layers.append(("norm", module.weight.detach().cpu().numpy().copy(), module.bias.detach().cpu().numpy().copy(), module.eps, averaging))
-                else:
-                    layers.append(("act", _NUMPY_ACTIVATIONS[type(module)]))
-            self._numpy_cache = (versions, layers)
-            self._numpy_ones = np.ones((self.net[-1].out_features, 1), dtype=np.float32)
+            self._numpy_cache = (versions, self._fold_for_numpy())
+        hidden, (last_weight, last_bias) = self._numpy_cache[1]
         x = np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)
-        for layer in self._numpy_cache[1]:
-            if layer[0] == "input":
-                x = (x - layer[1]) / layer[2]
-            elif layer[0] == "linear":
-                x = np.dot(x, layer[1])
-                x += layer[2]
-            elif layer[0] == "norm":
-                # Row means as matrix products: much cheaper than numpy reductions on small batches.
-                averaging = layer[4]
-                x -= np.dot(x, averaging)
-                scale = np.dot(x * x, averaging)
-                scale += np.float32(layer[3])
-                np.sqrt(scale, out=scale)
-                x /= scale
-                x *= layer[1]
-                x += layer[2]
-            else:
-                x = layer[1](x)
+        if len(x) == 1:  # one env step's query: scalars in Python floats, fewer numpy calls
+            for weight, bias, variance_weights, eps, gain, offset, activation in hidden:
+                x = np.dot(x, weight)  # LayerNorm's (x - mean(x)) * gain, folded into the weights
+                x += bias
+                x *= 1.0 / math.sqrt(np.dot(x * x, variance_weights).item() + eps)
+                if gain is not None:
+                    x *= gain
+                x += offset
+                activation(x)
+            x = np.dot(x, last_weight)
+            x += last_bias
+            x *= 1.0 / max(math.sqrt(np.dot(x, x.T).item()), 1e-12)
+            return x
+        for weight, bias, variance_weights, eps, gain, offset, activation in hidden:
+            x = np.dot(x, weight)
+            x += bias
+            scale = np.dot(x * x, variance_weights)
+            scale += np.float32(eps)
+            np.sqrt(scale, out=scale)
+            x /= scale
+            if gain is not None:
+                x *= gain
+            x += offset
+            activation(x)
+        x = np.dot(x, last_weight)
+        x += last_bias
         norm = np.sqrt(np.dot(x * x, self._numpy_ones))
         np.maximum(norm, np.float32(1e-12), out=norm)
         x /= norm
         return x
 
+    def _fold_for_numpy(self) -> tuple[list[tuple[Any, ...]], tuple[np.ndarray, np.ndarray]]:
+        modules = list(self.net)
+        mean = self.obs_mean.detach().cpu().double().numpy()
+        std = self.obs_std.detach().cpu().double().numpy()
+        hidden: list[tuple[Any, ...]] = []
+        last: tuple[np.ndarray, np.ndarray] | None = None
+        first = True
+        for i, module in enumerate(modules):
+            if not isinstance(module, nn.Linear):
+                continue
+            weight = module.weight.detach().cpu().double().numpy().T  # (in, out)
+            bias = module.bias.detach().cpu().double().numpy()
+            if first:  # (x - mean) / std @ W + b = x @ (W / std) + (b - (mean / std) @ W)
+                bias = bias - (mean / std) @ weight
+                weight = weight / std[:, None]
+                first = False
+            norm = modules[i + 1] if i + 1 < len(modules) and isinstance(modules[i + 1], nn.LayerNorm) else None
+            if norm is None:
+                last = (weight.astype(np.float32), bias.astype(np.float32))
+                continue
+            gain = norm.weight.detach().cpu().double().numpy()
+            width = weight.shape[1]
+            weight = weight - weight.mean(axis=1, keepdims=True)
+            bias = bias - bias.mean()
+            # LayerNorm's gain g goes into the weights as well, and the variance is then that of
+            # x / g: one matrix product with 1 / (width * g**2). Not where a gain is (nearly) 0.
+            fold_gain = bool(np.all(np.abs(gain) >= 1e-3))
+            if fold_gain:
+                weight, bias, variance_weights = weight * gain, bias * gain, 1.0 / (width * gain**2)
+            else:
+                variance_weights = np.full(width, 1.0 / width)
+            activation = _NUMPY_ACTIVATIONS[type(modules[i + 2])] if i + 2 < len(modules) else _NUMPY_ACTIVATIONS[nn.Identity]
+            hidden.append((
+                np.ascontiguousarray(weight, dtype=np.float32),
+                bias.astype(np.float32),
+                variance_weights.astype(np.float32).reshape(width, 1),
+                float(norm.eps),
+                None if fold_gain else gain.astype(np.float32),
+                norm.bias.detach().cpu().numpy().astype(np.float32),
+                activation,
+            ))
+        assert last is not None, "the Sim-Encoder ends with a linear layer"
+        self._numpy_ones = np.ones((last[0].shape[1], 1), dtype=np.float32)
+        return hidden, last
 
+
+#: In-place numpy versions of the activations the numpy forward supports.
 _NUMPY_ACTIVATIONS = {
-    nn.ReLU: lambda x: np.maximum(x, np.float32(0.0)),
-    nn.Tanh: np.tanh,
+    nn.ReLU: lambda x: np.maximum(x, 0.0, out=x),
+    nn.Tanh: lambda x: np.tanh(x, out=x),
     nn.Identity: lambda x: x,
 }
 
@@ -209,6 +264,21 @@ class ANQPolicy(BasePolicy):
         self.memory = None
         self.n_neighbors = 10
         self.action_noise = None
+        self._numpy_forward: Any = None  # the encoder's numpy forward while it can run in numpy (else False)
+        self._set_action_bounds()
+
+    def _apply(self, *args: Any, **kwargs: Any) -> ANQPolicy:
+        self._numpy_forward = None  # the device may change
+        return super()._apply(*args, **kwargs)
+
+    def _set_action_bounds(self) -> None:
+        low, high = self.action_space.low, self.action_space.high  # type: ignore[attr-defined]
+        self._action_low, self._action_half_range = low, 0.5 * (high - low)
+
+    def unscale_action(self, scaled_action: np.ndarray) -> np.ndarray:
+        """SB3's ``unscale_action`` ([-1, 1] to the env's bounds), bit for bit, in fewer numpy calls."""
+        # 0.5 * (a + 1) * (high - low) == (a + 1) * (0.5 * (high - low)) exactly: halving is exact
+        return self._action_low + (scaled_action + 1.0) * self._action_half_range
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -226,24 +296,26 @@ class ANQPolicy(BasePolicy):
         return self._predict(obs, deterministic=deterministic)
 
     # ------------------------------------------------------------------ embedding
-    def embed(self, observations: np.ndarray, batch_size: int = 65536) -> np.ndarray:
+    def embed(self, observations: np.ndarray, batch_size: int = 8192) -> np.ndarray:
         """
-        Sim-Encoder embeddings ``(n, embedding_dim)`` of a batch of observations, numpy in and out.
-        The one function used for queries and for the stored rows alike, so both are computed the
-        same way: in numpy on the CPU, through torch where the encoder lives on a GPU.
+        Sim-Encoder embeddings ``(n, embedding_dim)`` of a batch of observations, numpy in and out,
+        unit norm. Small batches (one env step's queries) go through the numpy forward on the CPU,
+        without torch's per-call overhead; large ones (re-embedding the memory) through torch in
+        chunks of ``batch_size``, whose matrix products are several times faster, on the encoder's
+        device. Both compute the same function, equal up to float rounding.
         """
         obs = np.asarray(observations, dtype=np.float32).reshape(-1, self.obs_dim)
-        if len(obs) <= batch_size and self.encoder.supports_numpy and self.device.type == "cpu":
-            return self.encoder.forward_numpy(obs)  # the per-step path: no torch call at all
+        if self._numpy_forward is None:  # reset by _apply (.to(device), .cpu(), .cuda())
+            encoder = self.encoder
+            self._numpy_forward = encoder.forward_numpy if encoder.obs_mean.device.type == "cpu" and encoder.supports_numpy else False
+        if len(obs) <= NUMPY_MAX_BATCH and self._numpy_forward:
+            return self._numpy_forward(obs)  # the per-step path: no torch call at all
         out = np.empty((len(obs), self.embedding_dim), dtype=np.float32)
-        use_numpy = self.device.type == "cpu" and self.encoder.supports_numpy
+        device = self.encoder.obs_mean.device
         with th.no_grad():
             for start in range(0, len(obs), batch_size):
-                chunk = obs[start : start + batch_size]
-                if use_numpy:
-                    out[start : start + batch_size] = self.encoder.forward_numpy(chunk)
-                else:
-                    out[start : start + batch_size] = self.encoder(th.as_tensor(chunk, device=self.device)).cpu().numpy()
+                chunk = th.from_numpy(obs[start : start + batch_size]).to(device)
+                out[start : start + batch_size] = self.encoder(chunk).cpu().numpy()
         return out
 
     # ------------------------------------------------------------------ acting
@@ -251,7 +323,7 @@ class ANQPolicy(BasePolicy):
         """SEARCH the memory for the ``n_neighbors`` nearest rows of each observation: ``(keys, similarities)``."""
         if self.memory is None:
             raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
-        return self.memory.search(self.embed(observations), self.n_neighbors)
+        return self.memory.search(self.embed(observations), self.n_neighbors, normalized=True)
 
     def choose(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
@@ -262,14 +334,18 @@ class ANQPolicy(BasePolicy):
             similarities (n, k))``; chosen key ``-1`` where the action was random
         """
         assert self.memory is not None
+        memory = self.memory
         keys, sims = self.neighbors(observations)
-        capacity = self.memory.capacity
+        capacity = memory.capacity
         n = len(keys)
+        if n == 1 and keys.min() >= 0:  # one env step, every neighbour found: kept lean
+            chosen = keys[:, memory.q_values[keys[0] % capacity].argmax()]  # eq. (9), first on ties
+            return memory.actions[chosen % capacity], chosen, keys, sims
         found = keys >= 0
-        if found.all():  # the usual case, kept lean: it runs once per env step
-            best = np.argmax(self.memory.q_values[keys % capacity], axis=1)  # eq. (9), first on ties
+        if found.all():
+            best = np.argmax(memory.q_values[keys % capacity], axis=1)  # eq. (9), first on ties
             chosen = keys[np.arange(n), best]
-            return self.memory.actions[chosen % capacity], chosen, keys, sims
+            return memory.actions[chosen % capacity], chosen, keys, sims
         chosen = np.full(n, -1, dtype=np.int64)
         actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
         rows_with = found.any(axis=1)

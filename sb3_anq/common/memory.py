@@ -14,9 +14,11 @@ in as arrays, the q values are computed elsewhere and written back with ``update
 from __future__ import annotations
 
 import io
+import math
 from typing import Any
 
 import faiss
+from faiss import swig_ptr
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -136,6 +138,7 @@ class ANQMemory(ReplayBuffer):
         self._next_episode_id = self.n_envs
         self._added_timesteps = 0
         self._index: faiss.Index | None = None
+        self._search_c: Any = None
         self.index_keys = np.zeros(0, dtype=np.int64)
         # Whether trim/forget removed rows the index may still return (overwritten rows are caught
         # by their key alone: it falls below oldest_slot_key).
@@ -150,7 +153,12 @@ class ANQMemory(ReplayBuffer):
     @property
     def is_indexed(self) -> bool:
         """Whether ``search`` has an index to search (``index()`` was called on a non-empty memory)."""
-        return self._index is not None and self._index.ntotal > 0
+        return self._search_c is not None
+
+    def _set_index(self, index: faiss.Index | None) -> None:
+        self._index = index
+        # The bound method, looked up once: attribute access on SWIG objects costs microseconds.
+        self._search_c = index.search_c if index is not None and index.ntotal > 0 else None
 
     @property
     def oldest_slot_key(self) -> int:
@@ -231,14 +239,21 @@ class ANQMemory(ReplayBuffer):
         envs = (np.arange(n) % self.n_envs) if env_indices is None else np.asarray(env_indices, dtype=np.int64).reshape(n)
         if n == 0:
             return np.zeros(0, dtype=np.int64)
-        if envs.min() < 0 or envs.max() >= self.n_envs:
-            raise ValueError(f"env_indices must lie in [0, {self.n_envs}), got {envs.min()}..{envs.max()}.")
-        if len(np.unique(envs)) != n:
-            raise ValueError("append takes at most one row per env in one call (rows of one env step).")
-        for name, column in (("observation", obs), ("next observation", next_obs), ("action", acts), ("reward", rews)):
-            if not np.isfinite(column).all():
-                bad = np.unique(np.nonzero(~np.isfinite(column.reshape(n, -1)))[0])
-                raise NonFiniteError(name, bad.tolist())
+        if n == 1:  # one env: the checks below in Python scalars (append runs once per env step)
+            if not 0 <= int(envs[0]) < self.n_envs:
+                raise ValueError(f"env_indices must lie in [0, {self.n_envs}), got {int(envs[0])}.")
+        else:
+            if envs.min() < 0 or envs.max() >= self.n_envs:
+                raise ValueError(f"env_indices must lie in [0, {self.n_envs}), got {envs.min()}..{envs.max()}.")
+            if len(np.unique(envs)) != n:
+                raise ValueError("append takes at most one row per env in one call (rows of one env step).")
+        # A sum is finite only if every term is (NaN and inf propagate); only a sum that is not
+        # (or overflowed) needs the column-by-column check, which also names the rows.
+        if not math.isfinite(float(obs.sum()) + float(next_obs.sum()) + float(acts.sum()) + float(rews.sum())):
+            for name, column in (("observation", obs), ("next observation", next_obs), ("action", acts), ("reward", rews)):
+                if not np.isfinite(column).all():
+                    bad = np.unique(np.nonzero(~np.isfinite(column.reshape(n, -1)))[0])
+                    raise NonFiniteError(name, bad.tolist())
         if timesteps is None:
             steps = self._added_timesteps + np.arange(1, n + 1)
         else:
@@ -282,7 +297,7 @@ class ANQMemory(ReplayBuffer):
             self._env_episode_ids[finished] = self._next_episode_id + np.arange(len(finished))
             self._next_episode_id += len(finished)
             self._env_episode_steps[finished] = 0
-        self._added_timesteps = int(steps.max())
+        self._added_timesteps = int(steps[0]) if n == 1 else int(steps.max())
         self.next_key += n
         self.n_live += n
         self.pos = self.next_key % self.capacity
@@ -376,35 +391,43 @@ class ANQMemory(ReplayBuffer):
         keys = self.live_keys()
         keys = keys[self.has_embedding[keys % self.capacity]]
         if len(keys) == 0 or self.embeddings is None:
-            self._index, self.index_keys = None, np.zeros(0, dtype=np.int64)
+            self._set_index(None)
+            self.index_keys = np.zeros(0, dtype=np.int64)
             return
         index = faiss.IndexHNSWFlat(self.embeddings.shape[1], self.hnsw_m, faiss.METRIC_INNER_PRODUCT)
         index.hnsw.efConstruction = self.ef_construction
         index.add(self.embeddings[keys % self.capacity])
         index.hnsw.efSearch = self.ef_search
-        self._index, self.index_keys = index, keys
+        self._set_index(index)
+        self.index_keys = keys
         self._rows_dropped_since_index = False
 
-    def search(self, embeddings: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, embeddings: np.ndarray, k: int, normalized: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """
         SEARCH the ``k`` nearest live rows of each query embedding (cosine similarity).
 
-        :param embeddings: ``(n, d)`` queries (normalised here)
+        :param embeddings: ``(n, d)`` queries (normalised here, on a copy)
+        :param normalized: the queries are unit-norm already (the Sim-Encoder's output): used as
+            they are, without a copy (the per-step path)
         :return: ``(keys, similarities)``, both ``(n, k)``, best first; ``-1`` / ``-inf`` where
             fewer than ``k`` live rows were found.
         """
         if k < 1:
             raise ValueError(f"k must be at least 1, got {k}.")
-        queries = np.array(embeddings, dtype=np.float32, ndmin=2, copy=True)
+        if normalized:
+            queries = np.ascontiguousarray(embeddings, dtype=np.float32)
+            if queries.ndim != 2:
+                queries = queries.reshape(-1, queries.shape[-1])
+        else:
+            queries = np.array(embeddings, dtype=np.float32, ndmin=2, copy=True)
+            faiss.normalize_L2(queries)
         n = len(queries)
-        if not self.is_indexed:
+        if self._search_c is None:
             return np.full((n, k), -1, dtype=np.int64), np.full((n, k), -np.inf, dtype=np.float32)
-        assert self._index is not None
-        faiss.normalize_L2(queries)
         sims = np.empty((n, k), dtype=np.float32)
         ids = np.empty((n, k), dtype=np.int64)
         # search_c with preallocated outputs: skips the wrapper's checks and allocations (hot path).
-        self._index.search_c(n, faiss.swig_ptr(queries), k, faiss.swig_ptr(sims), faiss.swig_ptr(ids))
+        self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids))
         keys = self.index_keys[ids]  # ids of -1 pick the last key here; masked just below
         if self._rows_dropped_since_index:
             live = (ids >= 0) & self.contains(keys)
@@ -541,14 +564,14 @@ class ANQMemory(ReplayBuffer):
         # Only live rows were saved: the index may hold rows trimmed or forgotten since it was built.
         self._rows_dropped_since_index = not self.contains(self.index_keys).all()
         if "faiss_index" in state:
-            self._index = _deserialize_hnsw(state["faiss_index"], self.ef_search)
+            self._set_index(_deserialize_hnsw(state["faiss_index"], self.ef_search))
             if self._index.ntotal != len(self.index_keys):
                 raise ValueError(
                     f"saved memory is inconsistent: its index holds {self._index.ntotal} rows but "
                     f"{len(self.index_keys)} index keys."
                 )
         else:
-            self._index = None
+            self._set_index(None)
 
     def to_bytes(self) -> bytes:
         """The state dict as an uncompressed ``.npz`` file image."""
@@ -564,13 +587,14 @@ class ANQMemory(ReplayBuffer):
         # The FAISS index is a SWIG object: pickle (SB3's save_replay_buffer) carries it serialised.
         state = self.__dict__.copy()
         index = state.pop("_index")
+        state.pop("_search_c", None)
         state["_serialized_index"] = faiss.serialize_index(index) if index is not None else None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         serialized = state.pop("_serialized_index", None)
         self.__dict__.update(state)
-        self._index = _deserialize_hnsw(serialized, self.ef_search) if serialized is not None else None
+        self._set_index(_deserialize_hnsw(serialized, self.ef_search) if serialized is not None else None)
 
 
 
