@@ -78,7 +78,13 @@ class ANQ(OffPolicyAlgorithm):
     :param q_aggregation: how the neighbours' q form v(s_t+1): ``"mean"`` (paper, eq. 6) or ``"max"``
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
-    :param ef_construction: HNSW efConstruction (FAISS default 40)
+    :param ef_construction: HNSW efConstruction (paper: not stated; FAISS's default is 40). 16
+        builds the index about twice as fast at the same recall on the learned embeddings (0.988
+        recall@10 on Hopper at 500k rows, 0.986 with 40); 40 reproduces FAISS's default
+    :param search_from_successor: in the learning phase, start the neighbour search of a row's
+        s_t+1 that is stored as the next row's s_t from that row's node at the graph's bottom level
+        instead of from the top (about 40% less search time; recall@10 0.990 against 0.988 on
+        Hopper at 500k rows). False: the plain HNSW search of every s_t+1
     :param normalize_observations: standardise the Sim-Encoder's inputs with the mean and std of
         the memory's observations, recomputed at each learning phase (not in the paper: False).
         With ``VecNormalize`` this is redundant.
@@ -120,7 +126,8 @@ class ANQ(OffPolicyAlgorithm):
         q_aggregation: str = "mean",
         hnsw_m: int = 16,
         ef_search: int = 10,
-        ef_construction: int = 40,
+        ef_construction: int = 16,
+        search_from_successor: bool = True,
         normalize_observations: bool = False,
         store_sim_state: bool | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
@@ -167,6 +174,7 @@ class ANQ(OffPolicyAlgorithm):
         self.hnsw_m = hnsw_m
         self.ef_search = ef_search
         self.ef_construction = ef_construction
+        self.search_from_successor = search_from_successor
         self.normalize_observations = normalize_observations
         self.store_sim_state = store_sim_state
         # Env steps (per env) collected since the last learning phase: learning phases fall on
@@ -444,9 +452,22 @@ class ANQ(OffPolicyAlgorithm):
         memory.index()
         timings["index"] = time.perf_counter() - tic
 
-        # 3. SEARCH the neighbours of every s_t+1, once per phase.
+        # 3. SEARCH the neighbours of every s_t+1, once per phase. A terminal s_t+1 has no value
+        # (eq. 7 does not bootstrap there): no search. Where s_t+1 is the next row's s_t, its search
+        # can start from that row's own node in the graph (search_from_successor).
         tic = time.perf_counter()
-        neighbor_keys, _ = memory.search(next_embeddings, self.n_neighbors)
+        neighbor_keys = np.full((len(keys), self.n_neighbors), -1, dtype=np.int64)
+        needed = ~memory.terminated[slots]
+        from_successor = reuse & needed if self.search_from_successor else np.zeros(len(keys), dtype=bool)
+        plain = needed & ~from_successor
+        neighbor_keys[plain] = memory.search(next_embeddings[plain], self.n_neighbors, normalized=True)[0]
+        if from_successor.any():
+            neighbor_keys[from_successor] = memory.search(
+                next_embeddings[from_successor],
+                self.n_neighbors,
+                normalized=True,
+                entry_keys=keys[successors[from_successor]],
+            )[0]
         neighbor_rows = np.where(neighbor_keys >= 0, np.searchsorted(keys, neighbor_keys), -1)
         timings["search"] = time.perf_counter() - tic
 

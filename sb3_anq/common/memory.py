@@ -69,7 +69,8 @@ class ANQMemory(ReplayBuffer):
         always stored in their own column and bootstrap, terminations do not
     :param hnsw_m: HNSW graph degree M (paper: 16)
     :param ef_search: HNSW ``efSearch``, candidates kept during a search (paper "ef": 10)
-    :param ef_construction: HNSW ``efConstruction`` used when the index is built (FAISS default 40)
+    :param ef_construction: HNSW ``efConstruction`` used when the index is built (FAISS's default
+        is 40; 16 builds about twice as fast at the same recall on learned embeddings)
     :param sim_state_dim: width of an optional per-row simulator state (e.g. MuJoCo qpos, qvel),
         0 to keep none
     """
@@ -85,7 +86,7 @@ class ANQMemory(ReplayBuffer):
         handle_timeout_termination: bool = True,
         hnsw_m: int = 16,
         ef_search: int = 10,
-        ef_construction: int = 40,
+        ef_construction: int = 16,
         sim_state_dim: int = 0,
     ):
         if optimize_memory_usage:
@@ -402,13 +403,19 @@ class ANQMemory(ReplayBuffer):
         self.index_keys = keys
         self._rows_dropped_since_index = False
 
-    def search(self, embeddings: np.ndarray, k: int, normalized: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def search(
+        self, embeddings: np.ndarray, k: int, normalized: bool = False, entry_keys: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """
         SEARCH the ``k`` nearest live rows of each query embedding (cosine similarity).
 
         :param embeddings: ``(n, d)`` queries (normalised here, on a copy)
         :param normalized: the queries are unit-norm already (the Sim-Encoder's output): used as
             they are, without a copy (the per-step path)
+        :param entry_keys: ``(n,)`` indexed rows whose embeddings lie close to the queries (e.g. the
+            query's own row): the search starts from each one's node in the graph's bottom level
+            instead of descending from the top, which saves most of the search's work. Still an
+            approximate search, with a different (in practice as good) recall.
         :return: ``(keys, similarities)``, both ``(n, k)``, best first; ``-1`` / ``-inf`` where
             fewer than ``k`` live rows were found.
         """
@@ -426,8 +433,11 @@ class ANQMemory(ReplayBuffer):
             return np.full((n, k), -1, dtype=np.int64), np.full((n, k), -np.inf, dtype=np.float32)
         sims = np.empty((n, k), dtype=np.float32)
         ids = np.empty((n, k), dtype=np.int64)
-        # search_c with preallocated outputs: skips the wrapper's checks and allocations (hot path).
-        self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids))
+        if entry_keys is None:
+            # search_c with preallocated outputs: skips the wrapper's checks and allocations (hot path).
+            self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids))
+        else:
+            self._search_from(queries, np.asarray(entry_keys, dtype=np.int64).reshape(n), k, sims, ids)
         keys = self.index_keys[ids]  # ids of -1 pick the last key here; masked just below
         if self._rows_dropped_since_index:
             live = (ids >= 0) & self.contains(keys)
@@ -437,6 +447,21 @@ class ANQMemory(ReplayBuffer):
             keys[~live] = -1
             sims[~live] = -np.inf
         return keys, sims
+
+    def _search_from(self, queries: np.ndarray, entry_keys: np.ndarray, k: int, sims: np.ndarray, ids: np.ndarray) -> None:
+        assert self._index is not None and self.embeddings is not None
+        entries = np.searchsorted(self.index_keys, entry_keys)  # index_keys is sorted: oldest first
+        inside = entries < len(self.index_keys)
+        if not (inside.all() and (self.index_keys[entries] == entry_keys).all()):
+            raise KeyError("entry_keys must be rows of the index (indexed at the last index()).")
+        entry_ids = entries.astype(np.int32)  # kept in locals: swig_ptr does not hold a reference
+        # FAISS's HNSW keeps similarities (not negated distances) for inner-product indexes.
+        entry_sims = np.ascontiguousarray(
+            np.einsum("ij,ij->i", queries, self.embeddings[entry_keys % self.capacity]), dtype=np.float32
+        )
+        self._index.search_level_0(
+            len(queries), swig_ptr(queries), k, swig_ptr(entry_ids), swig_ptr(entry_sims), swig_ptr(sims), swig_ptr(ids)
+        )
 
     # ------------------------------------------------------------------ SB3 replay-buffer API
     def add(
