@@ -126,3 +126,21 @@ def test_terminal_rows_keep_q_equal_reward_without_a_search():
     terminal = rows["terminated"]
     assert terminal.any()
     np.testing.assert_allclose(rows["q"][terminal], rows["reward"][terminal], rtol=1e-6)
+
+
+@pytest.mark.parametrize("forget_one", [False, True])
+def test_search_never_returns_rows_overwritten_since_the_index(forget_one):
+    memory, keys, embeddings = indexed_memory(n=500)
+    if forget_one:  # index keys with a gap: the non-contiguous path
+        memory.forget(keys[[100]])
+        memory._rows_dropped_since_index = False  # as after the re-index forget does
+    for i in range(120):  # overwrite the 120 oldest rows; the index still holds them
+        memory.append(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 1)), [0.0], [False])
+    for rows in (embeddings[:50], embeddings[:1], embeddings[300:301]):
+        found, sims = memory.search(rows, 10, normalized=True)
+        valid = found >= 0
+        assert (found[valid] >= memory.oldest_slot_key).all()
+        assert memory.contains(found[valid]).all()
+        assert np.isneginf(sims[~valid]).all()
+    found, _ = memory.search(embeddings[:50], 10, normalized=True)
+    assert (found == -1).any()  # queries among the overwritten rows lose some neighbours

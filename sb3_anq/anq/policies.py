@@ -338,7 +338,7 @@ class ANQPolicy(BasePolicy):
         keys, sims = self.neighbors(observations)
         capacity = memory.capacity
         n = len(keys)
-        if n == 1 and keys.min() >= 0:  # one env step, every neighbour found: kept lean
+        if n == 1 and min(keys[0].tolist()) >= 0:  # one env step, every neighbour found: kept lean
             chosen = keys[:, memory.q_values[keys[0] % capacity].argmax()]  # eq. (9), first on ties
             return memory.actions[chosen % capacity], chosen, keys, sims
         found = keys >= 0

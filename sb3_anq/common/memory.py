@@ -139,8 +139,7 @@ class ANQMemory(ReplayBuffer):
         self._next_episode_id = self.n_envs
         self._added_timesteps = 0
         self._index: faiss.Index | None = None
-        self._search_c: Any = None
-        self.index_keys = np.zeros(0, dtype=np.int64)
+        self._set_index(None)
         # Whether trim/forget removed rows the index may still return (overwritten rows are caught
         # by their key alone: it falls below oldest_slot_key).
         self._rows_dropped_since_index = False
@@ -156,8 +155,12 @@ class ANQMemory(ReplayBuffer):
         """Whether ``search`` has an index to search (``index()`` was called on a non-empty memory)."""
         return self._search_c is not None
 
-    def _set_index(self, index: faiss.Index | None) -> None:
+    def _set_index(self, index: faiss.Index | None, keys: np.ndarray | None = None) -> None:
         self._index = index
+        self.index_keys = np.zeros(0, dtype=np.int64) if keys is None else keys
+        n_keys = len(self.index_keys)
+        self._first_index_key = int(self.index_keys[0]) if n_keys else 0
+        self._index_keys_contiguous = n_keys == 0 or int(self.index_keys[-1]) - self._first_index_key + 1 == n_keys
         # The bound method, looked up once: attribute access on SWIG objects costs microseconds.
         self._search_c = index.search_c if index is not None and index.ntotal > 0 else None
 
@@ -393,14 +396,12 @@ class ANQMemory(ReplayBuffer):
         keys = keys[self.has_embedding[keys % self.capacity]]
         if len(keys) == 0 or self.embeddings is None:
             self._set_index(None)
-            self.index_keys = np.zeros(0, dtype=np.int64)
             return
         index = faiss.IndexHNSWFlat(self.embeddings.shape[1], self.hnsw_m, faiss.METRIC_INNER_PRODUCT)
         index.hnsw.efConstruction = self.ef_construction
         index.add(self.embeddings[keys % self.capacity])
         index.hnsw.efSearch = self.ef_search
-        self._set_index(index)
-        self.index_keys = keys
+        self._set_index(index, keys)
         self._rows_dropped_since_index = False
 
     def search(
@@ -442,11 +443,27 @@ class ANQMemory(ReplayBuffer):
         if self._rows_dropped_since_index:
             live = (ids >= 0) & self.contains(keys)
         else:
-            live = (ids >= 0) & (keys >= self.oldest_slot_key)
+            # Rows overwritten since the index was built are the oldest ones, and index_keys is
+            # sorted: an id is live iff it is at least the number of indexed keys below the oldest
+            # live key (which also rules out FAISS's -1 for "not found").
+            first_live = self._first_live_index_id()
+            lowest = min(ids[0].tolist()) if n == 1 else int(ids.min())  # tolist: cheaper for one row
+            if lowest >= first_live:
+                return keys, sims
+            live = ids >= first_live
         if not live.all():
             keys[~live] = -1
             sims[~live] = -np.inf
         return keys, sims
+
+    def _first_live_index_id(self) -> int:
+        """Position in ``index_keys`` of the first key not overwritten since ``index()`` (trim and forget aside)."""
+        oldest = self.next_key - self.capacity
+        if oldest <= self._first_index_key:
+            return 0
+        if self._index_keys_contiguous:
+            return oldest - self._first_index_key
+        return int(np.searchsorted(self.index_keys, oldest))
 
     def _search_from(self, queries: np.ndarray, entry_keys: np.ndarray, k: int, sims: np.ndarray, ids: np.ndarray) -> None:
         assert self._index is not None and self.embeddings is not None
@@ -585,18 +602,18 @@ class ANQMemory(ReplayBuffer):
             self._next_episode_id = start + self.n_envs
         self._added_timesteps = int(state["added_timesteps"])
         self.hnsw_m, self.ef_search, self.ef_construction = (int(x) for x in state["hnsw"])
-        self.index_keys = np.asarray(state["index_keys"], dtype=np.int64)
+        index_keys = np.asarray(state["index_keys"], dtype=np.int64)
         # Only live rows were saved: the index may hold rows trimmed or forgotten since it was built.
-        self._rows_dropped_since_index = not self.contains(self.index_keys).all()
+        self._rows_dropped_since_index = not self.contains(index_keys).all()
         if "faiss_index" in state:
-            self._set_index(_deserialize_hnsw(state["faiss_index"], self.ef_search))
+            self._set_index(_deserialize_hnsw(state["faiss_index"], self.ef_search), index_keys)
             if self._index.ntotal != len(self.index_keys):
                 raise ValueError(
                     f"saved memory is inconsistent: its index holds {self._index.ntotal} rows but "
                     f"{len(self.index_keys)} index keys."
                 )
         else:
-            self._set_index(None)
+            self._set_index(None, index_keys)
 
     def to_bytes(self) -> bytes:
         """The state dict as an uncompressed ``.npz`` file image."""
@@ -619,7 +636,7 @@ class ANQMemory(ReplayBuffer):
     def __setstate__(self, state: dict[str, Any]) -> None:
         serialized = state.pop("_serialized_index", None)
         self.__dict__.update(state)
-        self._set_index(_deserialize_hnsw(serialized, self.ef_search) if serialized is not None else None)
+        self._set_index(_deserialize_hnsw(serialized, self.ef_search) if serialized is not None else None, self.index_keys)
 
 
 
