@@ -322,26 +322,32 @@ class ANQ(OffPolicyAlgorithm):
             reward_ = self._vec_normalize_env.get_original_reward()
         else:
             self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
-        next_obs = np.array(new_obs_, dtype=np.float32, copy=True)
-        truncated = np.zeros(len(dones), dtype=bool)
-        for i, done in enumerate(dones):
-            truncated[i] = bool(done and infos[i].get("TimeLimit.truncated", False))
-            if done and infos[i].get("terminal_observation") is not None:
-                terminal = infos[i]["terminal_observation"]
-                if self._vec_normalize_env is not None:
-                    terminal = self._vec_normalize_env.unnormalize_obs(terminal)
-                next_obs[i] = terminal
         dones = np.asarray(dones, dtype=bool)
+        n_envs = len(dones)
+        env_indices = np.arange(n_envs)
+        if dones.any():
+            next_obs = np.array(new_obs_, dtype=np.float32, copy=True)
+            truncated = np.zeros(n_envs, dtype=bool)
+            for i, done in enumerate(dones):
+                truncated[i] = bool(done and infos[i].get("TimeLimit.truncated", False))
+                if done and infos[i].get("terminal_observation") is not None:
+                    terminal = infos[i]["terminal_observation"]
+                    if self._vec_normalize_env is not None:
+                        terminal = self._vec_normalize_env.unnormalize_obs(terminal)
+                    next_obs[i] = terminal
+            terminated = dones & ~truncated
+        else:  # no episode ended (most steps): nothing to patch, append copies the arrays anyway
+            next_obs, terminated, truncated = new_obs_, dones, dones
         try:
             replay_buffer.append(  # type: ignore[attr-defined]
                 self._last_original_obs,
                 next_obs,
                 buffer_action,
                 reward_,
-                terminated=dones & ~truncated,
+                terminated=terminated,
                 truncated=truncated,
-                env_indices=np.arange(len(dones)),
-                timesteps=self.num_timesteps - len(dones) + 1 + np.arange(len(dones)),
+                env_indices=env_indices,
+                timesteps=env_indices + (self.num_timesteps - n_envs + 1),
                 sim_states=getattr(self, "_last_sim_states", None),
             )
         except NonFiniteError as error:

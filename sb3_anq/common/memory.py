@@ -269,6 +269,8 @@ class ANQMemory(ReplayBuffer):
 
         if n > self.capacity:
             raise ValueError(f"append of {n} rows exceeds the capacity {self.capacity}.")
+        if n == 1:
+            return self._append_one(obs, next_obs, acts, rews, term, trunc, int(envs[0]), int(steps[0]), q_values, sims)
         keys = np.arange(self.next_key, self.next_key + n, dtype=np.int64)
         start = self.next_key % self.capacity
         # A slice where the rows do not wrap around the ring (almost always): cheaper than fancy indexing.
@@ -307,6 +309,55 @@ class ANQMemory(ReplayBuffer):
         self.pos = self.next_key % self.capacity
         self.full = self.next_key >= self.capacity
         return keys
+
+    def _append_one(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        acts: np.ndarray,
+        rews: np.ndarray,
+        term: np.ndarray,
+        trunc: np.ndarray,
+        env: int,
+        step: int,
+        q_values: np.ndarray | None,
+        sims: np.ndarray | None,
+    ) -> np.ndarray:
+        """``append`` of one row (one env step of one env), in scalar writes: the same result."""
+        key = self.next_key
+        slot = key % self.capacity
+        if key >= self.capacity and self.alive[slot]:  # TRIM at capacity: the oldest row goes
+            self.n_live -= 1
+        terminated, truncated = bool(term[0]), bool(trunc[0])
+        reward = rews[0]
+        self.keys[slot] = key
+        self.alive[slot] = True
+        self.observations[slot] = obs[0]
+        self.next_observations[slot] = next_obs[0]
+        self.actions[slot] = acts[0]
+        self.rewards[slot] = reward
+        self.terminated[slot] = terminated
+        self.truncated[slot] = truncated and not terminated
+        self.q_values[slot] = reward if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(1)[0]
+        self.episode_ids[slot] = self._env_episode_ids[env]
+        self.episode_steps[slot] = self._env_episode_steps[env]
+        self.env_indices[slot] = env
+        self.timesteps[slot] = step
+        self.has_embedding[slot] = False
+        if self.sim_states is not None:
+            self.sim_states[slot] = 0.0 if sims is None else sims[0]
+        if terminated or truncated:  # a finished episode gives its env a fresh episode id
+            self._env_episode_ids[env] = self._next_episode_id
+            self._next_episode_id += 1
+            self._env_episode_steps[env] = 0
+        else:
+            self._env_episode_steps[env] += 1
+        self._added_timesteps = step
+        self.next_key = key + 1
+        self.n_live += 1
+        self.pos = self.next_key % self.capacity
+        self.full = self.next_key >= self.capacity
+        return np.array([key], dtype=np.int64)
 
     def trim(self, max_rows: int | None = None) -> np.ndarray:
         """
