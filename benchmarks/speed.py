@@ -98,8 +98,33 @@ def recall_at_k(memory, queries: np.ndarray, k: int = 10, n_queries: int = 2000,
     return float(np.mean(hits)) / k
 
 
-def learning_phase(env_id: str, n_rows: int, gradient_steps: int, seed: int = 0) -> dict[str, float]:
-    model = ANQ("MlpPolicy", env_id, buffer_size=n_rows, train_freq=10**9, gradient_steps=gradient_steps, seed=seed)
+def phase_recall(model: ANQ, k: int = 10, n_queries: int = 2000, seed: int = 0) -> float:
+    """
+    Recall@k of the learning phase's own neighbour search of s_t+1 (as ``train`` runs it: from the
+    successor's graph node where ``search_from_successor``), against exact search, on sampled
+    non-terminal rows.
+    """
+    memory = model.memory
+    keys = memory.live_keys()
+    slots = keys % memory.capacity
+    successors = memory.successor_positions(keys)
+    reuse = successors >= 0
+    reuse[reuse] = (memory.next_observations[slots[reuse]] == memory.observations[slots[successors[reuse]]]).all(axis=1)
+    rng = np.random.default_rng(seed)
+    candidates = np.flatnonzero(~memory.terminated[slots])
+    sample = rng.choice(candidates, size=min(n_queries, len(candidates)), replace=False)
+    queries = model.policy.embed(memory.next_observations[slots[sample]])
+    entry_keys = np.where(reuse[sample], keys[np.maximum(successors[sample], 0)], -1)
+    found = model._search_next_states(queries, np.zeros(len(sample), dtype=bool), entry_keys)
+    exact = faiss.IndexFlatIP(memory.embeddings.shape[1])
+    exact.add(memory.embeddings[memory.index_keys % memory.capacity])
+    _, exact_ids = exact.search(np.ascontiguousarray(queries), k)
+    hits = [len(set(found[i]) & set(memory.index_keys[exact_ids[i]])) for i in range(len(sample))]
+    return float(np.mean(hits)) / k
+
+
+def learning_phase(env_id: str, n_rows: int, gradient_steps: int, seed: int = 0, **anq_kwargs) -> dict[str, float]:
+    model = ANQ("MlpPolicy", env_id, buffer_size=n_rows, train_freq=10**9, gradient_steps=gradient_steps, seed=seed, **anq_kwargs)
     model.set_logger(_quiet_logger())
     fill_memory(model, env_id, n_rows, seed)
     tic = time.perf_counter()
@@ -108,8 +133,8 @@ def learning_phase(env_id: str, n_rows: int, gradient_steps: int, seed: int = 0)
     values = dict(model.logger.name_to_value)
     rows = model.memory.get(model.memory.live_keys())
     result = {name: values[f"time/learn_{name}_s"] for name in ("encoder_update", "encode", "index", "search", "q_iteration")}
-    result.update(total=total, q_iterations=values["train/q_iterations"],
-                  recall=recall_at_k(model.memory, model.policy.embed(rows["next_observation"])))
+    result.update(total=total, q_iterations=values["train/q_iterations"], recall=phase_recall(model),
+                  recall_plain=recall_at_k(model.memory, model.policy.embed(rows["next_observation"])))
     return result
 
 
@@ -141,7 +166,8 @@ def single_query_latency(env_id: str, n_rows: int, n_queries: int = 2000, seed: 
     flat = faiss.IndexFlatIP(memory.embeddings.shape[1])
     flat.add(memory.embeddings[memory.index_keys % memory.capacity])
     return {
-        "memory.search (HNSW)": median_us(lambda q: memory.search(q, k)),
+        "memory.search (HNSW), unit-norm query as the policy passes it": median_us(lambda q: memory.search(q, k, normalized=True)),
+        "memory.search (HNSW), normalising a copy of the query": median_us(lambda q: memory.search(q, k)),
         "faiss index.search (HNSW)": median_us(lambda q: memory._index.search(q, k)),
         "exact flat search": median_us(lambda q: flat.search(q, k)),
         "policy.predict (embed + search + argmax)": median_us(lambda q: model.predict(rows["observation"][0], deterministic=True)),
@@ -157,11 +183,14 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=100)
     parser.add_argument("--skip-baselines", action="store_true", help="leave out SAC and PPO")
     parser.add_argument("--threads", type=int, default=0, help="FAISS/torch threads (0: their defaults)")
+    parser.add_argument("--paper-settings", action="store_true",
+                        help="also time the phase with efConstruction 40 and the plain HNSW search of every s_t+1")
     args = parser.parse_args()
     if args.threads:
         faiss.omp_set_num_threads(args.threads)
         th.set_num_threads(args.threads)
     collect_rows = args.collect_rows or max(args.sizes)
+    print(f"FAISS threads {faiss.omp_get_max_threads()}, torch threads {th.get_num_threads()}")
 
     print(f"\n## Collection, {args.env}, {args.collect_steps} steps each, single env")
     print("| what | steps/s | ratio to raw env |\n|---|---:|---:|")
@@ -178,21 +207,27 @@ def main() -> None:
         rows.append(("SB3 SAC (1 gradient step per env step)", timed_learn(SAC("MlpPolicy", args.env, learning_starts=100, seed=0), 500)))
         rows.append(("SB3 PPO (defaults)", timed_learn(PPO("MlpPolicy", args.env, seed=0), 4096)))
     for name, speed in rows:
-        print(f"| {name} | {speed:.0f} | {speed / raw:.2f} |")
+        print(f"| {name} | {speed:.0f} | {speed / raw:.2f} |", flush=True)
 
     print(f"\n## One learning phase, {args.env}, {args.gradient_steps} encoder minibatches of {512}")
-    print("| rows | encoder update s | encode s | index s | search s | q iteration s (sweeps) | total s | recall@10 |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("recall@10: of the phase's own search of s_t+1 against exact search; in brackets, of a plain HNSW search")
+    print("| rows | settings | encoder update s | encode s | index s | search s | q iteration s (sweeps) | total s | recall@10 |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    settings = {"defaults": {}}
+    if args.paper_settings:
+        settings["efC 40, plain search"] = dict(ef_construction=40, search_from_successor=False)
     for size in args.sizes:
-        r = learning_phase(args.env, size, args.gradient_steps)
-        print(f"| {size} | {r['encoder_update']:.2f} | {r['encode']:.2f} | {r['index']:.2f} | {r['search']:.2f} | "
-              f"{r['q_iteration']:.2f} ({r['q_iterations']:.0f}) | {r['total']:.2f} | {r['recall']:.3f} |")
+        for label, kwargs in settings.items():
+            r = learning_phase(args.env, size, args.gradient_steps, **kwargs)
+            print(f"| {size} | {label} | {r['encoder_update']:.2f} | {r['encode']:.2f} | {r['index']:.2f} | {r['search']:.2f} | "
+                  f"{r['q_iteration']:.2f} ({r['q_iterations']:.0f}) | {r['total']:.2f} | {r['recall']:.3f} ({r['recall_plain']:.3f}) |",
+                  flush=True)
 
     size = max(args.sizes)
     print(f"\n## Single query, {size} rows, k=10 (median over 2000 queries)")
     print("| call | median us |\n|---|---:|")
     for name, micros in single_query_latency(args.env, size).items():
-        print(f"| {name} | {micros:.0f} |")
+        print(f"| {name} | {micros:.0f} |", flush=True)
 
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\nPeak resident memory of this process: {peak:.0f} MiB")

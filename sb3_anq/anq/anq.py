@@ -412,6 +412,26 @@ class ANQ(OffPolicyAlgorithm):
             return self._vec_normalize_env.normalize_obs(observations)  # type: ignore[return-value]
         return observations
 
+    def _search_next_states(self, next_embeddings: np.ndarray, terminated: np.ndarray, entry_keys: np.ndarray) -> np.ndarray:
+        """
+        Keys ``(n, n_neighbors)`` of the neighbours of each row's s_t+1 (-1: none). A terminal s_t+1
+        has no value (eq. 7 does not bootstrap there): no search. ``entry_keys``: the row whose s_t
+        is this s_t+1 (-1: none stored); with ``search_from_successor`` the search starts from its
+        node in the graph.
+        """
+        memory = self.replay_buffer
+        neighbor_keys = np.full((len(next_embeddings), self.n_neighbors), -1, dtype=np.int64)
+        needed = ~np.asarray(terminated, dtype=bool)
+        from_successor = needed & (entry_keys >= 0) if self.search_from_successor else np.zeros(len(needed), dtype=bool)
+        plain = needed & ~from_successor
+        if plain.any():
+            neighbor_keys[plain] = memory.search(next_embeddings[plain], self.n_neighbors, normalized=True)[0]
+        if from_successor.any():
+            neighbor_keys[from_successor] = memory.search(
+                next_embeddings[from_successor], self.n_neighbors, normalized=True, entry_keys=entry_keys[from_successor]
+            )[0]
+        return neighbor_keys
+
     def train(self, gradient_steps: int, batch_size: int = 512) -> None:
         """One learning phase of Algorithm 1 over the whole memory."""
         memory, policy = self.replay_buffer, self.policy
@@ -462,18 +482,8 @@ class ANQ(OffPolicyAlgorithm):
         # (eq. 7 does not bootstrap there): no search. Where s_t+1 is the next row's s_t, its search
         # can start from that row's own node in the graph (search_from_successor).
         tic = time.perf_counter()
-        neighbor_keys = np.full((len(keys), self.n_neighbors), -1, dtype=np.int64)
-        needed = ~memory.terminated[slots]
-        from_successor = reuse & needed if self.search_from_successor else np.zeros(len(keys), dtype=bool)
-        plain = needed & ~from_successor
-        neighbor_keys[plain] = memory.search(next_embeddings[plain], self.n_neighbors, normalized=True)[0]
-        if from_successor.any():
-            neighbor_keys[from_successor] = memory.search(
-                next_embeddings[from_successor],
-                self.n_neighbors,
-                normalized=True,
-                entry_keys=keys[successors[from_successor]],
-            )[0]
+        entry_keys = np.where(reuse, keys[np.maximum(successors, 0)], -1)
+        neighbor_keys = self._search_next_states(next_embeddings, memory.terminated[slots], entry_keys)
         neighbor_rows = np.where(neighbor_keys >= 0, np.searchsorted(keys, neighbor_keys), -1)
         timings["search"] = time.perf_counter() - tic
 
