@@ -448,6 +448,7 @@ class ANQMemory(ReplayBuffer):
         if len(keys) == 0 or self.embeddings is None:
             self._set_index(None)
             return
+        self._set_index(None)  # the old graph goes first: two at once would double the index's memory
         index = faiss.IndexHNSWFlat(self.embeddings.shape[1], self.hnsw_m, faiss.METRIC_INNER_PRODUCT)
         index.hnsw.efConstruction = self.ef_construction
         index.add(self.embeddings[keys % self.capacity])
