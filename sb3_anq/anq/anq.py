@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import io
 import json
@@ -523,6 +524,7 @@ class ANQ(OffPolicyAlgorithm):
         self.logger.record("train/mean_q", float(np.mean(result.q_values)))
         for name, seconds in timings.items():
             self.logger.record(f"time/learn_{name}_s", seconds)
+        _release_free_heap()
 
     # ------------------------------------------------------------------ explaining
     def explain(self, observation: np.ndarray) -> Any:
@@ -654,6 +656,25 @@ class ANQ(OffPolicyAlgorithm):
         _set_rng_state(state["rng"])
         _set_bit_generator_state(model.action_space, state.get("action_space_rng"))
         return model
+
+
+def _release_free_heap() -> None:
+    """
+    Hand the heap memory freed by the learning phase (its temporary arrays, the old index) back to
+    the OS where glibc allows it: without it the resident size settles about a quarter higher
+    (measured on Hopper, 100k rows). Does nothing elsewhere.
+    """
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM: Any = None
 
 
 def _read_bytes(path: str | pathlib.Path | io.BufferedIOBase) -> bytes:
