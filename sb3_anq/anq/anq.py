@@ -661,8 +661,8 @@ class ANQ(OffPolicyAlgorithm):
 def _release_free_heap() -> None:
     """
     Hand the heap memory freed by the learning phase (its temporary arrays, the old index) back to
-    the OS where glibc allows it: without it the resident size settles about a quarter higher
-    (measured on Hopper, 100k rows). Does nothing elsewhere.
+    the OS where glibc allows it: without it the resident size settles about 17% higher
+    (605 against 517 MiB, Hopper, 100k rows, 1 thread). Does nothing elsewhere.
     """
     global _MALLOC_TRIM
     if _MALLOC_TRIM is None:
