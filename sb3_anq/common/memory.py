@@ -14,9 +14,11 @@ in as arrays, the q values are computed elsewhere and written back with ``update
 from __future__ import annotations
 
 import io
+import math
 from typing import Any
 
 import faiss
+from faiss import swig_ptr
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -67,7 +69,8 @@ class ANQMemory(ReplayBuffer):
         always stored in their own column and bootstrap, terminations do not
     :param hnsw_m: HNSW graph degree M (paper: 16)
     :param ef_search: HNSW ``efSearch``, candidates kept during a search (paper "ef": 10)
-    :param ef_construction: HNSW ``efConstruction`` used when the index is built (FAISS default 40)
+    :param ef_construction: HNSW ``efConstruction`` used when the index is built (FAISS's default
+        is 40; 16 builds about twice as fast at the same recall on learned embeddings)
     :param sim_state_dim: width of an optional per-row simulator state (e.g. MuJoCo qpos, qvel),
         0 to keep none
     """
@@ -83,7 +86,7 @@ class ANQMemory(ReplayBuffer):
         handle_timeout_termination: bool = True,
         hnsw_m: int = 16,
         ef_search: int = 10,
-        ef_construction: int = 40,
+        ef_construction: int = 16,
         sim_state_dim: int = 0,
     ):
         if optimize_memory_usage:
@@ -136,7 +139,7 @@ class ANQMemory(ReplayBuffer):
         self._next_episode_id = self.n_envs
         self._added_timesteps = 0
         self._index: faiss.Index | None = None
-        self.index_keys = np.zeros(0, dtype=np.int64)
+        self._set_index(None)
         # Whether trim/forget removed rows the index may still return (overwritten rows are caught
         # by their key alone: it falls below oldest_slot_key).
         self._rows_dropped_since_index = False
@@ -150,7 +153,16 @@ class ANQMemory(ReplayBuffer):
     @property
     def is_indexed(self) -> bool:
         """Whether ``search`` has an index to search (``index()`` was called on a non-empty memory)."""
-        return self._index is not None and self._index.ntotal > 0
+        return self._search_c is not None
+
+    def _set_index(self, index: faiss.Index | None, keys: np.ndarray | None = None) -> None:
+        self._index = index
+        self.index_keys = np.zeros(0, dtype=np.int64) if keys is None else keys
+        n_keys = len(self.index_keys)
+        self._first_index_key = int(self.index_keys[0]) if n_keys else 0
+        self._index_keys_contiguous = n_keys == 0 or int(self.index_keys[-1]) - self._first_index_key + 1 == n_keys
+        # The bound method, looked up once: attribute access on SWIG objects costs microseconds.
+        self._search_c = index.search_c if index is not None and index.ntotal > 0 else None
 
     @property
     def oldest_slot_key(self) -> int:
@@ -231,14 +243,21 @@ class ANQMemory(ReplayBuffer):
         envs = (np.arange(n) % self.n_envs) if env_indices is None else np.asarray(env_indices, dtype=np.int64).reshape(n)
         if n == 0:
             return np.zeros(0, dtype=np.int64)
-        if envs.min() < 0 or envs.max() >= self.n_envs:
-            raise ValueError(f"env_indices must lie in [0, {self.n_envs}), got {envs.min()}..{envs.max()}.")
-        if len(np.unique(envs)) != n:
-            raise ValueError("append takes at most one row per env in one call (rows of one env step).")
-        for name, column in (("observation", obs), ("next observation", next_obs), ("action", acts), ("reward", rews)):
-            if not np.isfinite(column).all():
-                bad = np.unique(np.nonzero(~np.isfinite(column.reshape(n, -1)))[0])
-                raise NonFiniteError(name, bad.tolist())
+        if n == 1:  # one env: the checks below in Python scalars (append runs once per env step)
+            if not 0 <= int(envs[0]) < self.n_envs:
+                raise ValueError(f"env_indices must lie in [0, {self.n_envs}), got {int(envs[0])}.")
+        else:
+            if envs.min() < 0 or envs.max() >= self.n_envs:
+                raise ValueError(f"env_indices must lie in [0, {self.n_envs}), got {envs.min()}..{envs.max()}.")
+            if len(np.unique(envs)) != n:
+                raise ValueError("append takes at most one row per env in one call (rows of one env step).")
+        # A sum is finite only if every term is (NaN and inf propagate); only a sum that is not
+        # (or overflowed) needs the column-by-column check, which also names the rows.
+        if not math.isfinite(float(obs.sum()) + float(next_obs.sum()) + float(acts.sum()) + float(rews.sum())):
+            for name, column in (("observation", obs), ("next observation", next_obs), ("action", acts), ("reward", rews)):
+                if not np.isfinite(column).all():
+                    bad = np.unique(np.nonzero(~np.isfinite(column.reshape(n, -1)))[0])
+                    raise NonFiniteError(name, bad.tolist())
         if timesteps is None:
             steps = self._added_timesteps + np.arange(1, n + 1)
         else:
@@ -250,6 +269,8 @@ class ANQMemory(ReplayBuffer):
 
         if n > self.capacity:
             raise ValueError(f"append of {n} rows exceeds the capacity {self.capacity}.")
+        if n == 1:
+            return self._append_one(obs, next_obs, acts, rews, term, trunc, int(envs[0]), int(steps[0]), q_values, sims)
         keys = np.arange(self.next_key, self.next_key + n, dtype=np.int64)
         start = self.next_key % self.capacity
         # A slice where the rows do not wrap around the ring (almost always): cheaper than fancy indexing.
@@ -282,12 +303,61 @@ class ANQMemory(ReplayBuffer):
             self._env_episode_ids[finished] = self._next_episode_id + np.arange(len(finished))
             self._next_episode_id += len(finished)
             self._env_episode_steps[finished] = 0
-        self._added_timesteps = int(steps.max())
+        self._added_timesteps = int(steps[0]) if n == 1 else int(steps.max())
         self.next_key += n
         self.n_live += n
         self.pos = self.next_key % self.capacity
         self.full = self.next_key >= self.capacity
         return keys
+
+    def _append_one(
+        self,
+        obs: np.ndarray,
+        next_obs: np.ndarray,
+        acts: np.ndarray,
+        rews: np.ndarray,
+        term: np.ndarray,
+        trunc: np.ndarray,
+        env: int,
+        step: int,
+        q_values: np.ndarray | None,
+        sims: np.ndarray | None,
+    ) -> np.ndarray:
+        """``append`` of one row (one env step of one env), in scalar writes: the same result."""
+        key = self.next_key
+        slot = key % self.capacity
+        if key >= self.capacity and self.alive[slot]:  # TRIM at capacity: the oldest row goes
+            self.n_live -= 1
+        terminated, truncated = bool(term[0]), bool(trunc[0])
+        reward = rews[0]
+        self.keys[slot] = key
+        self.alive[slot] = True
+        self.observations[slot] = obs[0]
+        self.next_observations[slot] = next_obs[0]
+        self.actions[slot] = acts[0]
+        self.rewards[slot] = reward
+        self.terminated[slot] = terminated
+        self.truncated[slot] = truncated and not terminated
+        self.q_values[slot] = reward if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(1)[0]
+        self.episode_ids[slot] = self._env_episode_ids[env]
+        self.episode_steps[slot] = self._env_episode_steps[env]
+        self.env_indices[slot] = env
+        self.timesteps[slot] = step
+        self.has_embedding[slot] = False
+        if self.sim_states is not None:
+            self.sim_states[slot] = 0.0 if sims is None else sims[0]
+        if terminated or truncated:  # a finished episode gives its env a fresh episode id
+            self._env_episode_ids[env] = self._next_episode_id
+            self._next_episode_id += 1
+            self._env_episode_steps[env] = 0
+        else:
+            self._env_episode_steps[env] += 1
+        self._added_timesteps = step
+        self.next_key = key + 1
+        self.n_live += 1
+        self.pos = self.next_key % self.capacity
+        self.full = self.next_key >= self.capacity
+        return np.array([key], dtype=np.int64)
 
     def trim(self, max_rows: int | None = None) -> np.ndarray:
         """
@@ -376,44 +446,91 @@ class ANQMemory(ReplayBuffer):
         keys = self.live_keys()
         keys = keys[self.has_embedding[keys % self.capacity]]
         if len(keys) == 0 or self.embeddings is None:
-            self._index, self.index_keys = None, np.zeros(0, dtype=np.int64)
+            self._set_index(None)
             return
+        self._set_index(None)  # the old graph goes first: two at once would double the index's memory
         index = faiss.IndexHNSWFlat(self.embeddings.shape[1], self.hnsw_m, faiss.METRIC_INNER_PRODUCT)
         index.hnsw.efConstruction = self.ef_construction
         index.add(self.embeddings[keys % self.capacity])
         index.hnsw.efSearch = self.ef_search
-        self._index, self.index_keys = index, keys
+        self._set_index(index, keys)
         self._rows_dropped_since_index = False
 
-    def search(self, embeddings: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def search(
+        self, embeddings: np.ndarray, k: int, normalized: bool = False, entry_keys: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """
         SEARCH the ``k`` nearest live rows of each query embedding (cosine similarity).
 
-        :param embeddings: ``(n, d)`` queries (normalised here)
+        :param embeddings: ``(n, d)`` queries (normalised here, on a copy)
+        :param normalized: the queries are unit-norm already (the Sim-Encoder's output): used as
+            they are, without a copy (the per-step path)
+        :param entry_keys: ``(n,)`` indexed rows whose embeddings lie close to the queries (e.g. the
+            query's own row): the search starts from each one's node in the graph's bottom level
+            instead of descending from the top, which saves most of the search's work. Still an
+            approximate search, with a different (in practice as good) recall.
         :return: ``(keys, similarities)``, both ``(n, k)``, best first; ``-1`` / ``-inf`` where
             fewer than ``k`` live rows were found.
         """
         if k < 1:
             raise ValueError(f"k must be at least 1, got {k}.")
-        queries = np.array(embeddings, dtype=np.float32, ndmin=2, copy=True)
+        if normalized:
+            queries = np.ascontiguousarray(embeddings, dtype=np.float32)
+            if queries.ndim != 2:
+                queries = queries.reshape(-1, queries.shape[-1])
+        else:
+            queries = np.array(embeddings, dtype=np.float32, ndmin=2, copy=True)
+            faiss.normalize_L2(queries)
         n = len(queries)
-        if not self.is_indexed:
+        if self._search_c is None:
             return np.full((n, k), -1, dtype=np.int64), np.full((n, k), -np.inf, dtype=np.float32)
-        assert self._index is not None
-        faiss.normalize_L2(queries)
         sims = np.empty((n, k), dtype=np.float32)
         ids = np.empty((n, k), dtype=np.int64)
-        # search_c with preallocated outputs: skips the wrapper's checks and allocations (hot path).
-        self._index.search_c(n, faiss.swig_ptr(queries), k, faiss.swig_ptr(sims), faiss.swig_ptr(ids))
+        if entry_keys is None:
+            # search_c with preallocated outputs: skips the wrapper's checks and allocations (hot path).
+            self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids))
+        else:
+            self._search_from(queries, np.asarray(entry_keys, dtype=np.int64).reshape(n), k, sims, ids)
         keys = self.index_keys[ids]  # ids of -1 pick the last key here; masked just below
         if self._rows_dropped_since_index:
             live = (ids >= 0) & self.contains(keys)
         else:
-            live = (ids >= 0) & (keys >= self.oldest_slot_key)
+            # Rows overwritten since the index was built are the oldest ones, and index_keys is
+            # sorted: an id is live iff it is at least the number of indexed keys below the oldest
+            # live key (which also rules out FAISS's -1 for "not found").
+            first_live = self._first_live_index_id()
+            lowest = min(ids[0].tolist()) if n == 1 else int(ids.min())  # tolist: cheaper for one row
+            if lowest >= first_live:
+                return keys, sims
+            live = ids >= first_live
         if not live.all():
             keys[~live] = -1
             sims[~live] = -np.inf
         return keys, sims
+
+    def _first_live_index_id(self) -> int:
+        """Position in ``index_keys`` of the first key not overwritten since ``index()`` (trim and forget aside)."""
+        oldest = self.next_key - self.capacity
+        if oldest <= self._first_index_key:
+            return 0
+        if self._index_keys_contiguous:
+            return oldest - self._first_index_key
+        return int(np.searchsorted(self.index_keys, oldest))
+
+    def _search_from(self, queries: np.ndarray, entry_keys: np.ndarray, k: int, sims: np.ndarray, ids: np.ndarray) -> None:
+        assert self._index is not None and self.embeddings is not None
+        entries = np.searchsorted(self.index_keys, entry_keys)  # index_keys is sorted: oldest first
+        inside = entries < len(self.index_keys)
+        if not (inside.all() and (self.index_keys[entries] == entry_keys).all()):
+            raise KeyError("entry_keys must be rows of the index (indexed at the last index()).")
+        entry_ids = entries.astype(np.int32)  # kept in locals: swig_ptr does not hold a reference
+        # FAISS's HNSW keeps similarities (not negated distances) for inner-product indexes.
+        entry_sims = np.ascontiguousarray(
+            np.einsum("ij,ij->i", queries, self.embeddings[entry_keys % self.capacity]), dtype=np.float32
+        )
+        self._index.search_level_0(
+            len(queries), swig_ptr(queries), k, swig_ptr(entry_ids), swig_ptr(entry_sims), swig_ptr(sims), swig_ptr(ids)
+        )
 
     # ------------------------------------------------------------------ SB3 replay-buffer API
     def add(
@@ -537,18 +654,18 @@ class ANQMemory(ReplayBuffer):
             self._next_episode_id = start + self.n_envs
         self._added_timesteps = int(state["added_timesteps"])
         self.hnsw_m, self.ef_search, self.ef_construction = (int(x) for x in state["hnsw"])
-        self.index_keys = np.asarray(state["index_keys"], dtype=np.int64)
+        index_keys = np.asarray(state["index_keys"], dtype=np.int64)
         # Only live rows were saved: the index may hold rows trimmed or forgotten since it was built.
-        self._rows_dropped_since_index = not self.contains(self.index_keys).all()
+        self._rows_dropped_since_index = not self.contains(index_keys).all()
         if "faiss_index" in state:
-            self._index = _deserialize_hnsw(state["faiss_index"], self.ef_search)
+            self._set_index(_deserialize_hnsw(state["faiss_index"], self.ef_search), index_keys)
             if self._index.ntotal != len(self.index_keys):
                 raise ValueError(
                     f"saved memory is inconsistent: its index holds {self._index.ntotal} rows but "
                     f"{len(self.index_keys)} index keys."
                 )
         else:
-            self._index = None
+            self._set_index(None, index_keys)
 
     def to_bytes(self) -> bytes:
         """The state dict as an uncompressed ``.npz`` file image."""
@@ -564,13 +681,14 @@ class ANQMemory(ReplayBuffer):
         # The FAISS index is a SWIG object: pickle (SB3's save_replay_buffer) carries it serialised.
         state = self.__dict__.copy()
         index = state.pop("_index")
+        state.pop("_search_c", None)
         state["_serialized_index"] = faiss.serialize_index(index) if index is not None else None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         serialized = state.pop("_serialized_index", None)
         self.__dict__.update(state)
-        self._index = _deserialize_hnsw(serialized, self.ef_search) if serialized is not None else None
+        self._set_index(_deserialize_hnsw(serialized, self.ef_search) if serialized is not None else None, self.index_keys)
 
 
 
