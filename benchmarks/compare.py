@@ -315,6 +315,7 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
         seconds = [s["train_seconds"] for s in summaries]
         speed = [s["timesteps"] / s["train_seconds"] for s in summaries if s["train_seconds"] > 0]
         rss = [s["peak_rss_mib"] for s in summaries if "peak_rss_mib" in s]
+        rss_note = f" ({len(rss)} of {len(summaries)} seeds)" if 0 < len(rss) < len(summaries) else ""
         budget = ""
         if any(s.get("stopped_by_budget") for s in summaries):
             budget = " (time budget)"
@@ -322,7 +323,8 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
         seeds_text = f"{len(done)}/{len(algo_jobs)}" + (f" ({len(failed)} failed)" if failed else "")
         lines.append(
             f"| {algo} | {zoo_hyperparams_entry(variants.get(algo, algo), env)}{params_text(algo)} | {seeds_text} | {fmt(steps)}{budget} | {fmt(finals)} "
-            f"| {fmt(at_fraction)} | {fmt(best)} | {fmt(seconds)} | {fmt(speed)} | {fmt(rss)} | {published(env, algo)} |"
+            f"| {fmt(at_fraction)} | {fmt(best)} | {fmt(seconds)} | {fmt(speed)} | {fmt(rss)}{rss_note} "
+            f"| {published(env, algo)} |"
         )
     return "\n".join(lines)
 
