@@ -292,16 +292,18 @@ def value_at(curve: list[dict], timestep: int) -> float | None:
 
 
 def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict], n_timesteps: int,
-                  fraction: float, variants: dict[str, str], params: dict[str, list[str]]) -> str:
+                  fraction: float, variants: dict[str, str], params: dict[str, list[str]],
+                  target: float | None = None) -> str:
     at = int(n_timesteps * fraction)
+    target_head = f" first eval >= {target:g} (steps) |" if target is not None else ""
 
     def params_text(algo: str) -> str:
         return "".join(f", {p}" for p in params.get(algo, []))
 
     lines = [
         f"| algo | zoo hyperparameters | seeds done | env steps | final return | return at {at // 1000}k steps "
-        f"| best return | training wall-clock s | env steps/s | peak RSS MiB | published (RL Zoo) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| best return |{target_head} training wall-clock s | env steps/s | peak RSS MiB | published (RL Zoo) |",
+        "|---|---|---:|---:|---:|---:|---:|" + ("---:|" if target is not None else "") + "---:|---:|---:|---:|",
     ]
     for algo in algos:
         algo_jobs = [j for j in jobs if j.env == env and j.algo == algo]
@@ -316,6 +318,11 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
         speed = [s["timesteps"] / s["train_seconds"] for s in summaries if s["train_seconds"] > 0]
         rss = [s["peak_rss_mib"] for s in summaries if "peak_rss_mib" in s]
         rss_note = f" ({len(rss)} of {len(summaries)} seeds)" if 0 < len(rss) < len(summaries) else ""
+        target_cell = ""
+        if target is not None:
+            firsts = [next((r["timestep"] for r in c if r["mean_return"] >= target), None) for c in curves]
+            reached = [f for f in firsts if f is not None]
+            target_cell = f" {fmt(reached)} ({len(reached)} of {len(curves)} seeds) |" if curves else " - |"
         budget = ""
         if any(s.get("stopped_by_budget") for s in summaries):
             budget = " (time budget)"
@@ -323,7 +330,7 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
         seeds_text = f"{len(done)}/{len(algo_jobs)}" + (f" ({len(failed)} failed)" if failed else "")
         lines.append(
             f"| {algo} | {zoo_hyperparams_entry(variants.get(algo, algo), env)}{params_text(algo)} | {seeds_text} | {fmt(steps)}{budget} | {fmt(finals)} "
-            f"| {fmt(at_fraction)} | {fmt(best)} | {fmt(seconds)} | {fmt(speed)} | {fmt(rss)}{rss_note} "
+            f"| {fmt(at_fraction)} | {fmt(best)} |{target_cell} {fmt(seconds)} | {fmt(speed)} | {fmt(rss)}{rss_note} "
             f"| {published(env, algo)} |"
         )
     return "\n".join(lines)
@@ -377,7 +384,8 @@ def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
             for r in sorted(env_rows, key=lambda r: (r["algo"], r["seed"], r["timestep"])):
                 writer.writerow({k: r[k] for k in writer.fieldnames})
         table = summary_table(env, args.algos, jobs, rows, args.n_timesteps, args.fraction,
-                              parse_variants(args.variant, args.algos), parse_params(args.hyperparams))
+                              parse_variants(args.variant, args.algos), parse_params(args.hyperparams),
+                              args.target_return)
         failures = [f"- {j.name}: {j.status}, {j.message}" for j in jobs if j.env == env and j.status in
                     ("failed", "skipped")]
         header = (f"## {env}\n\nBudget {args.n_timesteps} env steps"
@@ -410,6 +418,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="extra zoo -params for one algo, e.g. anq:train_freq:2000")
     parser.add_argument("--variant", nargs="*", default=[], metavar="LABEL=ALGO",
                         help="LABEL in --algos runs zoo algo ALGO (with its own --hyperparams), e.g. anq-tf5k=anq")
+    parser.add_argument("--target-return", type=float, default=None,
+                        help="the table also gives the first evaluation step at which this return was reached")
     parser.add_argument("--fraction", type=float, default=0.5, help="the table also gives the return at this fraction of the budget")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="jobs at once (default: number of cores)")
     parser.add_argument("--threads", type=int, default=1, help="threads per job")

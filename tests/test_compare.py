@@ -93,6 +93,12 @@ def test_report_from_runs(tmp_path):
     assert "300 ± 0" in anq_line  # env steps per second: 600 steps in 2 s
     sac_line = next(line for line in table.splitlines() if line.startswith("| sac"))
     assert "-157 (20k, v1)" in sac_line  # the published reference column
+    args = _parse(args_for(tmp_path, "--seeds", "0", "1", "--target-return", "-850"))
+    compare.write_report(args, jobs)
+    table = (out / "summary.md").read_text()
+    assert "first eval >= -850 (steps)" in table
+    anq_line = next(line for line in table.splitlines() if line.startswith("| anq"))
+    assert "| 600 (1 of 2 seeds) |" in anq_line  # seed 1 reached -800 at 600 steps, seed 0 never
     assert (out / "curves_steps.png").stat().st_size > 1000
     assert (out / "curves_wallclock.png").stat().st_size > 1000
 
