@@ -58,6 +58,7 @@ class Job:
     status: str = "pending"  # pending, running, done, failed, skipped
     message: str = ""
     process: "subprocess.Popen | None" = field(default=None, repr=False)
+    time_budget_used: float | None = None  # the wall-clock budget it ran under (None: none)
     started: float = 0.0
 
     @property
@@ -194,7 +195,7 @@ def start(job: Job, threads: int) -> None:
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH")]))
     log = open(job.run_dir / "output.log", "w")
-    job.settings_budget = budget  # type: ignore[attr-defined]
+    job.time_budget_used = budget
     job.process = subprocess.Popen(job_command(job, budget, threads), stdout=log, stderr=subprocess.STDOUT, env=env)
     job.status = "running"
     job.started = time.time()
@@ -209,7 +210,7 @@ def finish(job: Job) -> None:
     if rc == 0 and summary_file.exists():
         summary = json.loads(summary_file.read_text())
         record = {"settings": job.settings, "summary": summary, "wall_seconds": round(took, 1),
-                  "time_budget_used": getattr(job, "settings_budget", None)}
+                  "time_budget_used": job.time_budget_used}
         job.done_file.write_text(json.dumps(record, indent=1))
         job.status = "done"
         print(f"[{time.strftime('%H:%M:%S')}] done  {job.name}: {summary['timesteps']} steps, "

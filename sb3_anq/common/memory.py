@@ -278,22 +278,9 @@ class ANQMemory(ReplayBuffer):
         # Rows overwritten here are the oldest ones: this is TRIM at capacity.
         if self.next_key + n > self.capacity:  # not `self.full`: a batch that fills the ring also wraps
             self.n_live -= int(np.count_nonzero(self.alive[slots]))
-        self.keys[slots] = keys
-        self.alive[slots] = True
-        self.observations[slots] = obs
-        self.next_observations[slots] = next_obs
-        self.actions[slots] = acts
-        self.rewards[slots] = rews
-        self.terminated[slots] = term
-        self.truncated[slots] = trunc & ~term
-        self.q_values[slots] = rews if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(n)
-        self.episode_ids[slots] = self._env_episode_ids[envs]
-        self.episode_steps[slots] = self._env_episode_steps[envs]
-        self.env_indices[slots] = envs
-        self.timesteps[slots] = steps
-        self.has_embedding[slots] = False
-        if self.sim_states is not None:
-            self.sim_states[slots] = 0.0 if sims is None else sims
+        self._write_rows(slots, keys, obs, next_obs, acts, rews, term, trunc & ~term,
+                         rews if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(n),
+                         envs, steps, 0.0 if sims is None else sims)
 
         # Episode bookkeeping: a finished episode gives its env a fresh episode id.
         done = term | trunc
@@ -309,6 +296,27 @@ class ANQMemory(ReplayBuffer):
         self.pos = self.next_key % self.capacity
         self.full = self.next_key >= self.capacity
         return keys
+
+    def _write_rows(self, where: Any, keys: Any, obs: Any, next_obs: Any, acts: Any, rews: Any, term: Any,
+                    trunc: Any, q_values: Any, envs: Any, steps: Any, sims: Any) -> None:
+        """The column writes of APPEND, shared by the batch path (``where``: slot array) and the one-row
+        path (``where``: one slot, scalar values)."""
+        self.keys[where] = keys
+        self.alive[where] = True
+        self.observations[where] = obs
+        self.next_observations[where] = next_obs
+        self.actions[where] = acts
+        self.rewards[where] = rews
+        self.terminated[where] = term
+        self.truncated[where] = trunc
+        self.q_values[where] = q_values
+        self.episode_ids[where] = self._env_episode_ids[envs]
+        self.episode_steps[where] = self._env_episode_steps[envs]
+        self.env_indices[where] = envs
+        self.timesteps[where] = steps
+        self.has_embedding[where] = False
+        if self.sim_states is not None:
+            self.sim_states[where] = sims
 
     def _append_one(
         self,
@@ -330,22 +338,9 @@ class ANQMemory(ReplayBuffer):
             self.n_live -= 1
         terminated, truncated = bool(term[0]), bool(trunc[0])
         reward = rews[0]
-        self.keys[slot] = key
-        self.alive[slot] = True
-        self.observations[slot] = obs[0]
-        self.next_observations[slot] = next_obs[0]
-        self.actions[slot] = acts[0]
-        self.rewards[slot] = reward
-        self.terminated[slot] = terminated
-        self.truncated[slot] = truncated and not terminated
-        self.q_values[slot] = reward if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(1)[0]
-        self.episode_ids[slot] = self._env_episode_ids[env]
-        self.episode_steps[slot] = self._env_episode_steps[env]
-        self.env_indices[slot] = env
-        self.timesteps[slot] = step
-        self.has_embedding[slot] = False
-        if self.sim_states is not None:
-            self.sim_states[slot] = 0.0 if sims is None else sims[0]
+        self._write_rows(slot, key, obs[0], next_obs[0], acts[0], reward, terminated, truncated and not terminated,
+                         reward if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(1)[0],
+                         env, step, 0.0 if sims is None else sims[0])
         if terminated or truncated:  # a finished episode gives its env a fresh episode id
             self._env_episode_ids[env] = self._next_episode_id
             self._next_episode_id += 1
