@@ -129,9 +129,10 @@ def build_jobs(args: argparse.Namespace) -> list[Job]:
         if algo not in args.algos:
             raise SystemExit(f"--hyperparams names {algo!r}, which is not in --algos {args.algos}")
     jobs: dict[tuple[str, str, int], Job] = {}
-    for algo in args.algos:
+    # Seed-major order: an interrupted or half-finished sweep has the first seeds of every column.
+    for seed in args.seeds:
         for env in args.envs:
-            for seed in args.seeds:
+            for algo in args.algos:
                 settings = {
                     "n_timesteps": args.n_timesteps,
                     "eval_freq": args.eval_freq,

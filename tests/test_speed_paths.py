@@ -144,3 +144,14 @@ def test_search_never_returns_rows_overwritten_since_the_index(forget_one):
         assert np.isneginf(sims[~valid]).all()
     found, _ = memory.search(embeddings[:50], 10, normalized=True)
     assert (found == -1).any()  # queries among the overwritten rows lose some neighbours
+
+
+def test_sorted_positions_equals_searchsorted():
+    from sb3_anq.common.memory import sorted_positions
+
+    rng = np.random.default_rng(0)
+    contiguous = np.arange(1000, 6000, dtype=np.int64)
+    holes = np.delete(contiguous, rng.choice(len(contiguous), 300, replace=False))
+    for sorted_keys in (contiguous, holes):
+        queries = rng.choice(sorted_keys, size=(200, 10))
+        np.testing.assert_array_equal(sorted_positions(sorted_keys, queries), np.searchsorted(sorted_keys, queries))

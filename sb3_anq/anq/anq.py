@@ -24,7 +24,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.policies import ANQPolicy, check_observation_space, contrastive_loss
-from sb3_anq.common.memory import ANQMemory, NonFiniteError
+from sb3_anq.common.memory import ANQMemory, NonFiniteError, sorted_positions
 from sb3_anq.common.q_iteration import AGGREGATIONS, LOWER_BOUNDS, episode_returns, iterate_q
 from sb3_anq.explain.sim_state import SimStateReader
 
@@ -507,7 +507,7 @@ class ANQ(OffPolicyAlgorithm):
         tic = time.perf_counter()
         entry_keys = np.where(reuse, keys[np.maximum(successors, 0)], -1)
         neighbor_keys = self._search_next_states(next_embeddings, memory.terminated[slots], entry_keys)
-        neighbor_rows = np.where(neighbor_keys >= 0, np.searchsorted(keys, neighbor_keys), -1)
+        neighbor_rows = np.where(neighbor_keys >= 0, sorted_positions(keys, neighbor_keys), -1)
         timings["search"] = time.perf_counter() - tic
 
         # 4. Policy evaluation in memory, eq. (6)-(7), iterated to convergence; then UPDATE.

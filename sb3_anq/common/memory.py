@@ -53,6 +53,19 @@ class NonFiniteError(ValueError):
         self.field, self.rows = field, rows
 
 
+def sorted_positions(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """
+    ``np.searchsorted(sorted_keys, keys)`` for keys that occur in ``sorted_keys`` (unique, ascending):
+    plain arithmetic when ``sorted_keys`` is a run of consecutive integers (the usual case: no row
+    forgotten), which costs 1/20 of the binary search for the millions of neighbour keys of a phase.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    n = len(sorted_keys)
+    if n and int(sorted_keys[-1]) - int(sorted_keys[0]) + 1 == n:
+        return keys - int(sorted_keys[0])
+    return np.searchsorted(sorted_keys, keys)
+
+
 class ANQMemory(ReplayBuffer):
     """
     Key-value memory of ANQ, backed by a FAISS HNSW index over L2-normalised embeddings
@@ -514,8 +527,8 @@ class ANQMemory(ReplayBuffer):
 
     def _search_from(self, queries: np.ndarray, entry_keys: np.ndarray, k: int, sims: np.ndarray, ids: np.ndarray) -> None:
         assert self._index is not None and self.embeddings is not None
-        entries = np.searchsorted(self.index_keys, entry_keys)  # index_keys is sorted: oldest first
-        inside = entries < len(self.index_keys)
+        entries = sorted_positions(self.index_keys, entry_keys)  # index_keys is sorted: oldest first
+        inside = (entries >= 0) & (entries < len(self.index_keys))
         if not (inside.all() and (self.index_keys[entries] == entry_keys).all()):
             raise KeyError("entry_keys must be rows of the index (indexed at the last index()).")
         entry_ids = entries.astype(np.int32)  # kept in locals: swig_ptr does not hold a reference
