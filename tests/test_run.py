@@ -226,3 +226,70 @@ def test_trajectory_bound_and_noise_decay_in_a_run(tmp_path):
     loaded = ANQ.load(tmp_path / "m.zip")
     assert loaded.q_lower_bound == "trajectory" and loaded.noise_std_final == 0.0
     assert np.allclose(loaded.action_noise._sigma, 0.0, atol=1e-6)
+
+
+def _episode_rows(memory, key):
+    """Keys of the stored rows of the episode of row ``key``, in step order."""
+    keys = memory.live_keys()
+    slots = keys % memory.capacity
+    mine = memory.episode_ids[slots] == memory.episode_ids[key % memory.capacity]
+    return keys[mine]
+
+
+def test_online_writes_index_each_finished_episode_with_its_return():
+    # Pendulum episodes last 200 steps (time-limit truncations): a phase at 400, episodes end at 600, 800
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, online_writes=True, buffer_size=5_000, train_freq=400,
+                gradient_steps=5, batch_size=64)
+    model.learn(600)
+    memory = model.memory
+    assert model._n_learning_phases == 1
+    # the episode that ended at step 600 is searchable before the next phase, the running one is not
+    assert memory.index_keys[-1] == 599 and len(memory.index_keys) == 600
+    episode = _episode_rows(memory, 599)
+    assert len(episode) == 200 and memory.truncated[599 % memory.capacity]
+    # its q: the discounted return, bootstrapped at the truncation by the mean q of the final state's
+    # neighbours (searched before these rows were indexed: a mean of q values stored then)
+    slots = episode % memory.capacity
+    q, r = memory.q_values[slots].astype(np.float64), memory.rewards[slots].astype(np.float64)
+    np.testing.assert_allclose(q[:-1], r[:-1] + model.gamma * q[1:], rtol=1e-5, atol=1e-3)
+    tail = (q[-1] - r[-1]) / model.gamma
+    older = memory.q_values[np.arange(400) % memory.capacity]
+    assert older.min() - 1e-3 <= tail <= older.max() + 1e-3
+    np.testing.assert_allclose(memory.embeddings[slots], model.policy.embed(memory.observations[slots]), atol=1e-5)
+    # a new row can be the chosen neighbour: the action is exactly its stored action
+    obs = memory.observations[slots[50]]
+    action, _ = model.predict(obs, deterministic=True)
+    chosen = model.policy.choose(obs[None])[1][0]
+    assert chosen in set(memory.index_keys.tolist())
+    np.testing.assert_allclose(model.policy.scale_action(action), memory.actions[chosen % memory.capacity], atol=1e-6)
+    # the next phase rebuilds the index over every row, as without online writes
+    model.learn(200, reset_num_timesteps=False)
+    assert model._n_learning_phases == 2 and len(memory.index_keys) == 800
+
+
+def test_online_writes_with_two_envs_keep_index_keys_sorted():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = ANQ("MlpPolicy", env, seed=0, online_writes=True, buffer_size=5_000, train_freq=200,
+                gradient_steps=2, batch_size=64)
+    model.learn(1_000)
+    keys = model.memory.index_keys
+    assert (np.diff(keys) > 0).all() and model.memory._index.ntotal == len(keys)
+    assert model.memory.contains(keys).all()
+
+
+def test_extend_index_adds_only_new_embedded_live_rows():
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, buffer_size=1_000, train_freq=300, gradient_steps=1, batch_size=64)
+    model.learn(300)
+    memory = model.memory
+    n = len(memory.index_keys)
+    assert len(memory.extend_index(np.arange(0, 10))) == 0  # already indexed
+    model.learn(50, reset_num_timesteps=False)
+    assert len(memory.extend_index(np.arange(300, 350))) == 0  # no embeddings yet
+    memory.set_embeddings(np.arange(300, 320), model.policy.embed(memory.observations[300:320]))
+    added = memory.extend_index(np.arange(300, 350))
+    np.testing.assert_array_equal(added, np.arange(300, 320))
+    assert len(memory.index_keys) == n + 20 == memory._index.ntotal
+    found = memory.search(memory.embeddings[305:306], 1, normalized=True)[0]
+    assert found[0, 0] == 305

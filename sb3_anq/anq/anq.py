@@ -84,6 +84,13 @@ class ANQ(OffPolicyAlgorithm):
         one sweep; every q still comes from memory rows only. Not in the paper.
     :param noise_std_final: None (paper: constant noise) or the ``noise_std`` reached at the end of
         the ``learn()`` budget, decayed linearly and stepped at each learning phase. Not in the paper.
+    :param online_writes: False (paper: rows become searchable at the next learning phase) or True:
+        at the end of each episode its new rows are embedded with the current Sim-Encoder, given
+        their discounted return as q (bootstrapped at a time-limit truncation by the mean q of the
+        final state's neighbours; 0 after a termination) and inserted into the HNSW index, so that
+        the policy can choose them before the next phase (MFEC/NEC-style episodic writes). The next
+        phase re-evaluates them like every row. With several envs, rows enter the index in key
+        order: those after the first row of an episode still running wait for its end. Not in the paper.
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (paper: not stated; FAISS's default is 40). 16
@@ -134,6 +141,7 @@ class ANQ(OffPolicyAlgorithm):
         q_aggregation: str = "mean",
         q_lower_bound: str = "none",
         noise_std_final: float | None = None,
+        online_writes: bool = False,
         hnsw_m: int = 16,
         ef_search: int = 10,
         ef_construction: int = 16,
@@ -183,6 +191,9 @@ class ANQ(OffPolicyAlgorithm):
         self.q_aggregation = q_aggregation
         self.q_lower_bound = q_lower_bound
         self.noise_std_final = noise_std_final
+        self.online_writes = bool(online_writes)
+        self._episode_first_keys: np.ndarray | None = None  # online_writes: first key of each env's episode
+        self._episode_starts: np.ndarray | None = None  # online_writes: envs whose next row starts an episode
         self._own_noise = action_noise is None  # ANQ builds its NormalActionNoise(noise_mean, noise_std)
         self.hnsw_m = hnsw_m
         self.ef_search = ef_search
@@ -362,7 +373,7 @@ class ANQ(OffPolicyAlgorithm):
         else:  # no episode ended (most steps): nothing to patch, append copies the arrays anyway
             next_obs, terminated, truncated = new_obs_, dones, dones
         try:
-            replay_buffer.append(  # type: ignore[attr-defined]
+            keys = replay_buffer.append(  # type: ignore[attr-defined]
                 self._last_original_obs,
                 next_obs,
                 buffer_action,
@@ -381,9 +392,48 @@ class ANQ(OffPolicyAlgorithm):
                 f"(env index {env_index}); the memory was left as it was before this step. "
                 "Check the environment, or wrap it to sanitise its outputs."
             ) from None
+        if self.online_writes:
+            self._write_online(keys, dones, terminated, next_obs)
         self._last_obs = new_obs  # type: ignore[assignment]
         if self._vec_normalize_env is not None:
             self._last_original_obs = new_obs_
+
+    def _write_online(self, keys: np.ndarray, dones: np.ndarray, terminated: np.ndarray, next_obs: np.ndarray) -> None:
+        """``online_writes``: value, embed and index the rows of the episodes that ended at this step."""
+        memory, capacity = self.replay_buffer, self.replay_buffer.capacity
+        if self._episode_first_keys is None or len(self._episode_first_keys) != len(keys):
+            self._episode_first_keys = keys.copy()  # first rows seen (mid-episode after a resumed learn())
+        elif self._episode_starts is not None and self._episode_starts.any():
+            self._episode_first_keys[self._episode_starts] = keys[self._episode_starts]
+        self._episode_starts = dones.copy()
+        if not dones.any() or not memory.is_indexed:
+            return
+        cursor = int(memory.index_keys[-1]) + 1 if len(memory.index_keys) else 0  # rows from here are not indexed
+        for i in np.flatnonzero(dones):
+            last = int(keys[i])
+            episode = np.arange(max(int(self._episode_first_keys[i]), memory.oldest_slot_key), last + 1)
+            episode = episode[memory.contains(episode)]
+            slots = episode % capacity
+            episode = episode[(memory.env_indices[slots] == i) & (memory.episode_ids[slots] == memory.episode_ids[last % capacity])]
+            slots = episode % capacity
+            tail = 0.0
+            if not terminated[i]:  # a time-limit truncation bootstraps, as in the Q iteration
+                embedding = self.policy.embed(self._encoder_inputs(next_obs[i : i + 1]))
+                found = memory.search(embedding, self.n_neighbors, normalized=True)[0][0]
+                found = found[found >= 0]
+                tail = float(memory.q_values[found % capacity].mean()) if len(found) else 0.0
+            returns = np.empty(len(episode), dtype=np.float64)
+            for j, reward in zip(range(len(episode) - 1, -1, -1), memory.rewards[slots][::-1].tolist()):
+                tail = reward + self.gamma * tail
+                returns[j] = tail
+            new = episode >= cursor
+            if new.any():
+                memory.set_embeddings(episode[new], self.policy.embed(self._encoder_inputs(memory.observations[slots[new]])))
+                memory.update(episode[new], returns[new])
+        # Index in key order up to the first row of an episode still running (all rows before it are done).
+        running = self._episode_first_keys[~dones]
+        upto = min(int(running.min()), memory.next_key) if len(running) else memory.next_key
+        memory.extend_index(np.arange(cursor, upto))
 
     # ------------------------------------------------------------------ the learning loop
     def learn(
@@ -397,6 +447,7 @@ class ANQ(OffPolicyAlgorithm):
     ) -> SelfANQ:
         total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         self._attach_memory()  # _setup_learn may have vectorised the action noise
+        self._episode_first_keys = self._episode_starts = None  # online_writes: found again from the next rows
         callback.on_training_start(locals(), globals())
         assert self.env is not None and isinstance(self.train_freq, TrainFreq)
         per_step = self.train_freq.unit == TrainFrequencyUnit.STEP
@@ -591,7 +642,8 @@ class ANQ(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ saving and loading
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_sim_state_reader", "_last_sim_states"]
+        return [*super()._excluded_save_params(), "_sim_state_reader", "_last_sim_states", "_episode_first_keys",
+                "_episode_starts"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []

@@ -464,6 +464,25 @@ class ANQMemory(ReplayBuffer):
         self._set_index(index, keys)
         self._rows_dropped_since_index = False
 
+    def extend_index(self, keys: Any) -> np.ndarray:
+        """
+        Add rows to the current index without rebuilding it (HNSW inserts them into its graph).
+        Only live rows with an embedding and a key above every indexed key are added (keys stay
+        sorted, which ``search`` relies on); the others are skipped. Returns the keys added.
+        """
+        keys = np.unique(np.asarray(keys, dtype=np.int64))
+        if self._index is None or len(keys) == 0:
+            return np.zeros(0, dtype=np.int64)
+        if len(self.index_keys):
+            keys = keys[keys > self.index_keys[-1]]
+        keys = keys[self.contains(keys)]
+        keys = keys[self.has_embedding[keys % self.capacity]]
+        if len(keys):
+            assert self.embeddings is not None
+            self._index.add(np.ascontiguousarray(self.embeddings[keys % self.capacity]))
+            self._set_index(self._index, np.concatenate([self.index_keys, keys]))
+        return keys
+
     def search(
         self, embeddings: np.ndarray, k: int, normalized: bool = False, entry_keys: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
