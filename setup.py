@@ -9,7 +9,7 @@ Setuptools only installs files that are part of a package; this build sub-comman
 
 - a regular build (`pip install .`, wheels): into `build_lib`, which the wheel installs as is;
 - an editable build (`pip install -e .`, PEP 660): into the unpacked editable wheel, because in
-  that mode files written to `build_lib` are not installed. It also copies `hyperparams/anq.yml`
+  that mode files written to `build_lib` are not installed. It also copies `hyperparams/anq.yml` and `anq_paper.yml`
   into the package of a regular build (an editable install reads it from the source tree).
 """
 
@@ -55,10 +55,11 @@ class build_zoo_hook(Command):
                 )
         else:
             target = pathlib.Path(self.build_lib)
-            yml = target / "sb3_anq" / "zoo" / "hyperparams" / "anq.yml"
-            yml.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(ROOT / "hyperparams" / "anq.yml", yml)
-            self.outputs.append(str(yml))
+            for name in ("anq.yml", "anq_paper.yml"):
+                yml = target / "sb3_anq" / "zoo" / "hyperparams" / name
+                yml.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(ROOT / "hyperparams" / name, yml)
+                self.outputs.append(str(yml))
         target.mkdir(parents=True, exist_ok=True)
         (target / PTH_NAME).write_text(PTH_LINE)
         shutil.copyfile(ROOT / "sb3_anq" / "zoo" / "_hook.py", target / f"{HOOK_MODULE}.py")

@@ -333,8 +333,9 @@ TASKS = ["Hopper", "Walker2d", "HalfCheetah", "Ant", "Swimmer", "InvertedPendulu
          "Reacher", "Humanoid"]
 
 
-def test_hyperparams_file():
-    entries = yaml.safe_load(hyperparams_path().read_text())
+@pytest.mark.parametrize("preset", ["default", "paper"])
+def test_hyperparams_file(preset):
+    entries = yaml.safe_load(hyperparams_path(preset).read_text())
     expected = {f"{task}-v{version}" for task in TASKS for version in (4, 5)} | {"Pendulum-v1",
                                                                                  "MountainCarContinuous-v0"}
     assert expected <= set(entries)
@@ -343,21 +344,35 @@ def test_hyperparams_file():
         assert {"n_timesteps", "policy"} <= set(entry), env_id
         unknown = set(entry) - anq_arguments - ZOO_KEYS
         assert not unknown, f"{env_id}: not ANQ arguments: {unknown}"
-    # The paper's four tasks use the paper's settings, which are the ANQ defaults.
-    defaults = {name: p.default for name, p in inspect.signature(ANQ).parameters.items()}
-    for task in ("Hopper", "Walker2d", "HalfCheetah", "Ant"):
-        for version in (4, 5):
-            entry = entries[f"{task}-v{version}"]
+    if preset == "paper":  # every task with the paper's settings, which are the ANQ defaults
+        defaults = {name: p.default for name, p in inspect.signature(ANQ).parameters.items()}
+        for env_id, entry in entries.items():
             for name in ("learning_rate", "batch_size", "buffer_size", "hnsw_m", "ef_search", "train_freq",
-                         "n_neighbors"):
-                assert entry.get(name, defaults[name]) == defaults[name], (task, name)
-            assert entry["n_timesteps"] == 1e7  # the paper's budget
+                         "n_neighbors", "gradient_steps", "noise_std", "gamma"):
+                assert entry.get(name, defaults[name]) == defaults[name], (env_id, name)
+            assert set(entry) <= {"n_timesteps", "policy", "env_wrapper"} | set(defaults), env_id
+        for task in ("Hopper", "Walker2d", "HalfCheetah", "Ant"):
+            assert entries[f"{task}-v4"]["n_timesteps"] == entries[f"{task}-v5"]["n_timesteps"] == 1e7  # paper budget
 
 
-def test_hyperparams_file_is_in_the_installed_package_or_the_source_tree():
-    path = hyperparams_path()
+@pytest.mark.parametrize("preset, name", [("default", "anq.yml"), ("paper", "anq_paper.yml")])
+def test_hyperparams_file_is_in_the_installed_package_or_the_source_tree(preset, name):
+    path = hyperparams_path(preset)
     package = pathlib.Path(__import__("sb3_anq").__file__).resolve().parent
-    assert path in (package / "zoo" / "hyperparams" / "anq.yml", package.parent / "hyperparams" / "anq.yml")
+    assert path in (package / "zoo" / "hyperparams" / name, package.parent / "hyperparams" / name)
+    with pytest.raises(ValueError, match="unknown ANQ hyperparameter preset 'papr'"):
+        hyperparams_path("papr")
+
+
+def test_paper_preset_by_name(tmp_path):
+    result = zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "400", "--seed", "0",
+                 "--eval-freq", "-1", "-conf", "paper", "-params", "train_freq:200", "buffer_size:1000",
+                 "gradient_steps:2", "batch_size:64", cwd=tmp_path)
+    assert f"Loading hyperparameters from: {hyperparams_path('paper')}" in result.stdout
+    config = yaml.load((tmp_path / "logs" / "anq" / "Pendulum-v1_1" / "Pendulum-v1" / "config.yml").read_text(),
+                       Loader=yaml.UnsafeLoader)
+    config = dict(config)
+    assert config["train_freq"] == 200 and config["n_neighbors"] == 10 and config["gamma"] == 0.99
 
 
 def test_fast_offscreen_rendering_wrapper():

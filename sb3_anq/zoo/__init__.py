@@ -19,18 +19,27 @@ import pathlib
 ALGO_NAME = "anq"
 
 
-def hyperparams_path() -> pathlib.Path:
+#: Named hyperparameter files: ``-conf paper`` on the zoo's command line reads ``anq_paper.yml``.
+PRESETS = {"default": "anq.yml", "paper": "anq_paper.yml"}
+
+
+def hyperparams_path(preset: str = "default") -> pathlib.Path:
     """
-    ``anq.yml`` in the zoo's format: the copy shipped inside the installed package, else (editable
-    install, source checkout) the project's ``hyperparams/anq.yml``.
+    A hyperparameter file of ANQ in the zoo's format: ``"default"`` (``anq.yml``, what the zoo reads
+    without ``-conf``: the settings tuned in this project) or ``"paper"`` (``anq_paper.yml``: the
+    paper's settings on every task). The copy shipped inside the installed package, else (editable
+    install, source checkout) the project's ``hyperparams/`` folder.
     """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown ANQ hyperparameter preset {preset!r}: choose one of {sorted(PRESETS)}.")
+    name = PRESETS[preset]
     here = pathlib.Path(__file__).resolve().parent
-    for candidate in (here / "hyperparams" / "anq.yml", here.parents[1] / "hyperparams" / "anq.yml"):
+    for candidate in (here / "hyperparams" / name, here.parents[1] / "hyperparams" / name):
         if candidate.is_file():
             return candidate
     raise FileNotFoundError(
-        f"sb3-anq's RL Zoo hyperparameters (anq.yml) are missing: looked in {here / 'hyperparams'} and "
-        f"{here.parents[1] / 'hyperparams'}. Reinstall sb3-anq, or pass -conf path/to/anq.yml."
+        f"sb3-anq's RL Zoo hyperparameters ({name}) are missing: looked in {here / 'hyperparams'} and "
+        f"{here.parents[1] / 'hyperparams'}. Reinstall sb3-anq, or pass -conf path/to/{name}."
     )
 
 
@@ -47,4 +56,4 @@ def register() -> None:
     import rl_zoo3.utils  # noqa: F401
 
 
-__all__ = ["ALGO_NAME", "hyperparams_path", "register"]
+__all__ = ["ALGO_NAME", "PRESETS", "hyperparams_path", "register"]

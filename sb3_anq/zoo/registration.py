@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import functools
 import inspect
+import os
 from types import ModuleType
 from typing import Any
 
-from sb3_anq.zoo import ALGO_NAME, hyperparams_path
+from sb3_anq.zoo import ALGO_NAME, PRESETS, hyperparams_path
 
 
 def on_zoo_module(module: ModuleType) -> None:
@@ -33,7 +34,7 @@ def _patch_experiment_manager(manager: type) -> None:
     Two small additions to ``ExperimentManager``, both only for ``--algo anq``:
 
     - without ``-conf``, read this project's ``hyperparams/anq.yml`` (the zoo only looks inside its
-      own package);
+      own package); ``-conf paper`` (a preset name, see ``sb3_anq.zoo.PRESETS``) reads ``anq_paper.yml``;
     - give each Optuna trial the run's budget as the user attribute ``n_timesteps``, so that the
       sampler keeps ``train_freq`` small enough for several learning phases to happen.
     """
@@ -48,8 +49,11 @@ def _patch_experiment_manager(manager: type) -> None:
         original_init(self, *args, **kwargs)
         if self.algo == ALGO_NAME:
             bound = init_signature.bind(self, *args, **kwargs)
-            if bound.arguments.get("config") is None:
+            config = bound.arguments.get("config")
+            if config is None:
                 self.config = str(hyperparams_path())
+            elif config in PRESETS and not os.path.exists(config):  # -conf paper: a preset by name
+                self.config = str(hyperparams_path(config))
 
     @functools.wraps(original_objective)
     def objective(self: Any, trial: Any) -> float:
