@@ -1,53 +1,82 @@
 #!/usr/bin/env bash
 # The learning-quality ablation (issue 8): each lever alone on the paper's settings, then their
 # combination, at 300k env steps through the comparison harness (rl_zoo3.train; 10 deterministic
-# eval episodes every 20k steps). Every column spells out its settings with -params, so the table
-# does not depend on what hyperparams/anq.yml holds. Resumable: rerun it and finished jobs are kept.
+# eval episodes every 20k steps, every 10k on InvertedPendulum-v4 as in the PPO comparison).
+# Every column spells out its settings with -params, so the table does not depend on what
+# hyperparams/anq.yml holds. Resumable: rerun it and finished jobs are kept.
 #
-#   bash benchmarks/ablation_300k.sh              # seeds 0 1 2, one seed of every column after another
-#   SEEDS="0" bash benchmarks/ablation_300k.sh    # a first pass
+#   bash benchmarks/ablation_300k.sh                      # seeds 0 1 2, every column, one seed after another
+#   SEEDS="1" LOCO="paper tf10k" IP="small" bash benchmarks/ablation_300k.sh   # some columns only
+#   SEEDS="1" LOCO_ENVS="Hopper-v4" LOCO="faiss40" IP="" bash benchmarks/ablation_300k.sh
+#   REPORT=1 bash benchmarks/ablation_300k.sh             # only rebuild the tables from the runs
 #
-# Columns: paper = the paper's settings (a phase every 40k steps, memory 500k, 100 encoder
-# minibatches per phase); tf10k = a phase every 10k steps; traj = q_lower_bound "trajectory";
-# decay = noise_std 0.1 decayed linearly to 0 over the budget; combo = all three; faiss40 = the
-# paper's settings with FAISS's default build (efConstruction 40) and the plain HNSW search of every
-# s_t+1 (the speed work's result-changing defaults switched off, issue 6); online = online_writes
-# (each finished episode valued by its return and inserted into the index at once). On
-# InvertedPendulum-v4: paper, online, small = the small-task preset of hyperparams/anq.yml (a phase
-# every 2k steps, memory 100k, 50 minibatches), and small-traj / small-faiss40 / small-online on it.
-# RUNS and OUT move the run and result folders (defaults logs/ablation, results/ablation).
+# Columns (each "paper + one lever" unless it says otherwise):
+#   paper    the paper's settings: a phase every 40k steps, memory 500k, 100 encoder minibatches/phase
+#   tf10k    a phase every 10k steps
+#   traj     q_lower_bound "trajectory" (q >= the return along the row's own stored trajectory)
+#   decay    noise_std 0.1 decayed linearly to 0 over the budget (noise_std_final 0)
+#   online   online_writes (each finished episode valued by its return and indexed at once)
+#   faiss40  FAISS's default build (efConstruction 40) and the plain HNSW search of every s_t+1: the
+#            speed work's result-changing defaults switched off (issue 6)
+#   combo    tf10k + traj + decay
+#   tf10k-online  tf10k + online
+#   small    (InvertedPendulum) the small-task preset of hyperparams/anq.yml: a phase every 2k steps,
+#            memory 100k, 50 minibatches; small-traj / small-faiss40 / small-online add one lever to it
+# RUNS and OUT move the run and result folders (defaults logs/ablation, results/ablation); JOBS sets
+# how many jobs run at once (default: the number of cores).
 set -euo pipefail
 PY=${PYTHON:-python}
 SEEDS=${SEEDS:-"0 1 2"}
-common=(--n-timesteps 300000 --eval-freq 20000 --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
-TRAJ="q_lower_bound:'trajectory'"
-DECAY="noise_std_final:0.0"
-FAISS40="ef_construction:40 search_from_successor:False"
-ONLINE="online_writes:True"
+LOCO=${LOCO:-"paper tf10k traj decay online faiss40 combo"}
+IP=${IP:-"paper online small small-traj small-faiss40 small-online"}
+LOCO_ENVS=${LOCO_ENVS:-"Hopper-v4 HalfCheetah-v4"}
+common=(--n-timesteps 300000 --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
 
-column() {  # column LABEL KEY:VALUE...  ->  LABEL:KEY:VALUE per setting
-    local label=$1; shift
-    for kv in "$@"; do printf '%s:%s\n' "$label" "$kv"; done
+settings() {  # the -params of one column
+    local paper="train_freq:40000 buffer_size:500000 gradient_steps:100"
+    local small="train_freq:2000 buffer_size:100000 gradient_steps:50"
+    local tf10k="train_freq:10000 buffer_size:500000 gradient_steps:100"
+    local traj="q_lower_bound:'trajectory'" decay="noise_std_final:0.0" online="online_writes:True"
+    local faiss40="ef_construction:40 search_from_successor:False"
+    case $1 in
+        paper) echo "$paper" ;;
+        tf10k) echo "$tf10k" ;;
+        traj) echo "$paper $traj" ;;
+        decay) echo "$paper $decay" ;;
+        online) echo "$paper $online" ;;
+        faiss40) echo "$paper $faiss40" ;;
+        combo) echo "$tf10k $traj $decay" ;;
+        tf10k-online) echo "$tf10k $online" ;;
+        small) echo "$small" ;;
+        small-traj) echo "$small $traj" ;;
+        small-faiss40) echo "$small $faiss40" ;;
+        small-online) echo "$small $online" ;;
+        *) echo "unknown column $1" >&2; exit 2 ;;
+    esac
 }
-paper() { column "$1" train_freq:40000 buffer_size:500000 gradient_steps:100 "${@:2}"; }
-small() { column "$1" train_freq:2000 buffer_size:100000 gradient_steps:50 "${@:2}"; }
 
-LOCO=(--envs Hopper-v4 HalfCheetah-v4 --algos paper tf10k traj decay combo faiss40 online)
-IP=(--envs InvertedPendulum-v4 --algos paper small small-traj small-faiss40 online small-online)
-# One seed at a time, so that a partial sweep has every column; then one table over all seeds.
-for seed in $SEEDS ""; do
-    if [ -z "$seed" ]; then report=(--report-only --seeds $SEEDS); else report=(--seeds "$seed"); fi
-    # shellcheck disable=SC2046
-    $PY -m benchmarks.compare "${LOCO[@]}" "${report[@]}" "${common[@]}" \
-        --variant paper=anq tf10k=anq traj=anq decay=anq combo=anq faiss40=anq online=anq \
-        --hyperparams $(paper paper) \
-            $(column tf10k train_freq:10000 buffer_size:500000 gradient_steps:100) \
-            $(paper traj "$TRAJ") $(paper decay "$DECAY") \
-            $(column combo train_freq:10000 buffer_size:500000 gradient_steps:100 "$TRAJ" "$DECAY") \
-            $(paper faiss40 $FAISS40) $(paper online $ONLINE)
-    # shellcheck disable=SC2046
-    $PY -m benchmarks.compare "${IP[@]}" "${report[@]}" "${common[@]}" \
-        --variant paper=anq small=anq small-traj=anq small-faiss40=anq online=anq small-online=anq \
-        --hyperparams $(paper paper) $(small small) $(small small-traj "$TRAJ") $(small small-faiss40 $FAISS40) \
-            $(paper online $ONLINE) $(small small-online $ONLINE)
+sweep() {  # sweep "ENVS" "COLUMNS" EXTRA-ARGS...
+    local envs=$1 columns=$2; shift 2
+    [ -n "$columns" ] || return 0
+    local variants=() params=()
+    for c in $columns; do
+        variants+=("$c=anq")
+        for kv in $(settings "$c"); do params+=("$c:$kv"); done
+    done
+    # shellcheck disable=SC2086
+    $PY -m benchmarks.compare --envs $envs --algos $columns --variant "${variants[@]}" --hyperparams "${params[@]}" \
+        "${common[@]}" ${JOBS:+--jobs "$JOBS"} "$@"
+}
+
+if [ -n "${REPORT:-}" ]; then
+    # shellcheck disable=SC2086
+    sweep "$LOCO_ENVS" "$LOCO" --eval-freq 20000 --seeds $SEEDS --report-only
+    # shellcheck disable=SC2086
+    sweep "InvertedPendulum-v4" "$IP" --eval-freq 10000 --seeds $SEEDS --report-only
+    exit 0
+fi
+# One seed at a time, so that a partial sweep has every column.
+for seed in $SEEDS; do
+    sweep "$LOCO_ENVS" "$LOCO" --eval-freq 20000 --seeds "$seed"
+    sweep "InvertedPendulum-v4" "$IP" --eval-freq 10000 --seeds "$seed"
 done
