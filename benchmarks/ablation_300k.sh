@@ -2,8 +2,11 @@
 # The learning-quality ablation (issue 8): each lever alone on the paper's settings, then their
 # combination, at 300k env steps through the comparison harness (rl_zoo3.train; 10 deterministic
 # eval episodes every 20k steps, every 10k on InvertedPendulum-v4 as in the PPO comparison).
-# Every column spells out its settings with -params, so the table does not depend on what
-# hyperparams/anq.yml holds. Resumable: rerun it and finished jobs are kept.
+# Every column is the paper preset (`-conf paper`, hyperparams/anq_paper.yml) plus its own -params,
+# so the table does not depend on the tuned defaults of hyperparams/anq.yml. Resumable: rerun it and
+# finished jobs are kept. (The runs in results/ablation were made before `--conf` existed, at commit
+# 2f3ded5, whose anq.yml entries for these three tasks held the paper's settings, the same as
+# anq_paper.yml; rerunning this script now reruns them under `-conf paper`, moving the old aside.)
 #
 #   bash benchmarks/ablation_300k.sh                      # seeds 0 1 2, every column, one seed after another
 #   SEEDS="1" LOCO="paper tf10k" IP="small" bash benchmarks/ablation_300k.sh   # some columns only
@@ -30,7 +33,7 @@ SEEDS=${SEEDS:-"0 1 2"}
 LOCO=${LOCO:-"paper tf10k traj decay online faiss40 combo"}
 IP=${IP:-"paper online small small-traj small-faiss40 small-online"}
 LOCO_ENVS=${LOCO_ENVS:-"Hopper-v4 HalfCheetah-v4"}
-common=(--n-timesteps 300000 --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
+common=(--n-timesteps 300000 --conf anq=paper --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
 
 settings() {  # the -params of one column
     local paper="train_freq:40000 buffer_size:500000 gradient_steps:100"

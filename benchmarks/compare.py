@@ -74,11 +74,16 @@ class Job:
         return self.run_dir / "done.json"
 
 
-def zoo_hyperparams_entry(algo: str, env: str) -> str:
+def zoo_hyperparams_entry(algo: str, env: str, conf: str | None = None) -> str:
     """Which entry of the zoo's hyperparameter file the zoo will use: the env's own or ``default``."""
     import yaml
 
-    if algo == "anq":
+    if conf is not None:
+        from sb3_anq.zoo import PRESETS, hyperparams_path
+
+        path = Path(hyperparams_path(conf)) if algo == "anq" and conf in PRESETS else Path(conf)
+        label = f"-conf {conf}: "
+    elif algo == "anq":
         from sb3_anq.zoo import hyperparams_path
 
         path = Path(hyperparams_path())
@@ -86,10 +91,23 @@ def zoo_hyperparams_entry(algo: str, env: str) -> str:
         import rl_zoo3
 
         path = Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml"
+    if conf is None:
+        label = ""
     if not path.exists():
-        return "?"
+        return label + "?"
     entries = yaml.safe_load(path.read_text())
-    return "own entry" if env in entries else ("default" if "default" in entries else "missing")
+    return label + ("own entry" if env in entries else ("default" if "default" in entries else "missing"))
+
+
+def parse_confs(values: list[str]) -> dict[str, str]:
+    """``anq=paper`` -> {"anq": "paper"}: the zoo's -conf (a file, or an sb3-anq preset name) per zoo algo."""
+    confs: dict[str, str] = {}
+    for value in values:
+        algo, sep, conf = value.partition("=")
+        if not sep or not algo or not conf:
+            raise SystemExit(f"--conf expects ZOO_ALGO=FILE_OR_PRESET (e.g. anq=paper), got {value!r}")
+        confs[algo] = conf
+    return confs
 
 
 def parse_params(values: list[str]) -> dict[str, list[str]]:
@@ -119,6 +137,7 @@ def parse_variants(values: list[str], algos: list[str]) -> dict[str, str]:
 def build_jobs(args: argparse.Namespace) -> list[Job]:
     extra = parse_params(args.hyperparams)
     variants = parse_variants(args.variant, args.algos)
+    confs = parse_confs(args.conf)
     matches: dict[str, str] = {}
     for value in args.match_wall_clock:
         algo, sep, ref = value.partition("=")
@@ -143,6 +162,8 @@ def build_jobs(args: argparse.Namespace) -> list[Job]:
                 }
                 if algo in variants:
                     settings["zoo_algo"] = variants[algo]
+                if variants.get(algo, algo) in confs:  # recorded only when given: older runs stay valid
+                    settings["conf"] = confs[variants.get(algo, algo)]
                 jobs[(algo, env, seed)] = Job(env, algo, seed, args.runs / env / algo / f"seed{seed}", settings,
                                               zoo_algo=variants.get(algo, algo))
     for (algo, env, seed), job in jobs.items():
@@ -182,6 +203,8 @@ def job_command(job: Job, time_budget: float | None, threads: int) -> list[str]:
             "--seed", str(job.seed), "--eval-freq", str(job.settings["eval_freq"]),
             "--eval-episodes", str(job.settings["eval_episodes"]), "--n-eval-envs", "1",
             "--num-threads", str(threads), "-f", str(job.run_dir / "logs"), "--log-interval", "-1"]
+    if job.settings.get("conf"):
+        cmd += ["-conf", job.settings["conf"]]
     if job.settings["params"]:
         cmd += ["-params", *job.settings["params"]]
     return cmd
@@ -309,6 +332,7 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
     ]
     for algo in algos:
         algo_jobs = [j for j in jobs if j.env == env and j.algo == algo]
+        conf = next((j.settings.get("conf") for j in algo_jobs), None)
         done = [j for j in algo_jobs if j.status == "done"]
         summaries = [json.loads(j.done_file.read_text())["summary"] for j in done]
         curves = [c for c in per_seed_curves(rows, env, algo) if c]
@@ -331,7 +355,7 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
         failed = [j for j in algo_jobs if j.status in ("failed", "skipped")]
         seeds_text = f"{len(done)}/{len(algo_jobs)}" + (f" ({len(failed)} failed)" if failed else "")
         lines.append(
-            f"| {algo} | {zoo_hyperparams_entry(variants.get(algo, algo), env)}{params_text(algo)} | {seeds_text} | {fmt(steps)}{budget} | {fmt(finals)} "
+            f"| {algo} | {zoo_hyperparams_entry(variants.get(algo, algo), env, conf)}{params_text(algo)} | {seeds_text} | {fmt(steps)}{budget} | {fmt(finals)} "
             f"| {fmt(at_fraction)} | {fmt(best)} |{target_cell} {fmt(seconds)} | {fmt(speed)} | {fmt(rss)}{rss_note} "
             f"| {published(env, algo)} |"
         )
@@ -418,6 +442,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="give ALGO the training wall-clock REF took on the same env and seed")
     parser.add_argument("--hyperparams", nargs="*", default=[], metavar="ALGO:KEY:VALUE",
                         help="extra zoo -params for one algo, e.g. anq:train_freq:2000")
+    parser.add_argument("--conf", nargs="*", default=[], metavar="ZOO_ALGO=CONF",
+                        help="the zoo's -conf for one zoo algo: a hyperparameter file, or for anq a preset (anq=paper)")
     parser.add_argument("--variant", nargs="*", default=[], metavar="LABEL=ALGO",
                         help="LABEL in --algos runs zoo algo ALGO (with its own --hyperparams), e.g. anq-tf5k=anq")
     parser.add_argument("--target-return", type=float, default=None,

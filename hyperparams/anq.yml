@@ -1,46 +1,29 @@
 # ANQ hyperparameters in the RL Zoo's format: `python -m rl_zoo3.train --algo anq --env ENV` reads
 # this file without -conf (sb3-anq registers it with the zoo); `-params key:value` overrides any
 # entry, e.g. `-params train_freq:2000 n_neighbors:5`. The zoo requires `n_timesteps` and `policy`.
+# The paper's settings on every task, by name: `-conf paper` (hyperparams/anq_paper.yml).
 #
-# Paper tasks (Hopper, Walker2d, HalfCheetah, Ant): the paper's settings (section 4.1), which are
-# also the ANQ class defaults, written out here so that config.yml records them: learning rate
-# 3e-4, batch 512, memory of 500,000 rows, HNSW M=16 and ef=10, a learning phase every 40,000 env
-# steps, 10 neighbours, 10 million steps. Not tuned: nothing better was measured for these tasks.
-# The other MuJoCo tasks use the same settings with the zoo's usual 1M-step budget (not measured).
+# MuJoCo locomotion and the other MuJoCo tasks: the settings tuned in this project's ablation
+# (README, Results, "Learning-quality ablation"; benchmarks/ablation_300k.sh), which are the paper's
+# (learning rate 3e-4, batch 512, memory of 500,000 rows, HNSW M=16 and ef=10, 10 neighbours, 100
+# encoder minibatches per phase, gamma 0.99) with three changes:
+#   train_freq 10000 (the paper: 40000): four times as many learning phases;
+#   q_lower_bound "trajectory": q is at least the return along the row's own stored trajectory;
+#   noise_std_final 0.0: the exploration noise (0.1) decays linearly to 0 over n_timesteps.
+# Measured at 300k steps on Hopper-v4 and HalfCheetah-v4 only; the other tasks take the same
+# settings untested. Budget: the zoo's usual 1M steps (the paper ran 10M).
 # Small tasks (Pendulum-v1, InvertedPendulum, MountainCarContinuous-v0) use a small-scale preset:
 # a learning phase every 2,000 steps on a 100,000-row memory, 50 encoder minibatches per phase.
 #
 # Exploration noise: ANQ's own Gaussian noise, `noise_std` (sigma in [-1, 1] action units, eq. 10).
 # The zoo's `noise_type: normal` + `noise_std` also work: the zoo then builds an `action_noise`
-# (in env action units) that ANQ uses instead of its own.
+# (in env action units) that ANQ uses instead of its own (then drop noise_std_final, which only
+# schedules ANQ's own noise).
 #
 # env_wrapper: FastOffscreenRendering only lowers MuJoCo's offscreen render quality (shadow map,
 # multisampling) for `rl_zoo3.record_video`, about 4x faster without a GPU; training is untouched.
 
-Hopper-v4: &paper
-  n_timesteps: !!float 1e7
-  policy: 'MlpPolicy'
-  learning_rate: !!float 3e-4
-  batch_size: 512
-  buffer_size: 500000
-  hnsw_m: 16
-  ef_search: 10
-  train_freq: 40000
-  gradient_steps: 100
-  n_neighbors: 10
-  noise_std: 0.1
-  gamma: 0.99
-  env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
-Walker2d-v4: *paper
-HalfCheetah-v4: *paper
-Ant-v4: *paper
-Hopper-v5: *paper
-Walker2d-v5: *paper
-HalfCheetah-v5: *paper
-Ant-v5: *paper
-
-# Paper settings, 1M steps (not measured).
-Swimmer-v4: &mujoco
+Hopper-v4: &tuned
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
   learning_rate: !!float 3e-4
@@ -48,21 +31,29 @@ Swimmer-v4: &mujoco
   buffer_size: 500000
   hnsw_m: 16
   ef_search: 10
-  train_freq: 40000
+  train_freq: 10000
   gradient_steps: 100
   n_neighbors: 10
   noise_std: 0.1
+  noise_std_final: 0.0
+  q_lower_bound: 'trajectory'
   gamma: 0.99
   env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
-InvertedDoublePendulum-v4: *mujoco
-Reacher-v4: *mujoco
-Swimmer-v5: *mujoco
-InvertedDoublePendulum-v5: *mujoco
-Reacher-v5: *mujoco
-
-# Paper settings and the paper's 10M-step budget: Humanoid is at least as hard as the paper tasks.
-Humanoid-v4: *paper
-Humanoid-v5: *paper
+Walker2d-v4: *tuned
+HalfCheetah-v4: *tuned
+Ant-v4: *tuned
+Hopper-v5: *tuned
+Walker2d-v5: *tuned
+HalfCheetah-v5: *tuned
+Ant-v5: *tuned
+Swimmer-v4: *tuned
+InvertedDoublePendulum-v4: *tuned
+Reacher-v4: *tuned
+Swimmer-v5: *tuned
+InvertedDoublePendulum-v5: *tuned
+Reacher-v5: *tuned
+Humanoid-v4: *tuned
+Humanoid-v5: *tuned
 
 # Small-scale preset (benchmarks/learning.py's "small"; measured in the README's Results:
 # InvertedPendulum-v4 reached >= 950 within 100k steps on 1 of 3 seeds, best returns 902, 680, 1000).

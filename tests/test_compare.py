@@ -43,6 +43,20 @@ def test_variant_runs_the_same_zoo_algo_under_its_own_label(tmp_path):
         compare.parse_variants(["x=anq"], ["anq"])
 
 
+def test_conf_preset_is_passed_and_recorded_only_when_given(tmp_path):
+    plain = {j.algo: j for j in compare.build_jobs(_parse(args_for(tmp_path, "--algos", "anq", "ppo")))}
+    assert "conf" not in plain["anq"].settings and "-conf" not in compare.job_command(plain["anq"], None, 1)
+    args = _parse(args_for(tmp_path, "--algos", "anq", "small", "ppo", "--variant", "small=anq", "--conf", "anq=paper"))
+    jobs = {j.algo: j for j in compare.build_jobs(args)}
+    for label in ("anq", "small"):  # a variant of anq gets anq's -conf
+        cmd = compare.job_command(jobs[label], None, 1)
+        assert cmd[cmd.index("-conf") + 1] == "paper" and jobs[label].settings["conf"] == "paper"
+    assert "-conf" not in compare.job_command(jobs["ppo"], None, 1) and "conf" not in jobs["ppo"].settings
+    assert compare.zoo_hyperparams_entry("anq", "Hopper-v4", "paper") == "-conf paper: own entry"
+    with pytest.raises(SystemExit, match="--conf expects"):
+        compare.parse_confs(["paper"])
+
+
 def write_fake_run(job: compare.Job, returns: list[float], seconds: list[float], timesteps: list[int]) -> None:
     job.run_dir.mkdir(parents=True)
     with open(job.timing_file, "w", newline="") as f:
