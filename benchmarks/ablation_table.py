@@ -47,12 +47,14 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=Path("results/ablation"))
     parser.add_argument("--budget", type=int, default=300_000)
     parser.add_argument("--envs", nargs="+", default=["Hopper-v4", "HalfCheetah-v4", "InvertedPendulum-v4"])
+    parser.add_argument("--columns", nargs="*", default=None, help="rows in this order (default: paper first)")
     parser.add_argument("--target", nargs="*", default=["InvertedPendulum-v4=950"], metavar="ENV=R")
     args = parser.parse_args()
     targets = {env: float(r) for env, _, r in (t.partition("=") for t in args.target)}
     data = {env: load(args.results / env / "evaluations.csv") for env in args.envs
             if (args.results / env / "evaluations.csv").exists()}
-    columns = list(dict.fromkeys(algo for runs in data.values() for algo in runs))
+    columns = args.columns or sorted(dict.fromkeys(algo for runs in data.values() for algo in runs),
+                                     key=lambda c: (c != "paper", c.startswith("small"), c))
     print(f"Final return at {args.budget} env steps: mean ± std over seeds (seeds finished)")
     print("| column | " + " | ".join(data) + " |")
     print("|---|" + "---:|" * len(data))
