@@ -32,13 +32,20 @@ def cell(curves: dict[int, list[tuple[int, float]]], budget: int, target: float 
     if not finished:
         return "-"
     finals = np.array([c[-1][1] for c in finished.values()])
-    text = f"{finals.mean():.0f} ± {finals.std():.0f} ({len(finished)})"
+    best = np.array([max(r for _, r in c) for c in finished.values()])
+    if len(finished) == 1:
+        text = f"{finals[0]:.0f} (best {best[0]:.0f})"
+    else:
+        text = f"{finals.mean():.0f} ± {finals.std():.0f} (best {best.mean():.0f}; {len(finished)} seeds)"
     if target is not None:
         firsts = [next((t for t, r in c if r >= target), None) for c in finished.values()]
         hit = [f for f in firsts if f is not None]
-        text += f"; >= {target:g} at " + ("/".join(f"{f // 1000}k" for f in hit) if hit else "never")
-        if len(hit) < len(firsts):
-            text += f" ({len(firsts) - len(hit)} never)"
+        if hit:
+            text += f"; >= {target:g} at " + "/".join(f"{f // 1000}k" for f in hit)
+            if len(hit) < len(firsts):
+                text += f" ({len(firsts) - len(hit)} seeds never)"
+        else:
+            text += f"; never >= {target:g}"
     return text
 
 
@@ -55,7 +62,7 @@ def main() -> None:
             if (args.results / env / "evaluations.csv").exists()}
     columns = args.columns or sorted(dict.fromkeys(algo for runs in data.values() for algo in runs),
                                      key=lambda c: (c != "paper", c.startswith("small"), c))
-    print(f"Final return at {args.budget} env steps: mean ± std over seeds (seeds finished)")
+    print(f"Final return at {args.budget} env steps (mean ± std over the seeds that finished; best: highest evaluation)")
     print("| column | " + " | ".join(data) + " |")
     print("|---|" + "---:|" * len(data))
     for algo in columns:
