@@ -62,7 +62,7 @@ def main() -> None:
             if (args.results / env / "evaluations.csv").exists()}
     columns = args.columns or sorted(dict.fromkeys(algo for runs in data.values() for algo in runs),
                                      key=lambda c: (c != "paper", c.startswith("small"), c))
-    print(f"Final return at {args.budget} env steps (mean ± std over the seeds that finished; best: highest evaluation)")
+    print(f"Final return at {args.budget} env steps (mean ± std over the seeds that finished; best: highest evaluation):\n")
     print("| column | " + " | ".join(data) + " |")
     print("|---|" + "---:|" * len(data))
     for algo in columns:
