@@ -78,21 +78,15 @@ def zoo_hyperparams_entry(algo: str, env: str, conf: str | None = None) -> str:
     """Which entry of the zoo's hyperparameter file the zoo will use: the env's own or ``default``."""
     import yaml
 
-    if conf is not None:
+    if algo == "anq":
         from sb3_anq.zoo import PRESETS, hyperparams_path
 
-        path = Path(hyperparams_path(conf)) if algo == "anq" and conf in PRESETS else Path(conf)
-        label = f"-conf {conf}: "
-    elif algo == "anq":
-        from sb3_anq.zoo import hyperparams_path
-
-        path = Path(hyperparams_path())
+        path = Path(hyperparams_path(conf)) if conf in PRESETS else Path(conf or hyperparams_path())
     else:
         import rl_zoo3
 
-        path = Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml"
-    if conf is None:
-        label = ""
+        path = Path(conf) if conf else Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml"
+    label = f"-conf {conf}: " if conf else ""
     if not path.exists():
         return label + "?"
     entries = yaml.safe_load(path.read_text())

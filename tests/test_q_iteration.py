@@ -123,3 +123,15 @@ def test_trajectory_bound_never_lowers_q_and_bootstraps_an_unfinished_episode():
     target = rewards + gamma * v
     target[:-1] = np.maximum(target[:-1], g[:-1])
     assert np.allclose(q, target, atol=1e-3)
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 256, 1000])
+def test_discounted_returns_equal_the_backward_recursion(n):
+    from sb3_anq.common.q_iteration import discounted_returns
+
+    rewards = np.random.default_rng(n).normal(size=n)
+    expected, g = np.empty(n), 3.5
+    for t in range(n - 1, -1, -1):
+        g = rewards[t] + 0.99 * g
+        expected[t] = g
+    np.testing.assert_allclose(discounted_returns(rewards, 0.99, bootstrap=3.5), expected, rtol=1e-9, atol=1e-9)

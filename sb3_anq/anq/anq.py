@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.policies import ANQPolicy, check_observation_space, contrastive_loss
 from sb3_anq.common.memory import ANQMemory, NonFiniteError, sorted_positions
-from sb3_anq.common.q_iteration import AGGREGATIONS, LOWER_BOUNDS, episode_returns, iterate_q
+from sb3_anq.common.q_iteration import AGGREGATIONS, LOWER_BOUNDS, discounted_returns, episode_returns, iterate_q
 from sb3_anq.explain.sim_state import SimStateReader
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
@@ -192,8 +192,6 @@ class ANQ(OffPolicyAlgorithm):
         self.q_lower_bound = q_lower_bound
         self.noise_std_final = noise_std_final
         self.online_writes = bool(online_writes)
-        self._episode_first_keys: np.ndarray | None = None  # online_writes: first key of each env's episode
-        self._episode_starts: np.ndarray | None = None  # online_writes: envs whose next row starts an episode
         self._own_noise = action_noise is None  # ANQ builds its NormalActionNoise(noise_mean, noise_std)
         self.hnsw_m = hnsw_m
         self.ef_search = ef_search
@@ -401,38 +399,25 @@ class ANQ(OffPolicyAlgorithm):
     def _write_online(self, keys: np.ndarray, dones: np.ndarray, terminated: np.ndarray, next_obs: np.ndarray) -> None:
         """``online_writes``: value, embed and index the rows of the episodes that ended at this step."""
         memory, capacity = self.replay_buffer, self.replay_buffer.capacity
-        if self._episode_first_keys is None or len(self._episode_first_keys) != len(keys):
-            self._episode_first_keys = keys.copy()  # first rows seen (mid-episode after a resumed learn())
-        elif self._episode_starts is not None and self._episode_starts.any():
-            self._episode_first_keys[self._episode_starts] = keys[self._episode_starts]
-        self._episode_starts = dones.copy()
         if not dones.any() or not memory.is_indexed:
             return
         cursor = int(memory.index_keys[-1]) + 1 if len(memory.index_keys) else 0  # rows from here are not indexed
         for i in np.flatnonzero(dones):
-            last = int(keys[i])
-            episode = np.arange(max(int(self._episode_first_keys[i]), memory.oldest_slot_key), last + 1)
-            episode = episode[memory.contains(episode)]
-            slots = episode % capacity
-            episode = episode[(memory.env_indices[slots] == i) & (memory.episode_ids[slots] == memory.episode_ids[last % capacity])]
-            slots = episode % capacity
+            episode = memory.episode_keys(int(keys[i]))
             tail = 0.0
             if not terminated[i]:  # a time-limit truncation bootstraps, as in the Q iteration
                 embedding = self.policy.embed(self._encoder_inputs(next_obs[i : i + 1]))
                 found = memory.search(embedding, self.n_neighbors, normalized=True)[0][0]
                 found = found[found >= 0]
                 tail = float(memory.q_values[found % capacity].mean()) if len(found) else 0.0
-            returns = np.empty(len(episode), dtype=np.float64)
-            for j, reward in zip(range(len(episode) - 1, -1, -1), memory.rewards[slots][::-1].tolist()):
-                tail = reward + self.gamma * tail
-                returns[j] = tail
             new = episode >= cursor
             if new.any():
-                memory.set_embeddings(episode[new], self.policy.embed(self._encoder_inputs(memory.observations[slots[new]])))
-                memory.update(episode[new], returns[new])
+                returns = discounted_returns(memory.rewards[episode % capacity], self.gamma, tail)
+                fresh = episode[new]
+                memory.set_embeddings(fresh, self.policy.embed(self._encoder_inputs(memory.observations[fresh % capacity])))
+                memory.update(fresh, returns[new])
         # Index in key order up to the first row of an episode still running (all rows before it are done).
-        running = self._episode_first_keys[~dones]
-        upto = min(int(running.min()), memory.next_key) if len(running) else memory.next_key
+        upto = min([memory.running_episode_first_key(j) for j in range(len(dones))], default=memory.next_key)
         memory.extend_index(np.arange(cursor, upto))
 
     # ------------------------------------------------------------------ the learning loop
@@ -447,7 +432,6 @@ class ANQ(OffPolicyAlgorithm):
     ) -> SelfANQ:
         total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         self._attach_memory()  # _setup_learn may have vectorised the action noise
-        self._episode_first_keys = self._episode_starts = None  # online_writes: found again from the next rows
         callback.on_training_start(locals(), globals())
         assert self.env is not None and isinstance(self.train_freq, TrainFreq)
         per_step = self.train_freq.unit == TrainFrequencyUnit.STEP
@@ -642,8 +626,7 @@ class ANQ(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ saving and loading
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_sim_state_reader", "_last_sim_states", "_episode_first_keys",
-                "_episode_starts"]
+        return [*super()._excluded_save_params(), "_sim_state_reader", "_last_sim_states"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []

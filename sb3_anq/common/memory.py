@@ -209,6 +209,25 @@ class ANQMemory(ReplayBuffer):
         successors[order[:-1][follows]] = order[1:][follows]
         return successors
 
+    def episode_keys(self, key: int) -> np.ndarray:
+        """Keys of the live rows of the episode that row ``key`` belongs to, up to ``key``, oldest first."""
+        slot = int(key) % self.capacity
+        return self._episode_rows(int(self.env_indices[slot]), int(self.episode_ids[slot]),
+                                  int(self.episode_steps[slot]) + 1, int(key) + 1)
+
+    def running_episode_first_key(self, env_index: int) -> int:
+        """Key of the first live row of the episode ``env_index`` is in (``next_key`` if none is stored yet)."""
+        keys = self._episode_rows(env_index, int(self._env_episode_ids[env_index]),
+                                  int(self._env_episode_steps[env_index]), self.next_key)
+        return int(keys[0]) if len(keys) else self.next_key
+
+    def _episode_rows(self, env_index: int, episode_id: int, n_steps: int, end: int) -> np.ndarray:
+        # At most one row per env per append: the episode's n_steps rows lie in the last n_steps * n_envs keys.
+        keys = np.arange(max(end - n_steps * self.n_envs, self.oldest_slot_key), end, dtype=np.int64)
+        slots = keys % self.capacity
+        mine = self.alive[slots] & (self.env_indices[slots] == env_index) & (self.episode_ids[slots] == episode_id)
+        return keys[mine]
+
     def _slots(self, keys: Any) -> np.ndarray:
         keys = np.asarray(keys, dtype=np.int64)
         live = self.contains(keys)

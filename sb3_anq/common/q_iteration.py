@@ -117,6 +117,26 @@ def trajectory_terms(successors: np.ndarray, rewards: np.ndarray, gamma: float) 
     return partial.astype(np.float32), discount.astype(np.float32), end
 
 
+def discounted_returns(rewards: np.ndarray, gamma: float, bootstrap: float = 0.0, block: int = 256) -> np.ndarray:
+    """
+    ``G_t = r_t + gamma * G_t+1`` along one trajectory, ``G`` after the last row = ``bootstrap``.
+    Vectorised in blocks from the end (within a block a reversed cumulative sum of ``gamma**k r_k``;
+    blocks keep ``gamma**k`` far from underflow), so the Python work is per block, not per row.
+    """
+    r = np.asarray(rewards, dtype=np.float64)
+    out = np.empty(len(r), dtype=np.float64)
+    powers = gamma ** np.arange(block, dtype=np.float64)
+    carry = float(bootstrap)
+    for end in range(len(r), 0, -block):
+        start = max(0, end - block)
+        n = end - start
+        p = powers[:n]
+        weighted = np.cumsum((r[start:end] * p)[::-1])[::-1]  # sum_{k >= t} gamma**k r_k within the block
+        out[start:end] = weighted / p + carry * gamma ** (n - np.arange(n))
+        carry = float(out[start])
+    return out
+
+
 def episode_returns(
     episode_ids: np.ndarray,
     episode_steps: np.ndarray,
