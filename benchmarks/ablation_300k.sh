@@ -23,8 +23,14 @@
 #            speed work's result-changing defaults switched off (issue 6)
 #   combo    tf10k + traj + decay
 #   tf10k-online  tf10k + online
+#   combo-g999    combo with gamma 0.999 (the zoo's PPO setting for Hopper): standing still for 1000
+#            steps (return 1000) is worth less than a 135-step forward dive (about 320) at gamma 0.99
+#            once discounted (100 against 178); at gamma 0.999 it is worth more (632 against 303)
+#   combo-min     combo with q_aggregation "min": v(s_t+1) is the lowest q among its neighbours, not
+#            their mean (on Hopper the mean leaves q about 44 one step before a fall whose return is 5)
 #   small    (InvertedPendulum) the small-task preset of hyperparams/anq.yml: a phase every 2k steps,
-#            memory 100k, 50 minibatches; small-traj / small-faiss40 / small-online add one lever to it
+#            memory 100k, 50 minibatches; small-traj / small-faiss40 / small-online / small-decay add
+#            one lever to it
 # RUNS and OUT move the run and result folders (defaults logs/ablation, results/ablation); JOBS sets
 # how many jobs run at once (default: the number of cores).
 set -euo pipefail
@@ -50,10 +56,13 @@ settings() {  # the -params of one column
         faiss40) echo "$paper $faiss40" ;;
         combo) echo "$tf10k $traj $decay" ;;
         tf10k-online) echo "$tf10k $online" ;;
+        combo-g999) echo "$tf10k $traj $decay gamma:0.999" ;;
+        combo-min) echo "$tf10k $traj $decay q_aggregation:'min'" ;;
         small) echo "$small" ;;
         small-traj) echo "$small $traj" ;;
         small-faiss40) echo "$small $faiss40" ;;
         small-online) echo "$small $online" ;;
+        small-decay) echo "$small $decay" ;;
         *) echo "unknown column $1" >&2; exit 2 ;;
     esac
 }

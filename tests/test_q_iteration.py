@@ -45,6 +45,13 @@ def test_mean_over_neighbours_and_missing_ones():
     np.testing.assert_allclose(result.q_values, [5.0, 0.0, 10.0], rtol=1e-6)
     result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.99, 1e-9, 100, aggregation="max")
     np.testing.assert_allclose(result.q_values, [9.9, 0.0, 10.0], rtol=1e-6)
+    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.99, 1e-9, 100, aggregation="min")
+    np.testing.assert_allclose(result.q_values, [0.0, 0.0, 10.0], atol=1e-6)
+    # a missing neighbour is ignored by min as by max, not read as -inf or 0
+    rewards = np.array([0.0, 4.0, 10.0])
+    result = iterate_q(rewards, terminated, np.array([[1, -1], [-1, -1], [-1, -1]]), np.zeros(3), 0.5, 1e-9, 100,
+                       aggregation="min")
+    np.testing.assert_allclose(result.q_values, [2.0, 4.0, 10.0], rtol=1e-6)
 
 
 def test_max_iterations_is_respected():

@@ -76,7 +76,8 @@ class ANQ(OffPolicyAlgorithm):
     :param action_noise: an SB3 ``ActionNoise`` to use instead of the Gaussian one
     :param q_tolerance: stop the Q iteration when the largest change of a sweep is below this (> 0)
     :param max_q_iterations: at most this many sweeps per learning phase
-    :param q_aggregation: how the neighbours' q form v(s_t+1): ``"mean"`` (paper, eq. 6) or ``"max"``
+    :param q_aggregation: how the neighbours' q form v(s_t+1): ``"mean"`` (paper, eq. 6), ``"max"``
+        (optimistic) or ``"min"`` (pessimistic: a next state is worth its worst stored neighbour)
     :param q_lower_bound: ``"none"`` (paper: eq. 7 alone) or ``"trajectory"``: each sweep takes
         ``q = max(r + gamma v, G)`` with G the discounted return along the row's own stored
         trajectory to its last stored row, bootstrapped there by that row's q (the Monte-Carlo return

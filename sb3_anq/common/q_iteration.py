@@ -6,7 +6,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-AGGREGATIONS = ("mean", "max")
+AGGREGATIONS = ("mean", "max", "min")
 LOWER_BOUNDS = ("none", "trajectory")
 
 
@@ -42,7 +42,8 @@ def iterate_q(
         row's s_t+1, ``-1`` where a neighbour is missing; a row with no neighbour gets v = 0
     :param q_init: ``(n,)`` starting q (any values: with gamma < 1 the iteration is a contraction,
         the start only changes how many sweeps are needed)
-    :param aggregation: ``"mean"`` (paper, eq. 6) or ``"max"`` over the neighbours
+    :param aggregation: ``"mean"`` (paper, eq. 6), ``"max"`` or ``"min"`` over the neighbours (``"min"``:
+        pessimistic, a state is worth what its worst stored neighbour is worth; missing ones ignored)
     :param successors: ``(n,)`` position of the row that follows each row in its stored episode, -1
         at the last stored row (``ANQMemory.successor_positions``). Given, each sweep also takes the
         trajectory lower bound: ``q = max(r + gamma * v, G)`` with ``G`` the discounted return along
@@ -74,10 +75,14 @@ def iterate_q(
             if not all_valid:
                 neighbor_q[~valid] = 0.0
             v = neighbor_q.sum(axis=1) * inverse_count  # eq. (6)
-        else:
+        elif aggregation == "max":
             if not all_valid:
                 neighbor_q[~valid] = -np.inf
             v = np.where(has_neighbor, neighbor_q.max(axis=1), np.float32(0.0))
+        else:
+            if not all_valid:
+                neighbor_q[~valid] = np.inf
+            v = np.where(has_neighbor, neighbor_q.min(axis=1), np.float32(0.0))
         q_new = rewards + bootstrap * v  # eq. (7)
         if successors is not None:
             # max of two gamma-contractions (the bound's coefficient gamma**length <= gamma): still one
