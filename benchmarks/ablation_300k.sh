@@ -36,8 +36,8 @@
 set -euo pipefail
 PY=${PYTHON:-python}
 SEEDS=${SEEDS:-"0 1 2"}
-LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo"}
-IP=${IP-"paper online small small-traj small-faiss40 small-online"}
+LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min"}
+IP=${IP-"paper online small small-traj small-faiss40 small-online small-decay"}
 LOCO_ENVS=${LOCO_ENVS:-"Hopper-v4 HalfCheetah-v4"}
 common=(--n-timesteps 300000 --conf anq=paper --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
 
