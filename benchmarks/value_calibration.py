@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sb3_anq.common.memory import ANQMemory
-from sb3_anq.common.q_iteration import discounted_returns
+from sb3_anq.common.q_iteration import episode_returns
 
 
 class Calibration(NamedTuple):
@@ -34,28 +34,23 @@ class Calibration(NamedTuple):
 
 def calibration(memory: ANQMemory, gamma: float) -> Calibration:
     live = np.flatnonzero(memory.alive)
-    order = live[np.lexsort((memory.episode_steps[live], memory.episode_ids[live], memory.env_indices[live]))]
-    episode = memory.episode_ids[order]
-    env = memory.env_indices[order]
-    starts = np.flatnonzero(np.r_[True, (episode[1:] != episode[:-1]) | (env[1:] != env[:-1])])
-    ends = np.r_[starts[1:], len(order)]
-    rows, returns, steps_left, lengths = [], [], [], []
-    for start, end in zip(starts, ends):
-        episode_rows = order[start:end]
-        steps = memory.episode_steps[episode_rows]
-        whole = steps[0] == 0 and np.array_equal(steps, np.arange(len(steps)))
-        if not whole or not memory.terminated[episode_rows[-1]]:
-            continue
-        rows.append(episode_rows)
-        returns.append(discounted_returns(memory.rewards[episode_rows], gamma))
-        steps_left.append(np.arange(len(episode_rows) - 1, -1, -1))
-        lengths.append(len(episode_rows))
-    if not rows:
+    if len(live) == 0:
         empty = np.zeros(0)
-        return Calibration(len(live), 0, empty.astype(int), empty, empty, empty.astype(int))
-    rows_all = np.concatenate(rows)
-    return Calibration(len(live), len(rows), np.array(lengths), memory.q_values[rows_all].astype(np.float64),
-                       np.concatenate(returns), np.concatenate(steps_left))
+        return Calibration(0, 0, empty.astype(np.int64), empty, empty, empty.astype(np.int64))
+    episodes, steps = memory.episode_ids[live], memory.episode_steps[live]  # episode ids are unique across envs
+    returns = episode_returns(episodes, steps, memory.rewards[live], memory.terminated[live], gamma)
+    order = np.lexsort((steps, episodes))
+    sorted_episodes = episodes[order]
+    starts = np.flatnonzero(np.r_[True, sorted_episodes[1:] != sorted_episodes[:-1]])
+    lasts = np.r_[starts[1:], len(order)] - 1
+    counts = lasts - starts + 1
+    first_step, last_step = steps[order[starts]], steps[order[lasts]]
+    # whole (first step kept, no gap) and ended by a termination: the return is exact
+    used = (first_step == 0) & (last_step == counts - 1) & memory.terminated[live[order[lasts]]]
+    rows = order[np.repeat(used, counts)]
+    steps_left = np.repeat(last_step, counts)[np.repeat(used, counts)] - steps[rows]
+    return Calibration(len(live), int(used.sum()), counts[used], memory.q_values[live[rows]].astype(np.float64),
+                       returns[rows].astype(np.float64), steps_left)
 
 
 def report(cal: Calibration, before: tuple[int, ...] = (0, 1, 2, 5, 10, 20, 50, 100)) -> str:

@@ -39,5 +39,6 @@ def test_returns_and_steps_left_of_whole_terminated_episodes_only():
 
 def test_no_terminated_episode_says_so():
     memory = ANQMemory(10, OBS, ACT)
+    assert "0 rows in memory, no whole terminated episode" in report(calibration(memory, 0.99))
     append_episode(memory, [1.0, 1.0], terminated=False, truncated=True)
     assert "no whole terminated episode" in report(calibration(memory, 0.99))

@@ -63,6 +63,7 @@ def iterate_q(
     n_valid = valid.sum(axis=1)
     has_neighbor = n_valid > 0
     inverse_count = (1.0 / np.maximum(n_valid, 1)).astype(np.float32)
+    reduce, identity = {"max": (np.max, -np.inf), "min": (np.min, np.inf)}.get(aggregation, (None, None))
     q = np.asarray(q_init, dtype=np.float32).copy()
     if successors is not None:
         partial, discount, end_rows = trajectory_terms(successors, rewards, gamma)
@@ -75,14 +76,10 @@ def iterate_q(
             if not all_valid:
                 neighbor_q[~valid] = 0.0
             v = neighbor_q.sum(axis=1) * inverse_count  # eq. (6)
-        elif aggregation == "max":
+        else:  # max or min: a missing neighbour is filled with the reduction's identity, so it is ignored
             if not all_valid:
-                neighbor_q[~valid] = -np.inf
-            v = np.where(has_neighbor, neighbor_q.max(axis=1), np.float32(0.0))
-        else:
-            if not all_valid:
-                neighbor_q[~valid] = np.inf
-            v = np.where(has_neighbor, neighbor_q.min(axis=1), np.float32(0.0))
+                neighbor_q[~valid] = identity
+            v = np.where(has_neighbor, reduce(neighbor_q, axis=1), np.float32(0.0))
         q_new = rewards + bootstrap * v  # eq. (7)
         if successors is not None:
             # max of two gamma-contractions (the bound's coefficient gamma**length <= gamma): still one
