@@ -47,6 +47,7 @@ settings() {  # the -params of one column
     local tf10k="train_freq:10000 buffer_size:500000 gradient_steps:100"
     local traj="q_lower_bound:'trajectory'" decay="noise_std_final:0.0" online="online_writes:True"
     local faiss40="ef_construction:40 search_from_successor:False"
+    local combo="$tf10k $traj $decay"
     case $1 in
         paper) echo "$paper" ;;
         tf10k) echo "$tf10k" ;;
@@ -54,10 +55,10 @@ settings() {  # the -params of one column
         decay) echo "$paper $decay" ;;
         online) echo "$paper $online" ;;
         faiss40) echo "$paper $faiss40" ;;
-        combo) echo "$tf10k $traj $decay" ;;
+        combo) echo "$combo" ;;
         tf10k-online) echo "$tf10k $online" ;;
-        combo-g999) echo "$tf10k $traj $decay gamma:0.999" ;;
-        combo-min) echo "$tf10k $traj $decay q_aggregation:'min'" ;;
+        combo-g999) echo "$combo gamma:0.999" ;;
+        combo-min) echo "$combo q_aggregation:'min'" ;;
         small) echo "$small" ;;
         small-traj) echo "$small $traj" ;;
         small-faiss40) echo "$small $faiss40" ;;
