@@ -28,6 +28,9 @@
 #            once discounted (100 against 178); at gamma 0.999 it is worth more (632 against 303)
 #   combo-min     combo with q_aggregation "min": v(s_t+1) is the lowest q among its neighbours, not
 #            their mean (on Hopper the mean leaves q about 44 one step before a fall whose return is 5)
+#   combo-norm    combo with normalize_observations (the Sim-Encoder's inputs standardised by the
+#            memory's mean and std: Hopper's velocities span about ten times its positions' range)
+#   combo-noise3  combo with noise_std 0.3 (still decayed to 0): more exploration early
 #   small    (InvertedPendulum) the small-task preset of hyperparams/anq.yml: a phase every 2k steps,
 #            memory 100k, 50 minibatches; small-traj / small-faiss40 / small-online / small-decay add
 #            one lever to it
@@ -36,7 +39,7 @@
 set -euo pipefail
 PY=${PYTHON:-python}
 SEEDS=${SEEDS:-"0 1 2"}
-LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min"}
+LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3"}
 IP=${IP-"paper online small small-traj small-faiss40 small-online small-decay"}
 LOCO_ENVS=${LOCO_ENVS:-"Hopper-v4 HalfCheetah-v4"}
 common=(--n-timesteps 300000 --conf anq=paper --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
@@ -59,6 +62,8 @@ settings() {  # the -params of one column
         tf10k-online) echo "$tf10k $online" ;;
         combo-g999) echo "$combo gamma:0.999" ;;
         combo-min) echo "$combo q_aggregation:'min'" ;;
+        combo-norm) echo "$combo normalize_observations:True" ;;
+        combo-noise3) echo "$combo noise_std:0.3" ;;
         small) echo "$small" ;;
         small-traj) echo "$small $traj" ;;
         small-faiss40) echo "$small $faiss40" ;;
