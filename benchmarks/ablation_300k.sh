@@ -31,6 +31,10 @@
 #   combo-norm    combo with normalize_observations (the Sim-Encoder's inputs standardised by the
 #            memory's mean and std: Hopper's velocities span about ten times its positions' range)
 #   combo-noise3  combo with noise_std 0.3 (still decayed to 0): more exploration early
+#   combo-r80     combo with a radius cut-off: neighbours of s_t+1 with cosine similarity < 0.8 are left
+#            out of v(s_t+1) (min_similarity 0.8, unknown_value "ignore")
+#   combo-opt80   combo with optimism for them instead (unknown_value "max": they count at the highest
+#            q in memory, C-PACE-style directed exploration)
 #   small    (InvertedPendulum) the small-task preset of hyperparams/anq.yml: a phase every 2k steps,
 #            memory 100k, 50 minibatches; small-traj / small-faiss40 / small-online / small-decay add
 #            one lever to it
@@ -39,7 +43,7 @@
 set -euo pipefail
 PY=${PYTHON:-python}
 SEEDS=${SEEDS:-"0 1 2"}
-LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3"}
+LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3 combo-r80 combo-opt80"}
 IP=${IP-"paper online small small-traj small-faiss40 small-online small-decay"}
 LOCO_ENVS=${LOCO_ENVS:-"Hopper-v4 HalfCheetah-v4"}
 common=(--n-timesteps 300000 --conf anq=paper --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
@@ -64,6 +68,8 @@ settings() {  # the -params of one column
         combo-min) echo "$combo q_aggregation:'min'" ;;
         combo-norm) echo "$combo normalize_observations:True" ;;
         combo-noise3) echo "$combo noise_std:0.3" ;;
+        combo-r80) echo "$combo min_similarity:0.8" ;;
+        combo-opt80) echo "$combo min_similarity:0.8 unknown_value:'max'" ;;
         small) echo "$small" ;;
         small-traj) echo "$small $traj" ;;
         small-faiss40) echo "$small $faiss40" ;;

@@ -115,7 +115,7 @@ def phase_recall(model: ANQ, k: int = 10, n_queries: int = 2000, seed: int = 0) 
     sample = rng.choice(candidates, size=min(n_queries, len(candidates)), replace=False)
     queries = model.policy.embed(memory.next_observations[slots[sample]])
     entry_keys = np.where(reuse[sample], keys[np.maximum(successors[sample], 0)], -1)
-    found = model._search_next_states(queries, np.zeros(len(sample), dtype=bool), entry_keys)
+    found = model._search_next_states(queries, np.zeros(len(sample), dtype=bool), entry_keys)[0]
     exact = faiss.IndexFlatIP(memory.embeddings.shape[1])
     exact.add(memory.embeddings[memory.index_keys % memory.capacity])
     _, exact_ids = exact.search(np.ascontiguousarray(queries), k)

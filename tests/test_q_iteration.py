@@ -54,6 +54,22 @@ def test_mean_over_neighbours_and_missing_ones():
     np.testing.assert_allclose(result.q_values, [2.0, 4.0, 10.0], rtol=1e-6)
 
 
+def test_optimistic_neighbours_take_the_highest_q():
+    # Row 0's s_t+1 has two neighbours: row 1 (q 0, terminal) and row 2 (terminal, q 10), row 1 unknown.
+    rewards = np.array([0.0, 0.0, 10.0])
+    terminated = np.array([False, True, True])
+    neighbors = np.array([[1, 2], [-1, -1], [-1, -1]])
+    optimistic = np.array([[True, False], [False, False], [False, False]])
+    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100, optimistic=optimistic)
+    np.testing.assert_allclose(result.q_values, [5.0, 0.0, 10.0], rtol=1e-6)  # mean(10, 10) * 0.5
+    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100)
+    np.testing.assert_allclose(result.q_values, [2.5, 0.0, 10.0], rtol=1e-6)  # mean(0, 10) * 0.5
+    # a missing neighbour stays missing even if marked optimistic
+    missing = np.array([[1, -1], [-1, -1], [-1, -1]])
+    result = iterate_q(rewards, terminated, missing, np.zeros(3), 0.5, 1e-9, 100, optimistic=np.ones((3, 2), bool))
+    np.testing.assert_allclose(result.q_values, [5.0, 0.0, 10.0], rtol=1e-6)
+
+
 def test_max_iterations_is_respected():
     rewards, terminated, neighbors = chain(50)
     result = iterate_q(rewards, terminated, neighbors, np.zeros(50), 0.99, 1e-12, max_iterations=3)

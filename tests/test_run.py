@@ -177,6 +177,9 @@ def test_rejects_image_observations():
         (dict(q_aggregation="median"), "q_aggregation"),
         (dict(q_lower_bound="mc"), "q_lower_bound"),
         (dict(noise_std_final=-1.0), "noise_std_final"),
+        (dict(min_similarity=1.5), "min_similarity"),
+        (dict(min_similarity=0.5, unknown_value="zero"), "unknown_value"),
+        (dict(unknown_value="max"), "needs min_similarity"),
         (dict(noise_std_final=0.0, action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), np.ones(1))),
          "noise_std_final"),
     ],
@@ -226,6 +229,32 @@ def test_trajectory_bound_and_noise_decay_in_a_run(tmp_path):
     loaded = ANQ.load(tmp_path / "m.zip")
     assert loaded.q_lower_bound == "trajectory" and loaded.noise_std_final == 0.0
     assert np.allclose(loaded.action_noise._sigma, 0.0, atol=1e-6)
+
+
+def test_radius_cut_off_in_a_run():
+    def run(**kwargs):
+        model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL, **kwargs)
+        model.learn(1_000)
+        memory = model.memory
+        slots = memory.live_keys() % memory.capacity
+        return model, memory.q_values[slots].copy(), memory.rewards[slots]
+
+    base, q_base, _ = run()
+    assert base.min_similarity is None and "train/unknown_neighbors" not in base.logger.name_to_value
+    # a cut-off every neighbour passes changes nothing
+    _, q_all, _ = run(min_similarity=-1.0)
+    np.testing.assert_allclose(q_all, q_base, rtol=1e-5, atol=1e-4)
+    # min_similarity 1.0: only exact duplicates are known (in practice the row that follows, whose s_t
+    # is this s_t+1), about 9 of the 10 neighbours unknown
+    ignore, q_ignore, _ = run(min_similarity=1.0, unknown_value="ignore")
+    assert 0.8 < ignore.logger.name_to_value["train/unknown_neighbors"] <= 1.0
+    # Pendulum's rewards are <= 0: leaving the other neighbours' (negative) q out raises q
+    assert q_ignore.mean() > q_base.mean()
+    optimistic, q_opt, rewards = run(min_similarity=1.0, unknown_value="max")
+    assert 0.8 < optimistic.logger.name_to_value["train/unknown_neighbors"] <= 1.0
+    assert q_opt.mean() > q_ignore.mean()  # unknown neighbours at the highest q, not left out
+    gamma, tol = optimistic.gamma, optimistic.q_tolerance
+    assert (q_opt <= rewards + gamma * q_opt.max() + 2 * tol / (1 - gamma)).all()  # v never above max q
 
 
 def _episode_rows(memory, key):

@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.policies import ANQPolicy, check_observation_space, contrastive_loss
 from sb3_anq.common.memory import ANQMemory, NonFiniteError, sorted_positions
-from sb3_anq.common.q_iteration import AGGREGATIONS, LOWER_BOUNDS, discounted_returns, episode_returns, iterate_q
+from sb3_anq.common.q_iteration import AGGREGATIONS, LOWER_BOUNDS, UNKNOWN_VALUES, discounted_returns, episode_returns, iterate_q
 from sb3_anq.explain.sim_state import SimStateReader
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
@@ -83,6 +83,14 @@ class ANQ(OffPolicyAlgorithm):
         trajectory to its last stored row, bootstrapped there by that row's q (the Monte-Carlo return
         where the episode terminated; GEM/MFEC-style). Moves reward back along a whole trajectory in
         one sweep; every q still comes from memory rows only. Not in the paper.
+    :param min_similarity: None (paper: every retrieved neighbour counts) or a cosine similarity in
+        [-1, 1]: in the policy evaluation, a neighbour of s_t+1 less similar than this to s_t+1 is
+        "unknown" (a radius cut-off, as in NEC, CEC and C-PACE) and is valued by ``unknown_value``.
+        The action choice is unchanged (it still ranks the retrieved neighbours by their q). Not in the paper.
+    :param unknown_value: what an unknown neighbour is worth: ``"ignore"`` (left out of the mean; a
+        next state with no known neighbour is worth 0) or ``"max"`` (optimism in the face of the
+        unknown, C-PACE-style: the highest q in memory, recomputed every sweep, so that actions
+        leading where the memory is sparse look good until that region is visited). Not in the paper.
     :param noise_std_final: None (paper: constant noise) or the ``noise_std`` reached at the end of
         the ``learn()`` budget, decayed linearly and stepped at each learning phase. Not in the paper.
     :param online_writes: False (paper: rows become searchable at the next learning phase) or True:
@@ -141,6 +149,8 @@ class ANQ(OffPolicyAlgorithm):
         max_q_iterations: int = 1000,
         q_aggregation: str = "mean",
         q_lower_bound: str = "none",
+        min_similarity: float | None = None,
+        unknown_value: str = "ignore",
         noise_std_final: float | None = None,
         online_writes: bool = False,
         hnsw_m: int = 16,
@@ -191,6 +201,8 @@ class ANQ(OffPolicyAlgorithm):
         self.max_q_iterations = max_q_iterations
         self.q_aggregation = q_aggregation
         self.q_lower_bound = q_lower_bound
+        self.min_similarity = min_similarity
+        self.unknown_value = unknown_value
         self.noise_std_final = noise_std_final
         self.online_writes = bool(online_writes)
         self._own_noise = action_noise is None  # ANQ builds its NormalActionNoise(noise_mean, noise_std)
@@ -231,6 +243,15 @@ class ANQ(OffPolicyAlgorithm):
         need(int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}.")
         need(self.q_aggregation in AGGREGATIONS, f"q_aggregation must be one of {AGGREGATIONS}, got {self.q_aggregation!r}.")
         need(self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}.")
+        need(
+            self.min_similarity is None or -1.0 <= float(self.min_similarity) <= 1.0,
+            f"min_similarity must be None (every neighbour counts) or a cosine similarity in [-1, 1], got {self.min_similarity}.",
+        )
+        need(self.unknown_value in UNKNOWN_VALUES, f"unknown_value must be one of {UNKNOWN_VALUES}, got {self.unknown_value!r}.")
+        need(
+            self.unknown_value == "ignore" or self.min_similarity is not None,
+            f"unknown_value={self.unknown_value!r} needs min_similarity (which neighbours are unknown).",
+        )
         need(
             self.noise_std_final is None or float(self.noise_std_final) >= 0.0,
             f"noise_std_final must be None (constant noise) or >= 0, got {self.noise_std_final}.",
@@ -471,25 +492,29 @@ class ANQ(OffPolicyAlgorithm):
             return self._vec_normalize_env.normalize_obs(observations)  # type: ignore[return-value]
         return observations
 
-    def _search_next_states(self, next_embeddings: np.ndarray, terminated: np.ndarray, entry_keys: np.ndarray) -> np.ndarray:
+    def _search_next_states(
+        self, next_embeddings: np.ndarray, terminated: np.ndarray, entry_keys: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """
-        Keys ``(n, n_neighbors)`` of the neighbours of each row's s_t+1 (-1: none). A terminal s_t+1
+        Keys ``(n, n_neighbors)`` of the neighbours of each row's s_t+1 (-1: none) and their cosine
+        similarities to it (-inf: none). A terminal s_t+1
         has no value (eq. 7 does not bootstrap there): no search. ``entry_keys``: the row whose s_t
         is this s_t+1 (-1: none stored); with ``search_from_successor`` the search starts from its
         node in the graph.
         """
         memory = self.replay_buffer
         neighbor_keys = np.full((len(next_embeddings), self.n_neighbors), -1, dtype=np.int64)
+        neighbor_sims = np.full((len(next_embeddings), self.n_neighbors), -np.inf, dtype=np.float32)
         needed = ~np.asarray(terminated, dtype=bool)
         from_successor = needed & (entry_keys >= 0) if self.search_from_successor else np.zeros(len(needed), dtype=bool)
         plain = needed & ~from_successor
         if plain.any():
-            neighbor_keys[plain] = memory.search(next_embeddings[plain], self.n_neighbors, normalized=True)[0]
+            neighbor_keys[plain], neighbor_sims[plain] = memory.search(next_embeddings[plain], self.n_neighbors, normalized=True)
         if from_successor.any():
-            neighbor_keys[from_successor] = memory.search(
+            neighbor_keys[from_successor], neighbor_sims[from_successor] = memory.search(
                 next_embeddings[from_successor], self.n_neighbors, normalized=True, entry_keys=entry_keys[from_successor]
-            )[0]
-        return neighbor_keys
+            )
+        return neighbor_keys, neighbor_sims
 
     def train(self, gradient_steps: int, batch_size: int = 512) -> None:
         """One learning phase of Algorithm 1 over the whole memory."""
@@ -542,8 +567,17 @@ class ANQ(OffPolicyAlgorithm):
         # can start from that row's own node in the graph (search_from_successor).
         tic = time.perf_counter()
         entry_keys = np.where(reuse, keys[np.maximum(successors, 0)], -1)
-        neighbor_keys = self._search_next_states(next_embeddings, memory.terminated[slots], entry_keys)
+        neighbor_keys, neighbor_sims = self._search_next_states(next_embeddings, memory.terminated[slots], entry_keys)
         neighbor_rows = np.where(neighbor_keys >= 0, sorted_positions(keys, neighbor_keys), -1)
+        optimistic = None
+        if self.min_similarity is not None:  # radius cut-off: far neighbours are unknown
+            unknown = (neighbor_rows >= 0) & (neighbor_sims < float(self.min_similarity))
+            searched = neighbor_rows >= 0
+            self.logger.record("train/unknown_neighbors", float(unknown.sum() / max(int(searched.sum()), 1)))
+            if self.unknown_value == "ignore":
+                neighbor_rows[unknown] = -1
+            else:
+                optimistic = unknown
         timings["search"] = time.perf_counter() - tic
 
         # 4. Policy evaluation in memory, eq. (6)-(7), iterated to convergence; then UPDATE.
@@ -566,6 +600,7 @@ class ANQ(OffPolicyAlgorithm):
             max_iterations=self.max_q_iterations,
             aggregation=self.q_aggregation,
             successors=successors if trajectory else None,
+            optimistic=optimistic,
         )
         memory.update(keys, result.q_values)
         self._evaluated_next_key = memory.next_key

@@ -8,6 +8,7 @@ import numpy as np
 
 AGGREGATIONS = ("mean", "max", "min")
 LOWER_BOUNDS = ("none", "trajectory")
+UNKNOWN_VALUES = ("ignore", "max")  # what a neighbour beyond min_similarity is worth
 
 
 class QIterationResult(NamedTuple):
@@ -27,6 +28,7 @@ def iterate_q(
     max_iterations: int,
     aggregation: str = "mean",
     successors: np.ndarray | None = None,
+    optimistic: np.ndarray | None = None,
 ) -> QIterationResult:
     """
     Iterate eq. (6)-(7) over all rows at once until the largest change is below ``tolerance``:
@@ -49,6 +51,9 @@ def iterate_q(
         trajectory lower bound: ``q = max(r + gamma * v, G)`` with ``G`` the discounted return along
         the row's own stored trajectory to its last stored row, bootstrapped there by that row's q
         (see ``trajectory_terms``). Not given: the paper's eq. (7) alone.
+    :param optimistic: ``(n, k)`` bool, True for neighbours that count as unknown and are valued
+        optimistically (C-PACE-style): each sweep they take the highest q in memory instead of
+        their own. Still a gamma-contraction (the max is 1-Lipschitz). None: none.
     """
     if aggregation not in AGGREGATIONS:
         raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}.")
@@ -65,6 +70,10 @@ def iterate_q(
     inverse_count = (1.0 / np.maximum(n_valid, 1)).astype(np.float32)
     reduce, identity = {"max": (np.max, -np.inf), "min": (np.min, np.inf)}.get(aggregation, (None, None))
     q = np.asarray(q_init, dtype=np.float32).copy()
+    if optimistic is not None:
+        optimistic = np.asarray(optimistic, dtype=bool) & valid
+        if not optimistic.any():
+            optimistic = None
     if successors is not None:
         partial, discount, end_rows = trajectory_terms(successors, rewards, gamma)
         bounded = np.flatnonzero(end_rows != np.arange(len(q)))
@@ -72,6 +81,8 @@ def iterate_q(
     max_change, n_iterations = np.inf, 0
     while n_iterations < max_iterations:
         neighbor_q = q[gather]
+        if optimistic is not None:
+            neighbor_q[optimistic] = q.max()
         if aggregation == "mean":
             if not all_valid:
                 neighbor_q[~valid] = 0.0
