@@ -29,7 +29,7 @@
 #   combo-min     combo with q_aggregation "min": v(s_t+1) is the lowest q among its neighbours, not
 #            their mean (on Hopper the mean leaves q about 44 one step before a fall whose return is 5)
 #   combo-norm    combo with normalize_observations (the Sim-Encoder's inputs standardised by the
-#            memory's mean and std: Hopper's velocities span about ten times its positions' range)
+#            memory's mean and std: in the Hopper memory the velocities' std is 0.5-2.7, the positions' 0.08-0.37)
 #   combo-noise3  combo with noise_std 0.3 (still decayed to 0): more exploration early
 #   combo-r80     combo with a radius cut-off: neighbours of s_t+1 with cosine similarity < 0.8 are left
 #            out of v(s_t+1) (min_similarity 0.8, unknown_value "ignore")
