@@ -11,8 +11,11 @@
 #   q_lower_bound "trajectory": q is at least the return along the row's own stored trajectory;
 #   noise_std_final 0.0: the exploration noise (0.1) decays linearly to 0 over n_timesteps.
 # Measured at 300k steps on Hopper-v4 and HalfCheetah-v4, and at 1M on HalfCheetah-v4 (2241 +- 39,
-# 3 seeds; Hopper-v4 stays near 300: README, Results); the other tasks take the same
+# 3 seeds; Hopper-v4 300 +- 16 at 950k, 3 seeds: README, Results); the other tasks take the same
 # settings untested. Budget: the zoo's usual 1M steps (the paper ran 10M).
+# Not in these entries yet: `-params normalize_observations:True` (the Sim-Encoder's inputs
+# standardised) took HalfCheetah-v4 from 1351 to 2164 at 300k steps (one seed) and left Hopper-v4
+# where it was; not yet measured at 1M (README, ablation).
 # Small tasks (Pendulum-v1, InvertedPendulum, MountainCarContinuous-v0) use a small-scale preset:
 # a learning phase every 2,000 steps on a 100,000-row memory, 50 encoder minibatches per phase.
 #
