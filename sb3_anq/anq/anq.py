@@ -571,8 +571,8 @@ class ANQ(OffPolicyAlgorithm):
         neighbor_rows = np.where(neighbor_keys >= 0, sorted_positions(keys, neighbor_keys), -1)
         optimistic = None
         if self.min_similarity is not None:  # radius cut-off: far neighbours are unknown
-            unknown = (neighbor_rows >= 0) & (neighbor_sims < float(self.min_similarity))
             searched = neighbor_rows >= 0
+            unknown = searched & (neighbor_sims < float(self.min_similarity))
             self.logger.record("train/unknown_neighbors", float(unknown.sum() / max(int(searched.sum()), 1)))
             if self.unknown_value == "ignore":
                 neighbor_rows[unknown] = -1

@@ -70,10 +70,11 @@ def iterate_q(
     inverse_count = (1.0 / np.maximum(n_valid, 1)).astype(np.float32)
     reduce, identity = {"max": (np.max, -np.inf), "min": (np.min, np.inf)}.get(aggregation, (None, None))
     q = np.asarray(q_init, dtype=np.float32).copy()
-    if optimistic is not None:
-        optimistic = np.asarray(optimistic, dtype=bool) & valid
-        if not optimistic.any():
-            optimistic = None
+    # Flat positions of the optimistic neighbours, found once: each sweep writes only those few
+    # entries instead of scanning an (n, k) mask.
+    optimistic_at = None if optimistic is None else np.flatnonzero(np.asarray(optimistic, dtype=bool) & valid)
+    if optimistic_at is not None and not len(optimistic_at):
+        optimistic_at = None
     if successors is not None:
         partial, discount, end_rows = trajectory_terms(successors, rewards, gamma)
         bounded = np.flatnonzero(end_rows != np.arange(len(q)))
@@ -81,8 +82,8 @@ def iterate_q(
     max_change, n_iterations = np.inf, 0
     while n_iterations < max_iterations:
         neighbor_q = q[gather]
-        if optimistic is not None:
-            neighbor_q[optimistic] = q.max()
+        if optimistic_at is not None:
+            neighbor_q.reshape(-1)[optimistic_at] = q.max()  # q[gather] is a fresh contiguous array: a view
         if aggregation == "mean":
             if not all_valid:
                 neighbor_q[~valid] = 0.0
