@@ -35,6 +35,9 @@
 #            out of v(s_t+1) (min_similarity 0.8, unknown_value "ignore")
 #   combo-opt80   combo with optimism for them instead (unknown_value "max": they count at the highest
 #            q in memory, C-PACE-style directed exploration)
+#   combo-soft5   combo with Boltzmann exploration: while collecting, the neighbour is drawn by a
+#            softmax over q with temperature 5 (softmax_temperature 5; Hopper's ten neighbours span
+#            about 24 in q) instead of the argmax, then the noise as usual; evaluation keeps the argmax
 #   small    (InvertedPendulum) the small-task preset of hyperparams/anq.yml: a phase every 2k steps,
 #            memory 100k, 50 minibatches; small-traj / small-faiss40 / small-online / small-decay add
 #            one lever to it
@@ -43,7 +46,7 @@
 set -euo pipefail
 PY=${PYTHON:-python}
 SEEDS=${SEEDS:-"0 1 2"}
-LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3 combo-r80 combo-opt80"}
+LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3 combo-r80 combo-opt80 combo-soft5"}
 IP=${IP-"paper online small small-traj small-faiss40 small-online small-decay"}
 LOCO_ENVS=${LOCO_ENVS:-"Hopper-v4 HalfCheetah-v4"}
 common=(--n-timesteps 300000 --conf anq=paper --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
@@ -70,6 +73,7 @@ settings() {  # the -params of one column
         combo-noise3) echo "$combo noise_std:0.3" ;;
         combo-r80) echo "$combo min_similarity:0.8" ;;
         combo-opt80) echo "$combo min_similarity:0.8 unknown_value:'max'" ;;
+        combo-soft5) echo "$combo softmax_temperature:5.0" ;;
         small) echo "$small" ;;
         small-traj) echo "$small $traj" ;;
         small-faiss40) echo "$small $faiss40" ;;

@@ -180,6 +180,8 @@ def test_rejects_image_observations():
         (dict(min_similarity=1.5), "min_similarity"),
         (dict(min_similarity=0.5, unknown_value="zero"), "unknown_value"),
         (dict(unknown_value="max"), "needs min_similarity"),
+        (dict(softmax_temperature=0.0), "softmax_temperature"),
+        (dict(softmax_temperature=-1.0), "softmax_temperature"),
         (dict(noise_std_final=0.0, action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), np.ones(1))),
          "noise_std_final"),
     ],
@@ -255,6 +257,46 @@ def test_radius_cut_off_in_a_run():
     assert q_opt.mean() > q_ignore.mean()  # unknown neighbours at the highest q, not left out
     gamma, tol = optimistic.gamma, optimistic.q_tolerance
     assert (q_opt <= rewards + gamma * q_opt.max() + 2 * tol / (1 - gamma)).all()  # v never above max q
+
+
+def test_softmax_exploration_draws_stored_actions_by_q(tmp_path):
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, softmax_temperature=1.0, noise_std=0.0, **SMALL)
+    model.learn(1_000)
+    policy, memory = model.policy, model.memory
+    obs = np.repeat(np.random.default_rng(0).normal(size=(1, 3)).astype(np.float32), 4000, axis=0)
+    scaled, chosen, keys, _ = policy.choose(obs, explore=True)
+    # every exploring action is exactly a stored neighbour's (no noise here)
+    np.testing.assert_array_equal(scaled, memory.get(chosen)["action"])
+    assert (chosen[:, None] == keys).any(axis=1).all()
+    # drawn with frequency exp(q / T) / sum: compare with the softmax of the neighbours' q
+    q = memory.get(keys[0])["q"].astype(np.float64)
+    expected = np.exp(q - q.max()) / np.exp(q - q.max()).sum()
+    frequency = (chosen[:, None] == keys[0][None, :]).mean(axis=0)
+    np.testing.assert_allclose(frequency, expected, atol=0.03)
+    # deterministic predict and the default choose keep the argmax of eq. (9)
+    _, best, _, _ = policy.choose(obs[:1])
+    assert memory.get(best)["q"][0] == q.max()
+    deterministic, _ = model.predict(obs[:5], deterministic=True)
+    np.testing.assert_array_equal(policy.scale_action(deterministic), np.repeat(memory.get(best)["action"], 5, axis=0))
+    # a very low temperature is the argmax again; a very high one nearly uniform
+    policy.softmax_temperature = 1e-6
+    assert (policy.choose(obs[:200], explore=True)[1] == best[0]).all()
+    policy.softmax_temperature = 1e6
+    frequency = (policy.choose(obs, explore=True)[1][:, None] == keys[0][None, :]).mean(axis=0)
+    np.testing.assert_allclose(frequency, 1 / keys.shape[1], atol=0.03)
+    # saved and restored with the model, and used by learn() while collecting
+    model.save(tmp_path / "m.zip")
+    loaded = ANQ.load(tmp_path / "m.zip")
+    assert loaded.softmax_temperature == 1.0 and loaded.policy.softmax_temperature == 1.0
+
+
+def test_softmax_exploration_is_used_while_collecting(monkeypatch):
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, softmax_temperature=2.0, **SMALL)
+    calls = []
+    original = model.policy.choose
+    monkeypatch.setattr(model.policy, "choose", lambda obs, explore=False: calls.append(explore) or original(obs, explore))
+    model.learn(700)  # random actions until the first phase at 500, then the policy's exploring choice
+    assert len(calls) == 200 and all(calls)
 
 
 def _episode_rows(memory, key):

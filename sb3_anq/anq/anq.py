@@ -100,6 +100,12 @@ class ANQ(OffPolicyAlgorithm):
         the policy can choose them before the next phase (MFEC/NEC-style episodic writes). The next
         phase re-evaluates them like every row. With several envs, rows enter the index in key
         order: those after the first row of an episode still running wait for its end. Not in the paper.
+    :param softmax_temperature: None (paper: act on the neighbour with the highest q, eq. 9) or a
+        temperature in q units: while exploring (collecting in ``learn()``, or ``predict`` with
+        ``deterministic=False``) the neighbour is drawn with probability proportional to
+        ``exp(q / softmax_temperature)`` (Boltzmann exploration over the stored actions, as in CEC
+        and MEMEC), then the Gaussian noise is added as usual. Deterministic actions, evaluation and
+        explanations keep the argmax. Not in the paper.
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (paper: not stated; FAISS's default is 40). 16
@@ -153,6 +159,7 @@ class ANQ(OffPolicyAlgorithm):
         unknown_value: str = "ignore",
         noise_std_final: float | None = None,
         online_writes: bool = False,
+        softmax_temperature: float | None = None,
         hnsw_m: int = 16,
         ef_search: int = 10,
         ef_construction: int = 16,
@@ -205,6 +212,7 @@ class ANQ(OffPolicyAlgorithm):
         self.unknown_value = unknown_value
         self.noise_std_final = noise_std_final
         self.online_writes = bool(online_writes)
+        self.softmax_temperature = softmax_temperature
         self._own_noise = action_noise is None  # ANQ builds its NormalActionNoise(noise_mean, noise_std)
         self.hnsw_m = hnsw_m
         self.ef_search = ef_search
@@ -255,6 +263,10 @@ class ANQ(OffPolicyAlgorithm):
         need(
             self.noise_std_final is None or float(self.noise_std_final) >= 0.0,
             f"noise_std_final must be None (constant noise) or >= 0, got {self.noise_std_final}.",
+        )
+        need(
+            self.softmax_temperature is None or float(self.softmax_temperature) > 0.0,
+            f"softmax_temperature must be None (the argmax of eq. 9) or > 0 (in q units), got {self.softmax_temperature}.",
         )
         need(int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}.")
         freq = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else self.train_freq
@@ -318,6 +330,7 @@ class ANQ(OffPolicyAlgorithm):
     def _attach_memory(self) -> None:
         self.policy.memory = self.replay_buffer
         self.policy.n_neighbors = int(self.n_neighbors)
+        self.policy.softmax_temperature = None if self.softmax_temperature is None else float(self.softmax_temperature)
         self.policy.action_noise = self.action_noise
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
@@ -342,7 +355,7 @@ class ANQ(OffPolicyAlgorithm):
             scaled = self.policy.scale_action(unscaled)
         else:
             assert self._last_obs is not None, "self._last_obs was not set"
-            scaled, _, _, _ = self.policy.choose(self._last_obs)  # type: ignore[arg-type]
+            scaled, _, _, _ = self.policy.choose(self._last_obs, explore=True)  # type: ignore[arg-type]
             if action_noise is not None:  # eq. (10): added once, here
                 scaled = scaled + action_noise()
                 np.minimum(scaled, 1.0, out=scaled)  # np.clip, in fewer microseconds

@@ -263,6 +263,7 @@ class ANQPolicy(BasePolicy):
         # Set by the algorithm: the memory searched, how many neighbours, the exploration noise.
         self.memory = None
         self.n_neighbors = 10
+        self.softmax_temperature: float | None = None
         self.action_noise = None
         self._numpy_forward: Any = None  # the encoder's numpy forward while it can run in numpy (else False)
         self._set_action_bounds()
@@ -325,11 +326,14 @@ class ANQPolicy(BasePolicy):
             raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
         return self.memory.search(self.embed(observations), self.n_neighbors, normalized=True)
 
-    def choose(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def choose(self, observations: np.ndarray, explore: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
         The deterministic choice, eq. (8)-(9): among the neighbours, the row with the highest q.
         Before any index exists (nothing learnt yet) the action is uniform random.
 
+        :param explore: with ``softmax_temperature`` set, draw the neighbour with probability
+            proportional to ``exp(q / softmax_temperature)`` instead of taking the argmax (the
+            exploring choice; still a stored row's action). Without it, ``explore`` changes nothing.
         :return: ``(scaled_actions (n, action_dim), chosen_keys (n,), neighbour_keys (n, k),
             similarities (n, k))``; chosen key ``-1`` where the action was random
         """
@@ -338,6 +342,8 @@ class ANQPolicy(BasePolicy):
         keys, sims = self.neighbors(observations)
         capacity = memory.capacity
         n = len(keys)
+        if explore and self.softmax_temperature is not None:
+            return self._draw(keys, sims)
         if n == 1 and min(keys[0].tolist()) >= 0:  # one env step, every neighbour found: kept lean
             chosen = keys[:, memory.q_values[keys[0] % capacity].argmax()]  # eq. (9), first on ties
             return memory.actions[chosen % capacity], chosen, keys, sims
@@ -359,6 +365,26 @@ class ANQPolicy(BasePolicy):
             actions[~rows_with] = self.scale_action(random)
         return actions, chosen, keys, sims
 
+    def _draw(self, keys: np.ndarray, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``choose``'s exploring variant: a neighbour drawn by a softmax over its q (Boltzmann, as in CEC and MEMEC)."""
+        assert self.memory is not None and self.softmax_temperature is not None
+        memory, capacity, n = self.memory, self.memory.capacity, len(keys)
+        found = keys >= 0
+        q = np.where(found, memory.q_values[np.where(found, keys, 0) % capacity], -np.inf).astype(np.float64)
+        rows_with = found.any(axis=1)
+        top = np.where(rows_with, q.max(axis=1, initial=-np.inf), 0.0)
+        weights = np.exp((q - top[:, None]) / self.softmax_temperature)  # 0 for a missing neighbour
+        cumulative = np.cumsum(weights, axis=1)
+        u = np.random.random(n) * cumulative[:, -1]
+        drawn = np.minimum((cumulative <= u[:, None]).sum(axis=1), keys.shape[1] - 1)
+        chosen = np.where(rows_with, keys[np.arange(n), drawn], -1)
+        actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
+        actions[rows_with] = memory.actions[chosen[rows_with] % capacity]
+        if not rows_with.all():
+            random = np.array([self.action_space.sample() for _ in range(int((~rows_with).sum()))])
+            actions[~rows_with] = self.scale_action(random)
+        return actions, chosen, keys, sims
+
     def _noise(self, n: int) -> np.ndarray:
         assert self.action_noise is not None
         sample = np.asarray(self.action_noise(), dtype=np.float32)
@@ -370,7 +396,7 @@ class ANQPolicy(BasePolicy):
 
     def scaled_action(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
         """Action in [-1, 1]: the chosen neighbour's, plus the exploration noise once (eq. 10) if not deterministic."""
-        actions, _, _, _ = self.choose(observations)
+        actions, _, _, _ = self.choose(observations, explore=not deterministic)
         if not deterministic and self.action_noise is not None:
             actions = np.clip(actions + self._noise(len(actions)), -1.0, 1.0)
         return actions
@@ -384,8 +410,9 @@ class ANQPolicy(BasePolicy):
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """
         SB3's ``predict``: the action in the env's bounds. ``deterministic=True`` returns exactly the
-        stored action of the best neighbour; otherwise the exploration noise is added once and the
-        result clipped to the bounds.
+        stored action of the best neighbour; otherwise (the exploring policy) the neighbour is drawn by
+        the softmax when ``softmax_temperature`` is set, and the exploration noise is added once and
+        the result clipped to the bounds.
         """
         obs, vectorized = self.check_observation(observation)
         actions = self.unscale_action(self.scaled_action(obs, deterministic))
