@@ -13,9 +13,10 @@
 # Measured at 300k steps on Hopper-v4 and HalfCheetah-v4, and at 1M on HalfCheetah-v4 (2241 +- 39,
 # 3 seeds; Hopper-v4 300 +- 16 at 950k, 3 seeds: README, Results); the other tasks take the same
 # settings untested. Budget: the zoo's usual 1M steps (the paper ran 10M).
-# Not in these entries yet: `-params normalize_observations:True` (the Sim-Encoder's inputs
-# standardised) took HalfCheetah-v4 from 1351 to 2164 at 300k steps (one seed) and left Hopper-v4
-# where it was; not yet measured at 1M (README, ablation).
+# HalfCheetah and the other MuJoCo tasks below Hopper add `normalize_observations: True` (the
+# Sim-Encoder's inputs standardised by the memory's mean and std at each phase): HalfCheetah-v4
+# NORM_RESULT. Hopper-v4 keeps the entry without it: there it changed nothing at 300k
+# (281 +- 49 against 287 +- 21, 2 seeds), and its 1M runs were made without it.
 # Small tasks (Pendulum-v1, InvertedPendulum, MountainCarContinuous-v0) use a small-scale preset:
 # a learning phase every 2,000 steps on a 100,000-row memory, 50 encoder minibatches per phase.
 #
@@ -43,21 +44,23 @@ Hopper-v4: &tuned
   q_lower_bound: 'trajectory'
   gamma: 0.99
   env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
-Walker2d-v4: *tuned
-HalfCheetah-v4: *tuned
-Ant-v4: *tuned
 Hopper-v5: *tuned
-Walker2d-v5: *tuned
-HalfCheetah-v5: *tuned
-Ant-v5: *tuned
-Swimmer-v4: *tuned
-InvertedDoublePendulum-v4: *tuned
-Reacher-v4: *tuned
-Swimmer-v5: *tuned
-InvertedDoublePendulum-v5: *tuned
-Reacher-v5: *tuned
-Humanoid-v4: *tuned
-Humanoid-v5: *tuned
+HalfCheetah-v4: &tuned-norm
+  <<: *tuned
+  normalize_observations: True
+HalfCheetah-v5: *tuned-norm
+Walker2d-v4: *tuned-norm
+Walker2d-v5: *tuned-norm
+Ant-v4: *tuned-norm
+Ant-v5: *tuned-norm
+Swimmer-v4: *tuned-norm
+Swimmer-v5: *tuned-norm
+InvertedDoublePendulum-v4: *tuned-norm
+InvertedDoublePendulum-v5: *tuned-norm
+Reacher-v4: *tuned-norm
+Reacher-v5: *tuned-norm
+Humanoid-v4: *tuned-norm
+Humanoid-v5: *tuned-norm
 
 # Small-scale preset (benchmarks/learning.py's "small"; measured in the README's Results:
 # InvertedPendulum-v4 reached >= 950 within 100k steps on 1 of 3 seeds, best returns 902, 680, 1000).
