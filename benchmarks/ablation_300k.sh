@@ -38,6 +38,10 @@
 #   combo-soft5   combo with Boltzmann exploration: while collecting, the neighbour is drawn by a
 #            softmax over q with temperature 5 (softmax_temperature 5; Hopper's ten neighbours span
 #            about 24 in q) instead of the argmax, then the noise as usual; evaluation keeps the argmax
+#   combo-idw     combo with distance-weighted averaging in eq. (6): each neighbour of s_t+1 weighs
+#            1 / (d**2 + 0.01), NEC's kernel on the unit-norm embeddings (neighbor_weighting
+#            "inverse_distance", kernel_delta 0.01), instead of the plain mean
+#   combo-norm-idw  combo-norm with that weighting (the HalfCheetah entry of anq.yml plus it)
 #   small    (InvertedPendulum) the small-task preset of hyperparams/anq.yml: a phase every 2k steps,
 #            memory 100k, 50 minibatches; small-traj / small-faiss40 / small-online / small-decay add
 #            one lever to it
@@ -46,7 +50,7 @@
 set -euo pipefail
 PY=${PYTHON:-python}
 SEEDS=${SEEDS:-"0 1 2"}
-LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3 combo-r80 combo-opt80 combo-soft5"}
+LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3 combo-r80 combo-opt80 combo-soft5 combo-idw combo-norm-idw"}
 IP=${IP-"paper online small small-traj small-faiss40 small-online small-decay"}
 LOCO_ENVS=${LOCO_ENVS:-"Hopper-v4 HalfCheetah-v4"}
 common=(--n-timesteps 300000 --conf anq=paper --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
@@ -74,6 +78,8 @@ settings() {  # the -params of one column
         combo-r80) echo "$combo min_similarity:0.8" ;;
         combo-opt80) echo "$combo min_similarity:0.8 unknown_value:'max'" ;;
         combo-soft5) echo "$combo softmax_temperature:5.0" ;;
+        combo-idw) echo "$combo neighbor_weighting:'inverse_distance' kernel_delta:0.01" ;;
+        combo-norm-idw) echo "$combo normalize_observations:True neighbor_weighting:'inverse_distance' kernel_delta:0.01" ;;
         small) echo "$small" ;;
         small-traj) echo "$small $traj" ;;
         small-faiss40) echo "$small $faiss40" ;;

@@ -181,6 +181,9 @@ def test_rejects_image_observations():
         (dict(min_similarity=0.5, unknown_value="zero"), "unknown_value"),
         (dict(unknown_value="max"), "needs min_similarity"),
         (dict(softmax_temperature=0.0), "softmax_temperature"),
+        (dict(neighbor_weighting="gaussian"), "neighbor_weighting"),
+        (dict(neighbor_weighting="inverse_distance", q_aggregation="max"), "q_aggregation='mean'"),
+        (dict(neighbor_weighting="inverse_distance", kernel_delta=0.0), "kernel_delta"),
         (dict(softmax_temperature=-1.0), "softmax_temperature"),
         (dict(noise_std_final=0.0, action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), np.ones(1))),
          "noise_std_final"),
@@ -257,6 +260,35 @@ def test_radius_cut_off_in_a_run():
     assert q_opt.mean() > q_ignore.mean()  # unknown neighbours at the highest q, not left out
     gamma, tol = optimistic.gamma, optimistic.q_tolerance
     assert (q_opt <= rewards + gamma * q_opt.max() + 2 * tol / (1 - gamma)).all()  # v never above max q
+
+
+def test_distance_weighted_policy_evaluation_in_a_run(tmp_path):
+    def run(**kwargs):
+        model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL, **kwargs)
+        model.learn(1_000)
+        memory = model.memory
+        return model, memory.q_values[memory.live_keys() % memory.capacity].copy()
+
+    base, q_base = run()
+    # a huge delta makes every weight about 1 / delta: the plain mean of eq. (6)
+    _, q_flat = run(neighbor_weighting="inverse_distance", kernel_delta=1e9)
+    np.testing.assert_allclose(q_flat, q_base, rtol=1e-4, atol=1e-3)
+    model, q_idw = run(neighbor_weighting="inverse_distance", kernel_delta=1e-4)
+    assert not np.allclose(q_idw, q_base, atol=1e-2)
+    # every row's q is r + gamma * the kernel-weighted mean of its s_t+1's neighbours' q in memory
+    memory = model.memory
+    keys = memory.live_keys()
+    slots = keys % memory.capacity
+    embeddings = model.policy.embed(memory.next_observations[slots])
+    nb_keys, nb_sims = memory.search(embeddings, model.n_neighbors, normalized=True)
+    w = np.where(nb_keys >= 0, 1.0 / (2.0 - 2.0 * nb_sims + 1e-4), 0.0)
+    v = (memory.q_values[np.maximum(nb_keys, 0) % memory.capacity] * w).sum(axis=1) / w.sum(axis=1)
+    target = memory.rewards[slots] + model.gamma * np.where(memory.terminated[slots], 0.0, v)
+    close = np.isclose(memory.q_values[slots], target, atol=0.05 * np.abs(target).max())
+    assert close.mean() > 0.9  # not all: the phase searched from the successor's node (approximate)
+    model.save(tmp_path / "m.zip")
+    loaded = ANQ.load(tmp_path / "m.zip")
+    assert loaded.neighbor_weighting == "inverse_distance" and loaded.kernel_delta == 1e-4
 
 
 def test_softmax_exploration_draws_stored_actions_by_q(tmp_path):

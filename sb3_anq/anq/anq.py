@@ -25,7 +25,16 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.policies import ANQPolicy, check_observation_space, contrastive_loss
 from sb3_anq.common.memory import ANQMemory, NonFiniteError, sorted_positions
-from sb3_anq.common.q_iteration import AGGREGATIONS, LOWER_BOUNDS, UNKNOWN_VALUES, discounted_returns, episode_returns, iterate_q
+from sb3_anq.common.q_iteration import (
+    AGGREGATIONS,
+    LOWER_BOUNDS,
+    NEIGHBOR_WEIGHTINGS,
+    UNKNOWN_VALUES,
+    discounted_returns,
+    episode_returns,
+    inverse_distance_weights,
+    iterate_q,
+)
 from sb3_anq.explain.sim_state import SimStateReader
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
@@ -91,6 +100,15 @@ class ANQ(OffPolicyAlgorithm):
         next state with no known neighbour is worth 0) or ``"max"`` (optimism in the face of the
         unknown, C-PACE-style: the highest q in memory, recomputed every sweep, so that actions
         leading where the memory is sparse look good until that region is visited). Not in the paper.
+    :param neighbor_weighting: how the neighbours of s_t+1 weigh in the mean of eq. (6):
+        ``"uniform"`` (paper: the plain mean) or ``"inverse_distance"`` (NEC's kernel
+        ``1 / (d**2 + kernel_delta)``, d the Euclidean distance between the unit-norm embeddings,
+        ``d**2 = 2 - 2 cos``: closer neighbours count more). Needs ``q_aggregation="mean"``; combines
+        with ``min_similarity`` (unknown neighbours are left out or valued first). Not in the paper.
+    :param kernel_delta: the kernel's ``delta`` (> 0) for ``neighbor_weighting="inverse_distance"``:
+        an exact duplicate of s_t+1 (its own successor row, usually) weighs ``1 / kernel_delta``, so a
+        small delta makes v(s_t+1) follow the row's own trajectory; NEC uses 1e-3 on unnormalised
+        embeddings. Default 0.01.
     :param noise_std_final: None (paper: constant noise) or the ``noise_std`` reached at the end of
         the ``learn()`` budget, decayed linearly and stepped at each learning phase. Not in the paper.
     :param online_writes: False (paper: rows become searchable at the next learning phase) or True:
@@ -157,6 +175,8 @@ class ANQ(OffPolicyAlgorithm):
         q_lower_bound: str = "none",
         min_similarity: float | None = None,
         unknown_value: str = "ignore",
+        neighbor_weighting: str = "uniform",
+        kernel_delta: float = 0.01,
         noise_std_final: float | None = None,
         online_writes: bool = False,
         softmax_temperature: float | None = None,
@@ -210,6 +230,8 @@ class ANQ(OffPolicyAlgorithm):
         self.q_lower_bound = q_lower_bound
         self.min_similarity = min_similarity
         self.unknown_value = unknown_value
+        self.neighbor_weighting = neighbor_weighting
+        self.kernel_delta = kernel_delta
         self.noise_std_final = noise_std_final
         self.online_writes = bool(online_writes)
         self.softmax_temperature = softmax_temperature
@@ -260,6 +282,15 @@ class ANQ(OffPolicyAlgorithm):
             self.unknown_value == "ignore" or self.min_similarity is not None,
             f"unknown_value={self.unknown_value!r} needs min_similarity (which neighbours are unknown).",
         )
+        need(
+            self.neighbor_weighting in NEIGHBOR_WEIGHTINGS,
+            f"neighbor_weighting must be one of {NEIGHBOR_WEIGHTINGS}, got {self.neighbor_weighting!r}.",
+        )
+        need(
+            self.neighbor_weighting == "uniform" or self.q_aggregation == "mean",
+            f"neighbor_weighting={self.neighbor_weighting!r} weighs a mean: it needs q_aggregation='mean', got {self.q_aggregation!r}.",
+        )
+        need(float(self.kernel_delta) > 0.0, f"kernel_delta must be > 0, got {self.kernel_delta}.")
         need(
             self.noise_std_final is None or float(self.noise_std_final) >= 0.0,
             f"noise_std_final must be None (constant noise) or >= 0, got {self.noise_std_final}.",
@@ -591,6 +622,9 @@ class ANQ(OffPolicyAlgorithm):
                 neighbor_rows[unknown] = -1
             else:
                 optimistic = unknown
+        weights = None
+        if self.neighbor_weighting == "inverse_distance":  # NEC's kernel; left-out neighbours are -1 rows
+            weights = inverse_distance_weights(neighbor_sims, float(self.kernel_delta))
         timings["search"] = time.perf_counter() - tic
 
         # 4. Policy evaluation in memory, eq. (6)-(7), iterated to convergence; then UPDATE.
@@ -614,6 +648,7 @@ class ANQ(OffPolicyAlgorithm):
             aggregation=self.q_aggregation,
             successors=successors if trajectory else None,
             optimistic=optimistic,
+            weights=weights,
         )
         memory.update(keys, result.q_values)
         self._evaluated_next_key = memory.next_key

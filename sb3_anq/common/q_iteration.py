@@ -9,6 +9,7 @@ import numpy as np
 AGGREGATIONS = ("mean", "max", "min")
 LOWER_BOUNDS = ("none", "trajectory")
 UNKNOWN_VALUES = ("ignore", "max")  # what a neighbour beyond min_similarity is worth
+NEIGHBOR_WEIGHTINGS = ("uniform", "inverse_distance")  # how the neighbours weigh in the mean of eq. (6)
 
 
 class QIterationResult(NamedTuple):
@@ -29,6 +30,7 @@ def iterate_q(
     aggregation: str = "mean",
     successors: np.ndarray | None = None,
     optimistic: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
 ) -> QIterationResult:
     """
     Iterate eq. (6)-(7) over all rows at once until the largest change is below ``tolerance``:
@@ -54,6 +56,11 @@ def iterate_q(
     :param optimistic: ``(n, k)`` bool, True for neighbours that count as unknown and are valued
         optimistically (C-PACE-style): each sweep they take the highest q in memory instead of
         their own. Still a gamma-contraction (the max is 1-Lipschitz). None: none.
+    :param weights: ``(n, k)`` non-negative weight of each neighbour in the mean (``"mean"`` only):
+        ``v = sum_i w_i q_i / sum_i w_i`` over the present neighbours (distance-weighted averaging,
+        NEC-style; see ``inverse_distance_weights``). A row whose present neighbours all weigh 0
+        gets v = 0, like a row with none. Still a gamma-contraction (a convex combination). None:
+        the plain mean of eq. (6).
     """
     if aggregation not in AGGREGATIONS:
         raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}.")
@@ -68,6 +75,18 @@ def iterate_q(
     n_valid = valid.sum(axis=1)
     has_neighbor = n_valid > 0
     inverse_count = (1.0 / np.maximum(n_valid, 1)).astype(np.float32)
+    if weights is not None:
+        if aggregation != "mean":
+            raise ValueError(f"weights need aggregation='mean', got {aggregation!r}.")
+        weights = np.asarray(weights, dtype=np.float64)
+        if weights.shape != neighbor_rows.shape:
+            raise ValueError(f"weights must have the shape of neighbor_rows {neighbor_rows.shape}, got {weights.shape}.")
+        weights = np.where(valid, weights, 0.0)
+        if not np.isfinite(weights).all() or (weights < 0).any():
+            raise ValueError("weights must be finite and >= 0 where a neighbour is present.")
+        total = weights.sum(axis=1, keepdims=True)
+        # normalised once: each sweep is then one multiply-add per neighbour, like the plain mean
+        weights = np.divide(weights, total, out=np.zeros_like(weights), where=total > 0).astype(np.float32)
     reduce, identity = {"max": (np.max, -np.inf), "min": (np.min, np.inf)}.get(aggregation, (None, None))
     q = np.asarray(q_init, dtype=np.float32).copy()
     # Flat positions of the optimistic neighbours, found once: each sweep writes only those few
@@ -84,7 +103,9 @@ def iterate_q(
         neighbor_q = q[gather]
         if optimistic_at is not None:
             neighbor_q.reshape(-1)[optimistic_at] = q.max()  # q[gather] is a fresh contiguous array: a view
-        if aggregation == "mean":
+        if weights is not None:
+            v = np.einsum("ij,ij->i", neighbor_q, weights)  # missing neighbours weigh 0
+        elif aggregation == "mean":
             if not all_valid:
                 neighbor_q[~valid] = 0.0
             v = neighbor_q.sum(axis=1) * inverse_count  # eq. (6)
@@ -102,6 +123,18 @@ def iterate_q(
         if max_change < tolerance:
             break
     return QIterationResult(q, n_iterations, max_change, bool(max_change < tolerance))
+
+
+def inverse_distance_weights(similarities: np.ndarray, delta: float) -> np.ndarray:
+    """
+    NEC's kernel ``w = 1 / (d**2 + delta)`` on unit-norm embeddings, where the squared Euclidean
+    distance is ``d**2 = 2 - 2 * cosine``: the closer neighbour weighs more, an exact duplicate
+    ``1 / delta``. ``similarities`` of missing neighbours (-inf) give weight 0.
+    """
+    sims = np.asarray(similarities, dtype=np.float64)
+    present = np.isfinite(sims)
+    squared = np.maximum(2.0 - 2.0 * np.where(present, sims, 0.0), 0.0)
+    return np.where(present, 1.0 / (squared + float(delta)), 0.0)
 
 
 def trajectory_terms(successors: np.ndarray, rewards: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
