@@ -10,12 +10,13 @@
 #   train_freq 10000 (the paper: 40000): four times as many learning phases;
 #   q_lower_bound "trajectory": q is at least the return along the row's own stored trajectory;
 #   noise_std_final 0.0: the exploration noise (0.1) decays linearly to 0 over n_timesteps.
-# Measured at 300k steps on Hopper-v4 and HalfCheetah-v4, and at 1M on HalfCheetah-v4 (2241 +- 39,
-# 3 seeds; Hopper-v4 300 +- 16 at 950k, 3 seeds: README, Results); the other tasks take the same
-# settings untested. Budget: the zoo's usual 1M steps (the paper ran 10M).
+# Measured at 300k steps on Hopper-v4 and HalfCheetah-v4, and at 1M on HalfCheetah-v4 (2241 +- 39
+# without the normalisation below, 3 seeds; Hopper-v4 300 +- 16 at 950k, 3 seeds: README, Results);
+# the other tasks take the same settings untested. Budget: the zoo's usual 1M steps (the paper ran 10M).
 # HalfCheetah and the other MuJoCo tasks below Hopper add `normalize_observations: True` (the
 # Sim-Encoder's inputs standardised by the memory's mean and std at each phase): HalfCheetah-v4
-# NORM_RESULT. Hopper-v4 keeps the entry without it: there it changed nothing at 300k
+# at 1M 2388 +- 20 with it against 2241 +- 39 without (3 seeds each; 1454 +- 136 against
+# 1350 +- 119 at 300k). Hopper-v4 keeps the entry without it: there it changed nothing at 300k
 # (281 +- 49 against 287 +- 21, 2 seeds), and its 1M runs were made without it.
 # Small tasks (Pendulum-v1, InvertedPendulum, MountainCarContinuous-v0) use a small-scale preset:
 # a learning phase every 2,000 steps on a 100,000-row memory, 50 encoder minibatches per phase.
