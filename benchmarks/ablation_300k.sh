@@ -42,6 +42,8 @@
 #            1 / (d**2 + 0.01), NEC's kernel on the unit-norm embeddings (neighbor_weighting
 #            "inverse_distance", kernel_delta 0.01), instead of the plain mean
 #   combo-norm-idw  combo-norm with that weighting (the HalfCheetah entry of anq.yml plus it)
+#   combo-idw-d01, combo-norm-idw-d01  the same with kernel_delta 0.1: the exact duplicate weighs 10,
+#            a neighbour at cosine 0.9 about 3.3, at 0.8 about 2 (closer to the plain mean)
 #   small    (InvertedPendulum) the small-task preset of hyperparams/anq.yml: a phase every 2k steps,
 #            memory 100k, 50 minibatches; small-traj / small-faiss40 / small-online / small-decay add
 #            one lever to it
@@ -50,7 +52,7 @@
 set -euo pipefail
 PY=${PYTHON:-python}
 SEEDS=${SEEDS:-"0 1 2"}
-LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3 combo-r80 combo-opt80 combo-soft5 combo-idw combo-norm-idw"}
+LOCO=${LOCO-"paper tf10k traj decay online faiss40 combo tf10k-online combo-g999 combo-min combo-norm combo-noise3 combo-r80 combo-opt80 combo-soft5 combo-idw combo-norm-idw combo-idw-d01 combo-norm-idw-d01"}
 IP=${IP-"paper online small small-traj small-faiss40 small-online small-decay"}
 LOCO_ENVS=${LOCO_ENVS:-"Hopper-v4 HalfCheetah-v4"}
 common=(--n-timesteps 300000 --conf anq=paper --runs "${RUNS:-logs/ablation}" --out "${OUT:-results/ablation}")
@@ -79,6 +81,8 @@ settings() {  # the -params of one column
         combo-opt80) echo "$combo min_similarity:0.8 unknown_value:'max'" ;;
         combo-soft5) echo "$combo softmax_temperature:5.0" ;;
         combo-idw) echo "$combo neighbor_weighting:'inverse_distance' kernel_delta:0.01" ;;
+        combo-idw-d01) echo "$combo neighbor_weighting:'inverse_distance' kernel_delta:0.1" ;;
+        combo-norm-idw-d01) echo "$combo normalize_observations:True neighbor_weighting:'inverse_distance' kernel_delta:0.1" ;;
         combo-norm-idw) echo "$combo normalize_observations:True neighbor_weighting:'inverse_distance' kernel_delta:0.01" ;;
         small) echo "$small" ;;
         small-traj) echo "$small $traj" ;;
