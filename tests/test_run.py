@@ -236,14 +236,17 @@ def test_trajectory_bound_and_noise_decay_in_a_run(tmp_path):
     assert np.allclose(loaded.action_noise._sigma, 0.0, atol=1e-6)
 
 
-def test_radius_cut_off_in_a_run():
-    def run(**kwargs):
-        model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL, **kwargs)
-        model.learn(1_000)
-        memory = model.memory
-        slots = memory.live_keys() % memory.capacity
-        return model, memory.q_values[slots].copy(), memory.rewards[slots]
+def _pendulum_q_after_1000_steps(**kwargs):
+    """A small Pendulum run with these settings: the model, every stored row's q, and its reward."""
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL, **kwargs)
+    model.learn(1_000)
+    memory = model.memory
+    slots = memory.live_keys() % memory.capacity
+    return model, memory.q_values[slots].copy(), memory.rewards[slots]
 
+
+def test_radius_cut_off_in_a_run():
+    run = _pendulum_q_after_1000_steps
     base, q_base, _ = run()
     assert base.min_similarity is None and "train/unknown_neighbors" not in base.logger.name_to_value
     # a cut-off every neighbour passes changes nothing
@@ -263,17 +266,12 @@ def test_radius_cut_off_in_a_run():
 
 
 def test_distance_weighted_policy_evaluation_in_a_run(tmp_path):
-    def run(**kwargs):
-        model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL, **kwargs)
-        model.learn(1_000)
-        memory = model.memory
-        return model, memory.q_values[memory.live_keys() % memory.capacity].copy()
-
-    base, q_base = run()
+    run = _pendulum_q_after_1000_steps
+    base, q_base, _ = run()
     # a huge delta makes every weight about 1 / delta: the plain mean of eq. (6)
-    _, q_flat = run(neighbor_weighting="inverse_distance", kernel_delta=1e9)
+    _, q_flat, _ = run(neighbor_weighting="inverse_distance", kernel_delta=1e9)
     np.testing.assert_allclose(q_flat, q_base, rtol=1e-4, atol=1e-3)
-    model, q_idw = run(neighbor_weighting="inverse_distance", kernel_delta=1e-4)
+    model, q_idw, _ = run(neighbor_weighting="inverse_distance", kernel_delta=1e-4)
     assert not np.allclose(q_idw, q_base, atol=1e-2)
     # every row's q is r + gamma * the kernel-weighted mean of its s_t+1's neighbours' q in memory
     memory = model.memory

@@ -328,7 +328,7 @@ class ANQPolicy(BasePolicy):
 
     def choose(self, observations: np.ndarray, explore: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
-        The deterministic choice, eq. (8)-(9): among the neighbours, the row with the highest q.
+        The choice of eq. (8)-(9): among the neighbours, the row with the highest q (or, exploring, a softmax draw).
         Before any index exists (nothing learnt yet) the action is uniform random.
 
         :param explore: with ``softmax_temperature`` set, draw the neighbour with probability
@@ -342,48 +342,36 @@ class ANQPolicy(BasePolicy):
         keys, sims = self.neighbors(observations)
         capacity = memory.capacity
         n = len(keys)
-        if explore and self.softmax_temperature is not None:
-            return self._draw(keys, sims)
-        if n == 1 and min(keys[0].tolist()) >= 0:  # one env step, every neighbour found: kept lean
-            chosen = keys[:, memory.q_values[keys[0] % capacity].argmax()]  # eq. (9), first on ties
-            return memory.actions[chosen % capacity], chosen, keys, sims
+        draw = explore and self.softmax_temperature is not None
+        if not draw:  # the argmax of eq. (9), with fast paths when every neighbour was found
+            if n == 1 and min(keys[0].tolist()) >= 0:  # one env step: kept lean
+                chosen = keys[:, memory.q_values[keys[0] % capacity].argmax()]  # first on ties
+                return memory.actions[chosen % capacity], chosen, keys, sims
+            if (keys >= 0).all():
+                best = np.argmax(memory.q_values[keys % capacity], axis=1)  # first on ties
+                chosen = keys[np.arange(n), best]
+                return memory.actions[chosen % capacity], chosen, keys, sims
         found = keys >= 0
-        if found.all():
-            best = np.argmax(memory.q_values[keys % capacity], axis=1)  # eq. (9), first on ties
-            chosen = keys[np.arange(n), best]
-            return memory.actions[chosen % capacity], chosen, keys, sims
-        chosen = np.full(n, -1, dtype=np.int64)
-        actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
         rows_with = found.any(axis=1)
-        if rows_with.any():
-            q = np.where(found, self.memory.q_values[np.where(found, keys, 0) % capacity], -np.inf)
-            best_keys = keys[np.arange(n), np.argmax(q, axis=1)]
-            chosen[rows_with] = best_keys[rows_with]
-            actions[rows_with] = self.memory.actions[best_keys[rows_with] % capacity]
-        if not rows_with.all():
+        q = np.where(found, memory.q_values[np.where(found, keys, 0) % capacity], -np.inf)  # a missing neighbour never wins
+        picked = keys[np.arange(n), self._softmax_draw(q, rows_with) if draw else np.argmax(q, axis=1)]
+        chosen = np.where(rows_with, picked, -1)
+        actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
+        actions[rows_with] = memory.actions[picked[rows_with] % capacity]
+        if not rows_with.all():  # no neighbour at all (nothing indexed yet): uniform random
             random = np.array([self.action_space.sample() for _ in range(int((~rows_with).sum()))])
             actions[~rows_with] = self.scale_action(random)
         return actions, chosen, keys, sims
 
-    def _draw(self, keys: np.ndarray, sims: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``choose``'s exploring variant: a neighbour drawn by a softmax over its q (Boltzmann, as in CEC and MEMEC)."""
-        assert self.memory is not None and self.softmax_temperature is not None
-        memory, capacity, n = self.memory, self.memory.capacity, len(keys)
-        found = keys >= 0
-        q = np.where(found, memory.q_values[np.where(found, keys, 0) % capacity], -np.inf).astype(np.float64)
-        rows_with = found.any(axis=1)
+    def _softmax_draw(self, q: np.ndarray, rows_with: np.ndarray) -> np.ndarray:
+        """Per row, the index of a neighbour drawn with probability proportional to exp(q / T) (Boltzmann, as in CEC and MEMEC; q = -inf: never)."""
+        assert self.softmax_temperature is not None
+        q = q.astype(np.float64)
         top = np.where(rows_with, q.max(axis=1, initial=-np.inf), 0.0)
         weights = np.exp((q - top[:, None]) / self.softmax_temperature)  # 0 for a missing neighbour
         cumulative = np.cumsum(weights, axis=1)
-        u = np.random.random(n) * cumulative[:, -1]
-        drawn = np.minimum((cumulative <= u[:, None]).sum(axis=1), keys.shape[1] - 1)
-        chosen = np.where(rows_with, keys[np.arange(n), drawn], -1)
-        actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
-        actions[rows_with] = memory.actions[chosen[rows_with] % capacity]
-        if not rows_with.all():
-            random = np.array([self.action_space.sample() for _ in range(int((~rows_with).sum()))])
-            actions[~rows_with] = self.scale_action(random)
-        return actions, chosen, keys, sims
+        u = np.random.random(len(q)) * cumulative[:, -1]
+        return np.minimum((cumulative <= u[:, None]).sum(axis=1), q.shape[1] - 1)
 
     def _noise(self, n: int) -> np.ndarray:
         assert self.action_noise is not None
