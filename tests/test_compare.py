@@ -162,3 +162,22 @@ def test_ablation_table_counts_only_finished_seeds(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| small | 950 ± 50 (best 950; 2 seeds); >= 950 at 20k (1 seeds never) |" in out
     assert "| paper | - |" in out
+
+
+def test_overlay_plots_several_comparisons(tmp_path):
+    from benchmarks import overlay
+
+    for folder, offset in (("a", 0.0), ("b", 100.0)):
+        (tmp_path / folder / "Pendulum-v1").mkdir(parents=True)
+        with open(tmp_path / folder / "Pendulum-v1" / "evaluations.csv", "w") as f:
+            f.write("algo,seed,timestep,train_seconds,mean_return,std_return,n_episodes\n")
+            for seed in (0, 1):
+                f.write(f"anq,{seed},1000,1.0,{-900 + offset},1.0,10\nanq,{seed},2000,2.0,{-500 + offset},1.0,10\n")
+    out = tmp_path / "overlay"
+    overlay.main(["--env", "Pendulum-v1", "--runs", f"first={tmp_path / 'a'}", f"second={tmp_path / 'b'}:anq",
+                  "--out", str(out)])
+    assert (out / "curves_steps.png").stat().st_size > 0 and (out / "curves_wallclock.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="no rows for algo 'sac'"):
+        overlay.main(["--env", "Pendulum-v1", "--runs", f"x={tmp_path / 'a'}:sac", "--out", str(out)])
+    with pytest.raises(SystemExit, match="evaluations.csv"):
+        overlay.main(["--env", "Hopper-v4", "--runs", f"x={tmp_path / 'a'}", "--out", str(out)])
