@@ -1,0 +1,77 @@
+"""
+The structural redesign (issue 16) changes no result: fixed small training runs give bit-identical
+deterministic actions, chosen rows and q values to those recorded before it
+(``tests/data/identity.npz``, written by ``python -m tests.test_identity`` on the code before the
+redesign). Float kernels differ between CPU models (AVX2 against AVX-512 paths in numpy, torch and
+FAISS), so the comparison runs only on the CPU model that recorded the file; elsewhere it is skipped
+and says why. Keep this test while the refactor lands; drop it (and its data) once a later change is
+meant to change results.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import platform
+
+import numpy as np
+import pytest
+
+from sb3_anq import ANQ
+
+DATA = pathlib.Path(__file__).parent / "data" / "identity.npz"
+
+#: Two runs, each with several learning phases: the paper's defaults (scaled down) on Pendulum-v1,
+#: and the tuned Hopper entry's levers (trajectory bound, noise decay, normalised inputs) on Hopper-v4.
+RUNS = {
+    "pendulum": ("Pendulum-v1", 3_000, dict(buffer_size=5_000, train_freq=1_000, gradient_steps=10, batch_size=64)),
+    "hopper": ("Hopper-v4", 3_000, dict(buffer_size=2_500, train_freq=1_000, gradient_steps=10, batch_size=64,
+                                        q_lower_bound="trajectory", noise_std_final=0.0, normalize_observations=True)),
+}
+
+
+def cpu_model() -> str:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def run(name: str) -> dict[str, np.ndarray]:
+    import faiss
+    import torch
+
+    torch.set_num_threads(1)
+    faiss.omp_set_num_threads(1)
+    env_id, steps, kwargs = RUNS[name]
+    model = ANQ("MlpPolicy", env_id, seed=0, policy_kwargs=dict(net_arch=[64, 64, 64], embedding_dim=16), **kwargs)
+    model.learn(steps)
+    memory = model.memory
+    keys = memory.live_keys()
+    rows = memory.get(keys)
+    queries = np.concatenate([rows["observation"][::7], rows["next_observation"][::11]])
+    actions, _ = model.predict(queries, deterministic=True)
+    _, chosen, _, _ = model.policy.choose(queries)
+    return {"keys": keys, "q": rows["q"], "embeddings": rows["embedding"], "actions": actions, "chosen": chosen}
+
+
+@pytest.mark.skipif(not DATA.exists(), reason="no recorded identity data")
+@pytest.mark.parametrize("name", sorted(RUNS))
+def test_redesign_gives_bit_identical_runs(name):
+    recorded = np.load(DATA)
+    if str(recorded["cpu"]) != cpu_model():
+        pytest.skip(f"identity data recorded on {recorded['cpu']}, this CPU is {cpu_model()}: float kernels differ")
+    now = run(name)
+    for field, value in now.items():
+        np.testing.assert_array_equal(value, recorded[f"{name}/{field}"], err_msg=f"{name}: {field} changed")
+
+
+if __name__ == "__main__":
+    out = {"cpu": np.array(cpu_model())}
+    for run_name in RUNS:
+        for field, value in run(run_name).items():
+            out[f"{run_name}/{field}"] = value
+    np.savez_compressed(DATA, **out)
+    print(f"wrote {DATA}: {sorted(out)}")
