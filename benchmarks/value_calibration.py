@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sb3_anq.common.memory import ANQMemory
+from sb3_anq.common.buffers import ANQMemory
 from sb3_anq.common.q_iteration import episode_returns
 
 

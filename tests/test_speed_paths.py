@@ -8,7 +8,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_anq import ANQ
 from sb3_anq.anq.policies import NUMPY_MAX_BATCH, SimEncoder
-from sb3_anq.common.memory import ANQMemory
+from sb3_anq.common.buffers import ANQMemory
 
 SMALL = dict(buffer_size=5_000, train_freq=500, gradient_steps=5, batch_size=64,
              policy_kwargs=dict(net_arch=[32, 32, 32], embedding_dim=16))

@@ -16,7 +16,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
-from sb3_anq.common.memory import ANQMemory
+from sb3_anq.common.memory import KeyValueMemory
 
 
 #: Batches up to this size are embedded with the numpy forward on the CPU, larger ones with torch.
@@ -193,8 +193,20 @@ def contrastive_loss(z_t: th.Tensor, z_next: th.Tensor, temperature: float) -> t
     return F.cross_entropy(logits, targets)
 
 
-def check_observation_space(observation_space: spaces.Space) -> None:
-    """Raise a ``ValueError`` naming the space if the Sim-Encoder cannot take it."""
+def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
+    """Raise a ``ValueError`` that names the space ANQ cannot take, and what to do instead."""
+    if not isinstance(action_space, spaces.Box):
+        raise ValueError(
+            f"ANQ acts in continuous action spaces only: it needs a gymnasium.spaces.Box action space, got "
+            f"{action_space}. For Discrete, MultiDiscrete or MultiBinary actions use an algorithm made for them "
+            "(e.g. DQN or PPO); combine a Dict or Tuple of continuous actions into one Box with an "
+            "action wrapper around the env."
+        )
+    if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
+        raise ValueError(
+            f"ANQ stores actions scaled to [-1, 1] and needs finite action bounds, got {action_space}. "
+            "Give the env's action space finite bounds (e.g. gymnasium.wrappers.RescaleAction)."
+        )
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(
             f"ANQ's Sim-Encoder takes a flat Box observation space, got {observation_space}. "
@@ -224,7 +236,7 @@ class ANQPolicy(BasePolicy):
     :param optimizer_kwargs: extra optimiser arguments
     """
 
-    memory: ANQMemory | None
+    memory: KeyValueMemory | None
     action_noise: ActionNoise | None
 
     def __init__(
@@ -239,9 +251,7 @@ class ANQPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ):
-        check_observation_space(observation_space)
-        if not isinstance(action_space, spaces.Box):
-            raise ValueError(f"ANQ needs a Box (continuous) action space, got {action_space}.")
+        check_spaces(observation_space, action_space)
         if int(embedding_dim) < 1:
             raise ValueError(f"embedding_dim must be at least 1, got {embedding_dim}.")
         if temperature <= 0:
@@ -263,7 +273,6 @@ class ANQPolicy(BasePolicy):
         # Set by the algorithm: the memory searched, how many neighbours, the exploration noise.
         self.memory = None
         self.n_neighbors = 10
-        self.softmax_temperature: float | None = None
         self.action_noise = None
         self._numpy_forward: Any = None  # the encoder's numpy forward while it can run in numpy (else False)
         self._set_action_bounds()
@@ -326,67 +335,53 @@ class ANQPolicy(BasePolicy):
             raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
         return self.memory.search(self.embed(observations), self.n_neighbors, normalized=True)
 
-    def choose(self, observations: np.ndarray, explore: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def choose(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
-        The choice of eq. (8)-(9): among the neighbours, the row with the highest q (or, exploring, a softmax draw).
-        Before any index exists (nothing learnt yet) the action is uniform random.
+        The choice of eq. (8)-(9): among the neighbours, the row with the highest q (the first on
+        ties). Before any index exists (nothing learnt yet) the action is uniform random.
 
-        :param explore: with ``softmax_temperature`` set, draw the neighbour with probability
-            proportional to ``exp(q / softmax_temperature)`` instead of taking the argmax (the
-            exploring choice; still a stored row's action). Without it, ``explore`` changes nothing.
         :return: ``(scaled_actions (n, action_dim), chosen_keys (n,), neighbour_keys (n, k),
             similarities (n, k))``; chosen key ``-1`` where the action was random
         """
         assert self.memory is not None
         memory = self.memory
         keys, sims = self.neighbors(observations)
-        capacity = memory.capacity
         n = len(keys)
-        draw = explore and self.softmax_temperature is not None
-        if not draw:  # the argmax of eq. (9), with fast paths when every neighbour was found
-            if n == 1 and min(keys[0].tolist()) >= 0:  # one env step: kept lean
-                chosen = keys[:, memory.q_values[keys[0] % capacity].argmax()]  # first on ties
-                return memory.actions[chosen % capacity], chosen, keys, sims
-            if (keys >= 0).all():
-                best = np.argmax(memory.q_values[keys % capacity], axis=1)  # first on ties
-                chosen = keys[np.arange(n), best]
-                return memory.actions[chosen % capacity], chosen, keys, sims
+        if n == 1 and min(keys[0].tolist()) >= 0:  # one env step, every neighbour found: kept lean
+            chosen = keys[:, memory.q_of(keys[0]).argmax()]
+            return memory.action_of(chosen), chosen, keys, sims
+        if (keys >= 0).all():
+            chosen = keys[np.arange(n), np.argmax(memory.q_of(keys), axis=1)]
+            return memory.action_of(chosen), chosen, keys, sims
         found = keys >= 0
         rows_with = found.any(axis=1)
-        q = np.where(found, memory.q_values[np.where(found, keys, 0) % capacity], -np.inf)  # a missing neighbour never wins
-        picked = keys[np.arange(n), self._softmax_draw(q, rows_with) if draw else np.argmax(q, axis=1)]
+        q = np.where(found, memory.q_of(np.where(found, keys, 0)), -np.inf)  # a missing neighbour never wins
+        picked = keys[np.arange(n), np.argmax(q, axis=1)]
         chosen = np.where(rows_with, picked, -1)
         actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
-        actions[rows_with] = memory.actions[picked[rows_with] % capacity]
-        if not rows_with.all():  # no neighbour at all (nothing indexed yet): uniform random
-            random = np.array([self.action_space.sample() for _ in range(int((~rows_with).sum()))])
-            actions[~rows_with] = self.scale_action(random)
+        actions[rows_with] = memory.action_of(picked[rows_with])
+        if not rows_with.all():  # no neighbour at all (nothing indexed yet)
+            actions[~rows_with] = self.random_actions(int((~rows_with).sum()))
         return actions, chosen, keys, sims
 
-    def _softmax_draw(self, q: np.ndarray, rows_with: np.ndarray) -> np.ndarray:
-        """Per row, the index of a neighbour drawn with probability proportional to exp(q / T) (Boltzmann, as in CEC and MEMEC; q = -inf: never)."""
-        assert self.softmax_temperature is not None
-        q = q.astype(np.float64)
-        top = np.where(rows_with, q.max(axis=1, initial=-np.inf), 0.0)
-        weights = np.exp((q - top[:, None]) / self.softmax_temperature)  # 0 for a missing neighbour
-        cumulative = np.cumsum(weights, axis=1)
-        u = np.random.random(len(q)) * cumulative[:, -1]
-        return np.minimum((cumulative <= u[:, None]).sum(axis=1), q.shape[1] - 1)
+    def random_actions(self, n: int) -> np.ndarray:
+        """``n`` uniformly random actions, scaled to [-1, 1] (from the action space's own RNG)."""
+        return self.scale_action(np.array([self.action_space.sample() for _ in range(n)]))
 
-    def _noise(self, n: int) -> np.ndarray:
-        assert self.action_noise is not None
-        sample = np.asarray(self.action_noise(), dtype=np.float32)
-        if sample.ndim == 2 and sample.shape[0] == n:
-            return sample
-        if sample.ndim == 1 and n == 1:
-            return sample[None]
-        return np.stack([np.asarray(self.action_noise(), dtype=np.float32).reshape(-1) for _ in range(n)])
-
-    def scaled_action(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
-        """Action in [-1, 1]: the chosen neighbour's, plus the exploration noise once (eq. 10) if not deterministic."""
-        actions, _, _, _ = self.choose(observations, explore=not deterministic)
-        if not deterministic and self.action_noise is not None:
-            actions = np.clip(actions + self._noise(len(actions)), -1.0, 1.0)
+    def scaled_action(self, observations: np.ndarray, action_noise: ActionNoise | None = None) -> np.ndarray:
+        """
+        Action in [-1, 1]: the chosen neighbour's, plus one draw of ``action_noise`` (eq. 10; the
+        exploring policy), clipped to the bounds. Without noise, exactly a stored action.
+        """
+        actions, _, _, _ = self.choose(observations)
+        if action_noise is None:
+            return actions
+        noise = action_noise()
+        if not (np.ndim(noise) == 2 and len(noise) == len(actions)) and not (np.ndim(noise) == 1 and len(actions) == 1):
+            noise = np.stack([np.reshape(action_noise(), -1) for _ in range(len(actions))])  # one draw per row
+        actions = actions + noise
+        np.minimum(actions, 1.0, out=actions)  # np.clip, in fewer microseconds
+        np.maximum(actions, -1.0, out=actions)
         return actions
 
     def predict(
@@ -398,12 +393,11 @@ class ANQPolicy(BasePolicy):
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """
         SB3's ``predict``: the action in the env's bounds. ``deterministic=True`` returns exactly the
-        stored action of the best neighbour; otherwise (the exploring policy) the neighbour is drawn by
-        the softmax when ``softmax_temperature`` is set, and the exploration noise is added once and
-        the result clipped to the bounds.
+        stored action of the best neighbour; otherwise (the exploring policy) the exploration noise
+        is added once and the result clipped to the bounds.
         """
         obs, vectorized = self.check_observation(observation)
-        actions = self.unscale_action(self.scaled_action(obs, deterministic))
+        actions = self.unscale_action(self.scaled_action(obs, None if deterministic else self.action_noise))
         actions = actions.reshape((-1, *self.action_space.shape))  # type: ignore[misc]
         if not vectorized:
             actions = actions.squeeze(axis=0)
@@ -437,7 +431,7 @@ class ANQPolicy(BasePolicy):
         return obs, vectorized
 
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
-        actions = self.scaled_action(observation.cpu().numpy(), deterministic)
+        actions = self.scaled_action(observation.cpu().numpy(), None if deterministic else self.action_noise)
         return th.as_tensor(actions, device=self.device)
 
 

@@ -1,32 +1,28 @@
 """The explainable memory module of ANQ (paper section 3.2, Table 1).
 
 A key-value database of transitions ``{k, e_t, s_t, a_t, r_t, s_t+1, q_t}`` with the paper's six
-operations: ``append``, ``trim``, ``get``, ``update``, ``search`` and ``index``. Storage is a set of
-preallocated numpy columns used as a ring buffer; the keys are a global row counter, so the key of a
-row never changes while the row is kept, and slot ``key % capacity`` holds it.
+operations: ``append``, ``trim``, ``get``, ``update``, ``search`` and ``index``, and the few named
+reads the policy and the learning phase need (``q_of``, ``action_of``, ``sample_keys``,
+``successor_positions``). Storage is a set of preallocated numpy columns used as a ring buffer; the
+keys are a global row counter, so the key of a row never changes while the row is kept. Which slot
+holds a key is this module's business alone: callers speak in keys.
 
-The class doubles as SB3's ``replay_buffer_class`` (it subclasses ``ReplayBuffer`` so SB3's type
-checks pass), which is why it accepts SB3's replay-buffer constructor arguments and implements
-``add`` and ``sample``. It knows nothing of torch modules or of the training loop: embeddings come
-in as arrays, the q values are computed elsewhere and written back with ``update``.
+It knows nothing of torch or of the training loop: embeddings come in as arrays, the q values are
+computed elsewhere (``q_iteration``) and written back with ``update``. SB3's replay-buffer API is an
+adapter on top (``sb3_anq.common.buffers.ANQMemory``).
 """
 
 from __future__ import annotations
 
-import io
 import math
 from typing import Any
 
 import faiss
-from faiss import swig_ptr
 import numpy as np
-import torch as th
-from gymnasium import spaces
-from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
-from stable_baselines3.common.vec_env import VecNormalize
 
-#: Columns returned by :meth:`ANQMemory.get` (besides ``key``).
+from sb3_anq.common.hnsw import HNSWIndex
+
+#: Columns returned by :meth:`KeyValueMemory.get` (besides ``key``).
 ROW_FIELDS = (
     "observation",
     "next_observation",
@@ -41,7 +37,24 @@ ROW_FIELDS = (
     "timestep",
 )
 
-#: Version of the layout written by :meth:`ANQMemory.state_dict`.
+#: Field name of ``get`` -> attribute holding that column.
+_COLUMNS = {
+    "observation": "observations",
+    "next_observation": "next_observations",
+    "action": "actions",
+    "reward": "rewards",
+    "terminated": "terminated",
+    "truncated": "truncated",
+    "q": "q_values",
+    "episode_id": "episode_ids",
+    "episode_step": "episode_steps",
+    "env_index": "env_indices",
+    "timestep": "timesteps",
+    "sim_state": "sim_states",
+    "embedding": "embeddings",
+}
+
+#: Version of the layout written by :meth:`KeyValueMemory.state_dict`.
 MEMORY_FORMAT_VERSION = 1
 
 
@@ -66,20 +79,16 @@ def sorted_positions(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return np.searchsorted(sorted_keys, keys)
 
 
-class ANQMemory(ReplayBuffer):
+class KeyValueMemory:
     """
-    Key-value memory of ANQ, backed by a FAISS HNSW index over L2-normalised embeddings
+    Key-value memory of ANQ, searched through an HNSW index over L2-normalised embeddings
     (cosine similarity = inner product).
 
-    :param buffer_size: capacity M in rows (transitions, all envs together); the oldest rows are
-        dropped first. Paper: 500,000.
-    :param observation_space: observation space (a ``Box``)
-    :param action_space: action space (a ``Box``); actions are stored scaled to [-1, 1] as SB3 does
-    :param device: torch device of the tensors returned by ``sample`` (SB3 API)
-    :param n_envs: number of parallel envs; rows of one ``add`` call are one per env
-    :param optimize_memory_usage: not supported (must be False); accepted for SB3's signature
-    :param handle_timeout_termination: accepted for SB3's signature; time-limit truncations are
-        always stored in their own column and bootstrap, terminations do not
+    :param capacity: M, in rows (transitions, all envs together); the oldest rows are dropped
+        first. Paper: 500,000.
+    :param obs_shape: shape of one observation
+    :param action_dim: width of one action (stored scaled to [-1, 1], as SB3 does)
+    :param n_envs: number of parallel envs; rows of one ``append`` call are one per env
     :param hnsw_m: HNSW graph degree M (paper: 16)
     :param ef_search: HNSW ``efSearch``, candidates kept during a search (paper "ef": 10)
     :param ef_construction: HNSW ``efConstruction`` used when the index is built (FAISS's default
@@ -90,32 +99,24 @@ class ANQMemory(ReplayBuffer):
 
     def __init__(
         self,
-        buffer_size: int,
-        observation_space: spaces.Space,
-        action_space: spaces.Space,
-        device: th.device | str = "auto",
+        capacity: int,
+        obs_shape: tuple[int, ...],
+        action_dim: int,
         n_envs: int = 1,
-        optimize_memory_usage: bool = False,
-        handle_timeout_termination: bool = True,
         hnsw_m: int = 16,
         ef_search: int = 10,
         ef_construction: int = 16,
         sim_state_dim: int = 0,
     ):
-        if optimize_memory_usage:
-            raise ValueError("ANQMemory does not support optimize_memory_usage=True: every row keeps its own s_t+1.")
-        if not isinstance(action_space, spaces.Box):
-            raise ValueError(f"ANQMemory needs a Box action space, got {action_space}.")
-        if int(buffer_size) < 1:
-            raise ValueError(f"buffer_size must be at least 1, got {buffer_size}.")
+        if int(capacity) < 1:
+            raise ValueError(f"buffer_size must be at least 1, got {capacity}.")
         for name, value in (("hnsw_m", hnsw_m), ("ef_search", ef_search), ("ef_construction", ef_construction)):
             if int(value) < 1:
                 raise ValueError(f"{name} must be at least 1, got {value}.")
-        # Only BaseBuffer's constructor: ReplayBuffer's would allocate its own arrays.
-        BaseBuffer.__init__(self, int(buffer_size), observation_space, action_space, device=device, n_envs=n_envs)
-        self.capacity = int(buffer_size)
-        self.optimize_memory_usage = False
-        self.handle_timeout_termination = handle_timeout_termination
+        self.capacity = int(capacity)
+        self.obs_shape = tuple(obs_shape)
+        self.action_dim = int(action_dim)
+        self.n_envs = int(n_envs)
         self.hnsw_m = int(hnsw_m)
         self.ef_search = int(ef_search)
         self.ef_construction = int(ef_construction)
@@ -144,14 +145,11 @@ class ANQMemory(ReplayBuffer):
         self.sim_states = np.zeros((cap, self.sim_state_dim), dtype=np.float64) if self.sim_state_dim else None
         self.next_key = 0
         self.n_live = 0
-        self.pos = 0
-        self.full = False
         # Provenance of the episode each env is in.
         self._env_episode_ids = np.arange(self.n_envs, dtype=np.int64)
         self._env_episode_steps = np.zeros(self.n_envs, dtype=np.int64)
         self._next_episode_id = self.n_envs
         self._added_timesteps = 0
-        self._index: faiss.Index | None = None
         self._set_index(None)
         # Whether trim/forget removed rows the index may still return (overwritten rows are caught
         # by their key alone: it falls below oldest_slot_key).
@@ -166,16 +164,15 @@ class ANQMemory(ReplayBuffer):
     @property
     def is_indexed(self) -> bool:
         """Whether ``search`` has an index to search (``index()`` was called on a non-empty memory)."""
-        return self._search_c is not None
+        return self._searchable
 
-    def _set_index(self, index: faiss.Index | None, keys: np.ndarray | None = None) -> None:
+    def _set_index(self, index: HNSWIndex | None, keys: np.ndarray | None = None) -> None:
         self._index = index
+        self._searchable = index is not None and index.ntotal > 0  # kept: SWIG attribute reads cost microseconds
         self.index_keys = np.zeros(0, dtype=np.int64) if keys is None else keys
         n_keys = len(self.index_keys)
         self._first_index_key = int(self.index_keys[0]) if n_keys else 0
         self._index_keys_contiguous = n_keys == 0 or int(self.index_keys[-1]) - self._first_index_key + 1 == n_keys
-        # The bound method, looked up once: attribute access on SWIG objects costs microseconds.
-        self._search_c = index.search_c if index is not None and index.ntotal > 0 else None
 
     @property
     def oldest_slot_key(self) -> int:
@@ -195,6 +192,34 @@ class ANQMemory(ReplayBuffer):
         result[inside] = self.alive[keys[inside] % self.capacity]
         return result
 
+    def _slots(self, keys: Any) -> np.ndarray:
+        keys = np.asarray(keys, dtype=np.int64)
+        live = self.contains(keys)
+        if not live.all():
+            missing = np.unique(keys[~live])
+            shown = ", ".join(str(k) for k in missing[:10]) + (" ..." if len(missing) > 10 else "")
+            raise KeyError(
+                f"{len(missing)} key(s) are not in memory (trimmed, forgotten or never appended): {shown}. "
+                f"Live keys lie in [{self.oldest_slot_key}, {self.next_key})."
+            )
+        return keys % self.capacity
+
+    # ------------------------------------------------------------------ reads for the policy and the learning phase
+    def q_of(self, keys: np.ndarray) -> np.ndarray:
+        """q of rows that ``search`` just returned (live by construction: not checked, the per-step path)."""
+        return self.q_values[keys % self.capacity]
+
+    def action_of(self, keys: np.ndarray) -> np.ndarray:
+        """Stored (scaled) actions of rows that ``search`` just returned (not checked, like ``q_of``)."""
+        return self.actions[keys % self.capacity]
+
+    def sample_keys(self, batch_size: int) -> np.ndarray:
+        """Keys of ``batch_size`` live rows drawn uniformly with replacement (numpy's global RNG, as SB3)."""
+        if self.n_live == 0:
+            raise ValueError("cannot sample from an empty memory.")
+        keys = self.live_keys()
+        return keys[np.random.randint(0, len(keys), size=batch_size)]
+
     def successor_positions(self, keys: np.ndarray) -> np.ndarray:
         """
         For each of ``keys`` (live, sorted), the position in ``keys`` of the row that follows it in
@@ -208,37 +233,6 @@ class ANQMemory(ReplayBuffer):
         successors = np.full(len(keys), -1, dtype=np.int64)
         successors[order[:-1][follows]] = order[1:][follows]
         return successors
-
-    def episode_keys(self, key: int) -> np.ndarray:
-        """Keys of the live rows of the episode that row ``key`` belongs to, up to ``key``, oldest first."""
-        slot = int(key) % self.capacity
-        return self._episode_rows(int(self.env_indices[slot]), int(self.episode_ids[slot]),
-                                  int(self.episode_steps[slot]) + 1, int(key) + 1)
-
-    def running_episode_first_key(self, env_index: int) -> int:
-        """Key of the first live row of the episode ``env_index`` is in (``next_key`` if none is stored yet)."""
-        keys = self._episode_rows(env_index, int(self._env_episode_ids[env_index]),
-                                  int(self._env_episode_steps[env_index]), self.next_key)
-        return int(keys[0]) if len(keys) else self.next_key
-
-    def _episode_rows(self, env_index: int, episode_id: int, n_steps: int, end: int) -> np.ndarray:
-        # At most one row per env per append: the episode's n_steps rows lie in the last n_steps * n_envs keys.
-        keys = np.arange(max(end - n_steps * self.n_envs, self.oldest_slot_key), end, dtype=np.int64)
-        slots = keys % self.capacity
-        mine = self.alive[slots] & (self.env_indices[slots] == env_index) & (self.episode_ids[slots] == episode_id)
-        return keys[mine]
-
-    def _slots(self, keys: Any) -> np.ndarray:
-        keys = np.asarray(keys, dtype=np.int64)
-        live = self.contains(keys)
-        if not live.all():
-            missing = np.unique(keys[~live])
-            shown = ", ".join(str(k) for k in missing[:10]) + (" ..." if len(missing) > 10 else "")
-            raise KeyError(
-                f"{len(missing)} key(s) are not in memory (trimmed, forgotten or never appended): {shown}. "
-                f"Live keys lie in [{self.oldest_slot_key}, {self.next_key})."
-            )
-        return keys % self.capacity
 
     # ------------------------------------------------------------------ the six operations
     def append(
@@ -325,8 +319,6 @@ class ANQMemory(ReplayBuffer):
         self._added_timesteps = int(steps[0]) if n == 1 else int(steps.max())
         self.next_key += n
         self.n_live += n
-        self.pos = self.next_key % self.capacity
-        self.full = self.next_key >= self.capacity
         return keys
 
     def _write_rows(self, where: Any, keys: Any, obs: Any, next_obs: Any, acts: Any, rews: Any, term: Any,
@@ -382,8 +374,6 @@ class ANQMemory(ReplayBuffer):
         self._added_timesteps = step
         self.next_key = key + 1
         self.n_live += 1
-        self.pos = self.next_key % self.capacity
-        self.full = self.next_key >= self.capacity
         return np.array([key], dtype=np.int64)
 
     def trim(self, max_rows: int | None = None) -> np.ndarray:
@@ -413,33 +403,30 @@ class ANQMemory(ReplayBuffer):
         if self._index is not None:
             self.index()
 
-    def get(self, keys: Any) -> dict[str, np.ndarray]:
+    def get(self, keys: Any, fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         """
         GET the rows of ``keys`` (any shape). Raises ``KeyError`` naming the keys that are not live.
 
-        :return: a dict with ``key`` and every field of ``ROW_FIELDS`` (plus ``sim_state`` and
-            ``embedding`` when the memory holds them), each shaped ``keys.shape + field shape``.
+        :param fields: the columns to read (default: ``key``, every field of ``ROW_FIELDS``, and
+            ``sim_state`` and ``embedding`` when the memory holds them)
+        :return: a dict of the fields, each shaped ``keys.shape + field shape``
         """
         keys = np.asarray(keys, dtype=np.int64)
         slots = self._slots(keys)
-        rows = {
-            "key": keys.copy(),
-            "observation": self.observations[slots],
-            "next_observation": self.next_observations[slots],
-            "action": self.actions[slots],
-            "reward": self.rewards[slots],
-            "terminated": self.terminated[slots],
-            "truncated": self.truncated[slots],
-            "q": self.q_values[slots],
-            "episode_id": self.episode_ids[slots],
-            "episode_step": self.episode_steps[slots],
-            "env_index": self.env_indices[slots],
-            "timestep": self.timesteps[slots],
-        }
-        if self.sim_states is not None:
-            rows["sim_state"] = self.sim_states[slots]
-        if self.embeddings is not None:
-            rows["embedding"] = self.embeddings[slots]
+        if fields is None:
+            fields = ("key", *ROW_FIELDS) + (("sim_state",) if self.sim_states is not None else ()) + (
+                ("embedding",) if self.embeddings is not None else ())
+        rows = {}
+        for field in fields:
+            if field == "key":
+                rows["key"] = keys.copy()
+            elif field not in _COLUMNS:
+                raise KeyError(f"no field {field!r} in memory rows; the fields are {('key', *_COLUMNS)}.")
+            else:
+                column = getattr(self, _COLUMNS[field])
+                if column is None:
+                    raise KeyError(f"this memory keeps no {field!r} column.")
+                rows[field] = column[slots]
         return rows
 
     def update(self, keys: Any, q_values: np.ndarray) -> None:
@@ -461,46 +448,20 @@ class ANQMemory(ReplayBuffer):
         self.embeddings[slots] = emb
         self.has_embedding[slots] = True
 
-    def index(self, hnsw_m: int | None = None, ef_search: int | None = None) -> None:
+    def index(self) -> None:
         """
         INDEX: rebuild the HNSW index over the embeddings of the live rows that have one.
         Rows appended later are searchable only after the next ``index()``.
         """
-        if hnsw_m is not None:
-            self.hnsw_m = int(hnsw_m)
-        if ef_search is not None:
-            self.ef_search = int(ef_search)
         keys = self.live_keys()
         keys = keys[self.has_embedding[keys % self.capacity]]
-        if len(keys) == 0 or self.embeddings is None:
-            self._set_index(None)
-            return
         self._set_index(None)  # the old graph goes first: two at once would double the index's memory
-        index = faiss.IndexHNSWFlat(self.embeddings.shape[1], self.hnsw_m, faiss.METRIC_INNER_PRODUCT)
-        index.hnsw.efConstruction = self.ef_construction
+        if len(keys) == 0 or self.embeddings is None:
+            return
+        index = HNSWIndex(self.embeddings.shape[1], self.hnsw_m, self.ef_search, self.ef_construction)
         index.add(self.embeddings[keys % self.capacity])
-        index.hnsw.efSearch = self.ef_search
         self._set_index(index, keys)
         self._rows_dropped_since_index = False
-
-    def extend_index(self, keys: Any) -> np.ndarray:
-        """
-        Add rows to the current index without rebuilding it (HNSW inserts them into its graph).
-        Only live rows with an embedding and a key above every indexed key are added (keys stay
-        sorted, which ``search`` relies on); the others are skipped. Returns the keys added.
-        """
-        keys = np.unique(np.asarray(keys, dtype=np.int64))
-        if self._index is None or len(keys) == 0:
-            return np.zeros(0, dtype=np.int64)
-        if len(self.index_keys):
-            keys = keys[keys > self.index_keys[-1]]
-        keys = keys[self.contains(keys)]
-        keys = keys[self.has_embedding[keys % self.capacity]]
-        if len(keys):
-            assert self.embeddings is not None
-            self._index.add(np.ascontiguousarray(self.embeddings[keys % self.capacity]))
-            self._set_index(self._index, np.concatenate([self.index_keys, keys]))
-        return keys
 
     def search(
         self, embeddings: np.ndarray, k: int, normalized: bool = False, entry_keys: np.ndarray | None = None
@@ -512,9 +473,10 @@ class ANQMemory(ReplayBuffer):
         :param normalized: the queries are unit-norm already (the Sim-Encoder's output): used as
             they are, without a copy (the per-step path)
         :param entry_keys: ``(n,)`` indexed rows whose embeddings lie close to the queries (e.g. the
-            query's own row): the search starts from each one's node in the graph's bottom level
-            instead of descending from the top, which saves most of the search's work. Still an
-            approximate search, with a different (in practice as good) recall.
+            row whose s_t is the query's s_t+1), ``-1`` for none: the search of such a query starts
+            from that row's node in the graph's bottom level instead of descending from the top,
+            which saves most of the search's work. Still an approximate search, with a different
+            (in practice as good) recall.
         :return: ``(keys, similarities)``, both ``(n, k)``, best first; ``-1`` / ``-inf`` where
             fewer than ``k`` live rows were found.
         """
@@ -528,15 +490,13 @@ class ANQMemory(ReplayBuffer):
             queries = np.array(embeddings, dtype=np.float32, ndmin=2, copy=True)
             faiss.normalize_L2(queries)
         n = len(queries)
-        if self._search_c is None:
+        if not self._searchable:
             return np.full((n, k), -1, dtype=np.int64), np.full((n, k), -np.inf, dtype=np.float32)
-        sims = np.empty((n, k), dtype=np.float32)
-        ids = np.empty((n, k), dtype=np.int64)
+        assert self._index is not None
         if entry_keys is None:
-            # search_c with preallocated outputs: skips the wrapper's checks and allocations (hot path).
-            self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids))
+            sims, ids = self._index.search(queries, k)
         else:
-            self._search_from(queries, np.asarray(entry_keys, dtype=np.int64).reshape(n), k, sims, ids)
+            sims, ids = self._search_from(queries, np.asarray(entry_keys, dtype=np.int64).reshape(n), k)
         keys = self.index_keys[ids]  # ids of -1 pick the last key here; masked just below
         if self._rows_dropped_since_index:
             live = (ids >= 0) & self.contains(keys)
@@ -563,57 +523,24 @@ class ANQMemory(ReplayBuffer):
             return oldest - self._first_index_key
         return int(np.searchsorted(self.index_keys, oldest))
 
-    def _search_from(self, queries: np.ndarray, entry_keys: np.ndarray, k: int, sims: np.ndarray, ids: np.ndarray) -> None:
+    def _search_from(self, queries: np.ndarray, entry_keys: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``search`` where ``entry_keys >= 0``: from those rows' nodes; the other queries from the top."""
         assert self._index is not None and self.embeddings is not None
-        entries = sorted_positions(self.index_keys, entry_keys)  # index_keys is sorted: oldest first
-        inside = (entries >= 0) & (entries < len(self.index_keys))
-        if not (inside.all() and (self.index_keys[entries] == entry_keys).all()):
-            raise KeyError("entry_keys must be rows of the index (indexed at the last index()).")
-        entry_ids = entries.astype(np.int32)  # kept in locals: swig_ptr does not hold a reference
-        # FAISS's HNSW keeps similarities (not negated distances) for inner-product indexes.
-        entry_sims = np.ascontiguousarray(
-            np.einsum("ij,ij->i", queries, self.embeddings[entry_keys % self.capacity]), dtype=np.float32
-        )
-        self._index.search_level_0(
-            len(queries), swig_ptr(queries), k, swig_ptr(entry_ids), swig_ptr(entry_sims), swig_ptr(sims), swig_ptr(ids)
-        )
-
-    # ------------------------------------------------------------------ SB3 replay-buffer API
-    def add(
-        self,
-        obs: np.ndarray,
-        next_obs: np.ndarray,
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
-        """SB3's ``ReplayBuffer.add``: one row per env, truncation read from ``TimeLimit.truncated``."""
-        done = np.asarray(done, dtype=bool).reshape(-1)
-        truncated = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos], dtype=bool)
-        self.append(obs, next_obs, action, reward, done & ~truncated, done & truncated)
-
-    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
-        """SB3's ``ReplayBuffer.sample``: uniform over live rows, as torch tensors."""
-        slots = self.sample_slots(batch_size)
-        return self._get_samples(slots, env=env)
-
-    def sample_slots(self, batch_size: int) -> np.ndarray:
-        """Uniformly sampled slots of live rows (uses numpy's global RNG, as SB3 does)."""
-        if self.n_live == 0:
-            raise ValueError("cannot sample from an empty memory.")
-        keys = self.live_keys()
-        return keys[np.random.randint(0, len(keys), size=batch_size)] % self.capacity
-
-    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
-        data = (
-            self._normalize_obs(self.observations[batch_inds], env),
-            self.actions[batch_inds],
-            self._normalize_obs(self.next_observations[batch_inds], env),
-            self.terminated[batch_inds].astype(np.float32).reshape(-1, 1),
-            self._normalize_reward(self.rewards[batch_inds].reshape(-1, 1), env),
-        )
-        return ReplayBufferSamples(*tuple(map(self.to_torch, data)))  # type: ignore[arg-type]
+        sims = np.empty((len(queries), k), dtype=np.float32)
+        ids = np.empty((len(queries), k), dtype=np.int64)
+        given = entry_keys >= 0
+        if not given.all():
+            sims[~given], ids[~given] = self._index.search(np.ascontiguousarray(queries[~given]), k)
+        if given.any():
+            entry_keys = entry_keys[given]
+            entries = sorted_positions(self.index_keys, entry_keys)  # index_keys is sorted: oldest first
+            inside = (entries >= 0) & (entries < len(self.index_keys))
+            if not (inside.all() and (self.index_keys[np.where(inside, entries, 0)] == entry_keys).all()):
+                raise KeyError("entry_keys must be rows of the index (indexed at the last index()).")
+            sims[given], ids[given] = self._index.search_from(
+                np.ascontiguousarray(queries[given]), entries, self.embeddings[entry_keys % self.capacity], k
+            )
+        return sims, ids
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -652,7 +579,7 @@ class ANQMemory(ReplayBuffer):
         if self.sim_states is not None:
             state["sim_states"] = self.sim_states[slots]
         if self._index is not None:
-            state["faiss_index"] = faiss.serialize_index(self._index)
+            state["faiss_index"] = self._index.serialize()
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
@@ -687,8 +614,6 @@ class ANQMemory(ReplayBuffer):
             self.sim_states[slots] = state["sim_states"]
         self.next_key = next_key
         self.n_live = len(keys)
-        self.pos = next_key % self.capacity
-        self.full = next_key >= self.capacity
         if n_envs_saved == self.n_envs:
             self._env_episode_ids = np.array(state["env_episode_ids"], dtype=np.int64)
             self._env_episode_steps = np.array(state["env_episode_steps"], dtype=np.int64)
@@ -704,45 +629,36 @@ class ANQMemory(ReplayBuffer):
         # Only live rows were saved: the index may hold rows trimmed or forgotten since it was built.
         self._rows_dropped_since_index = not self.contains(index_keys).all()
         if "faiss_index" in state:
-            self._set_index(_deserialize_hnsw(state["faiss_index"], self.ef_search), index_keys)
-            if self._index.ntotal != len(self.index_keys):
+            index = HNSWIndex.deserialize(state["faiss_index"], self.ef_search)
+            if index.ntotal != len(index_keys):
                 raise ValueError(
-                    f"saved memory is inconsistent: its index holds {self._index.ntotal} rows but "
-                    f"{len(self.index_keys)} index keys."
+                    f"saved memory is inconsistent: its index holds {index.ntotal} rows but {len(index_keys)} index keys."
                 )
+            self._set_index(index, index_keys)
         else:
             self._set_index(None, index_keys)
-
-    def to_bytes(self) -> bytes:
-        """The state dict as an uncompressed ``.npz`` file image."""
-        buffer = io.BytesIO()
-        np.savez(buffer, **self.state_dict())
-        return buffer.getvalue()
-
-    def load_bytes(self, data: bytes) -> None:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            self.load_state_dict({name: npz[name] for name in npz.files})
 
     def __getstate__(self) -> dict[str, Any]:
         # The FAISS index is a SWIG object: pickle (SB3's save_replay_buffer) carries it serialised.
         state = self.__dict__.copy()
         index = state.pop("_index")
-        state.pop("_search_c", None)
-        state["_serialized_index"] = faiss.serialize_index(index) if index is not None else None
+        state["_serialized_index"] = index.serialize() if index is not None else None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         serialized = state.pop("_serialized_index", None)
+        state.pop("_search_c", None)  # pickles of sb3-anq 0.1 held this
+        for name in ("pos", "full"):  # 0.1's ReplayBuffer attributes, now derived from next_key
+            state.pop(name, None)
         self.__dict__.update(state)
-        self._set_index(_deserialize_hnsw(serialized, self.ef_search) if serialized is not None else None, self.index_keys)
+        index = HNSWIndex.deserialize(serialized, self.ef_search) if serialized is not None else None
+        self._set_index(index, self.index_keys)
 
 
+def __getattr__(name: str) -> Any:
+    # sb3-anq 0.1 defined ANQMemory here: pickles (SB3's save_replay_buffer) name this module.
+    if name == "ANQMemory":
+        from sb3_anq.common.buffers import ANQMemory
 
-def _deserialize_hnsw(serialized: np.ndarray, ef_search: int) -> faiss.IndexHNSWFlat:
-    # deserialize_index already returns the concrete class; wrapping it again with downcast_index
-    # would leave the only owning Python object to be collected, and the index with it.
-    index = faiss.deserialize_index(np.asarray(serialized, dtype=np.uint8))
-    if not isinstance(index, faiss.IndexHNSW):
-        raise ValueError(f"the saved index is a {type(index).__name__}, not an HNSW index.")
-    index.hnsw.efSearch = int(ef_search)
-    return index
+        return ANQMemory
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -6,10 +6,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-AGGREGATIONS = ("mean", "max", "min")
 LOWER_BOUNDS = ("none", "trajectory")
-UNKNOWN_VALUES = ("ignore", "max")  # what a neighbour beyond min_similarity is worth
-NEIGHBOR_WEIGHTINGS = ("uniform", "inverse_distance")  # how the neighbours weigh in the mean of eq. (6)
 
 
 class QIterationResult(NamedTuple):
@@ -27,10 +24,7 @@ def iterate_q(
     gamma: float,
     tolerance: float,
     max_iterations: int,
-    aggregation: str = "mean",
     successors: np.ndarray | None = None,
-    optimistic: np.ndarray | None = None,
-    weights: np.ndarray | None = None,
 ) -> QIterationResult:
     """
     Iterate eq. (6)-(7) over all rows at once until the largest change is below ``tolerance``:
@@ -46,24 +40,12 @@ def iterate_q(
         row's s_t+1, ``-1`` where a neighbour is missing; a row with no neighbour gets v = 0
     :param q_init: ``(n,)`` starting q (any values: with gamma < 1 the iteration is a contraction,
         the start only changes how many sweeps are needed)
-    :param aggregation: ``"mean"`` (paper, eq. 6), ``"max"`` or ``"min"`` over the neighbours (``"min"``:
-        pessimistic, a state is worth what its worst stored neighbour is worth; missing ones ignored)
     :param successors: ``(n,)`` position of the row that follows each row in its stored episode, -1
-        at the last stored row (``ANQMemory.successor_positions``). Given, each sweep also takes the
+        at the last stored row (``KeyValueMemory.successor_positions``). Given, each sweep also takes the
         trajectory lower bound: ``q = max(r + gamma * v, G)`` with ``G`` the discounted return along
         the row's own stored trajectory to its last stored row, bootstrapped there by that row's q
         (see ``trajectory_terms``). Not given: the paper's eq. (7) alone.
-    :param optimistic: ``(n, k)`` bool, True for neighbours that count as unknown and are valued
-        optimistically (C-PACE-style): each sweep they take the highest q in memory instead of
-        their own. Still a gamma-contraction (the max is 1-Lipschitz). None: none.
-    :param weights: ``(n, k)`` non-negative weight of each neighbour in the mean (``"mean"`` only):
-        ``v = sum_i w_i q_i / sum_i w_i`` over the present neighbours (distance-weighted averaging,
-        NEC-style; see ``inverse_distance_weights``). A row whose present neighbours all weigh 0
-        gets v = 0, like a row with none. Still a gamma-contraction (a convex combination). None:
-        the plain mean of eq. (6).
     """
-    if aggregation not in AGGREGATIONS:
-        raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}.")
     # float32 halves the memory traffic of the gather that dominates each sweep; its rounding
     # (about 1e-7 of |q|) is far below any useful tolerance.
     rewards = np.asarray(rewards, dtype=np.float32)
@@ -72,28 +54,8 @@ def iterate_q(
     valid = neighbor_rows >= 0
     all_valid = bool(valid.all())
     gather = neighbor_rows if all_valid else np.where(valid, neighbor_rows, 0)
-    n_valid = valid.sum(axis=1)
-    has_neighbor = n_valid > 0
-    inverse_count = (1.0 / np.maximum(n_valid, 1)).astype(np.float32)
-    if weights is not None:
-        if aggregation != "mean":
-            raise ValueError(f"weights need aggregation='mean', got {aggregation!r}.")
-        weights = np.asarray(weights, dtype=np.float64)
-        if weights.shape != neighbor_rows.shape:
-            raise ValueError(f"weights must have the shape of neighbor_rows {neighbor_rows.shape}, got {weights.shape}.")
-        weights = np.where(valid, weights, 0.0)
-        if not np.isfinite(weights).all() or (weights < 0).any():
-            raise ValueError("weights must be finite and >= 0 where a neighbour is present.")
-        total = weights.sum(axis=1, keepdims=True)
-        # normalised once: each sweep is then one multiply-add per neighbour, like the plain mean
-        weights = np.divide(weights, total, out=np.zeros_like(weights), where=total > 0).astype(np.float32)
-    reduce, identity = {"max": (np.max, -np.inf), "min": (np.min, np.inf)}.get(aggregation, (None, None))
+    inverse_count = (1.0 / np.maximum(valid.sum(axis=1), 1)).astype(np.float32)
     q = np.asarray(q_init, dtype=np.float32).copy()
-    # Flat positions of the optimistic neighbours, found once: each sweep writes only those few
-    # entries instead of scanning an (n, k) mask.
-    optimistic_at = None if optimistic is None else np.flatnonzero(np.asarray(optimistic, dtype=bool) & valid)
-    if optimistic_at is not None and not len(optimistic_at):
-        optimistic_at = None
     if successors is not None:
         partial, discount, end_rows = trajectory_terms(successors, rewards, gamma)
         bounded = np.flatnonzero(end_rows != np.arange(len(q)))
@@ -101,18 +63,9 @@ def iterate_q(
     max_change, n_iterations = np.inf, 0
     while n_iterations < max_iterations:
         neighbor_q = q[gather]
-        if optimistic_at is not None:
-            neighbor_q.reshape(-1)[optimistic_at] = q.max()  # q[gather] is a fresh contiguous array: a view
-        if weights is not None:
-            v = np.einsum("ij,ij->i", neighbor_q, weights)  # missing neighbours weigh 0
-        elif aggregation == "mean":
-            if not all_valid:
-                neighbor_q[~valid] = 0.0
-            v = neighbor_q.sum(axis=1) * inverse_count  # eq. (6)
-        else:  # max or min: a missing neighbour is filled with the reduction's identity, so it is ignored
-            if not all_valid:
-                neighbor_q[~valid] = identity
-            v = np.where(has_neighbor, reduce(neighbor_q, axis=1), np.float32(0.0))
+        if not all_valid:
+            neighbor_q[~valid] = 0.0
+        v = neighbor_q.sum(axis=1) * inverse_count  # eq. (6)
         q_new = rewards + bootstrap * v  # eq. (7)
         if successors is not None:
             # max of two gamma-contractions (the bound's coefficient gamma**length <= gamma): still one
@@ -123,18 +76,6 @@ def iterate_q(
         if max_change < tolerance:
             break
     return QIterationResult(q, n_iterations, max_change, bool(max_change < tolerance))
-
-
-def inverse_distance_weights(similarities: np.ndarray, delta: float) -> np.ndarray:
-    """
-    NEC's kernel ``w = 1 / (d**2 + delta)`` on unit-norm embeddings, where the squared Euclidean
-    distance is ``d**2 = 2 - 2 * cosine``: the closer neighbour weighs more, an exact duplicate
-    ``1 / delta``. ``similarities`` of missing neighbours (-inf) give weight 0.
-    """
-    sims = np.asarray(similarities, dtype=np.float64)
-    present = np.isfinite(sims)
-    squared = np.maximum(2.0 - 2.0 * np.where(present, sims, 0.0), 0.0)
-    return np.where(present, 1.0 / (squared + float(delta)), 0.0)
 
 
 def trajectory_terms(successors: np.ndarray, rewards: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -162,26 +103,6 @@ def trajectory_terms(successors: np.ndarray, rewards: np.ndarray, gamma: float) 
         discount[moving] = discount[moving] * discount[nxt]
         end[moving] = end[nxt]
     return partial.astype(np.float32), discount.astype(np.float32), end
-
-
-def discounted_returns(rewards: np.ndarray, gamma: float, bootstrap: float = 0.0, block: int = 256) -> np.ndarray:
-    """
-    ``G_t = r_t + gamma * G_t+1`` along one trajectory, ``G`` after the last row = ``bootstrap``.
-    Vectorised in blocks from the end (within a block a reversed cumulative sum of ``gamma**k r_k``;
-    blocks keep ``gamma**k`` far from underflow), so the Python work is per block, not per row.
-    """
-    r = np.asarray(rewards, dtype=np.float64)
-    out = np.empty(len(r), dtype=np.float64)
-    powers = gamma ** np.arange(block, dtype=np.float64)
-    carry = float(bootstrap)
-    for end in range(len(r), 0, -block):
-        start = max(0, end - block)
-        n = end - start
-        p = powers[:n]
-        weighted = np.cumsum((r[start:end] * p)[::-1])[::-1]  # sum_{k >= t} gamma**k r_k within the block
-        out[start:end] = weighted / p + carry * gamma ** (n - np.arange(n))
-        carry = float(out[start])
-    return out
 
 
 def episode_returns(

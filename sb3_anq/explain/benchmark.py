@@ -20,7 +20,7 @@ from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
 from stable_baselines3.common.vec_env import SubprocVecEnv  # noqa: E402
 
 from sb3_anq import ANQ  # noqa: E402
-from sb3_anq.explain.sim_state import SimStateReader  # noqa: E402
+from sb3_anq.common.sim_state import SimStateReader  # noqa: E402
 
 TINY = dict(buffer_size=50_000, batch_size=64, gradient_steps=5, policy_kwargs=dict(net_arch=[256, 256, 256]))
 

@@ -31,7 +31,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from sb3_anq.explain.explanation import Explanation  # noqa: E402
-from sb3_anq.explain.sim_state import _is_mujoco  # noqa: E402
+from sb3_anq.common.sim_state import is_mujoco  # noqa: E402
 
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecNormalize
@@ -64,7 +64,7 @@ def make_render_env(env_id: str, width: int = 240, height: int = 240, fast: bool
         env = gym.make(env_id, render_mode="rgb_array", width=width, height=height, **env_kwargs)
     except TypeError:  # not a MuJoCo env: no width/height arguments
         env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
-    if fast and _is_mujoco(env.unwrapped):
+    if fast and is_mujoco(env.unwrapped):
         quality = env.unwrapped.model.vis.quality  # read when the renderer is created, at the first render
         quality.shadowsize = SHADOW_SIZE
         quality.offsamples = OFFSCREEN_SAMPLES
@@ -77,7 +77,7 @@ class StateRenderer:
     def __init__(self, env_id: str, width: int, height: int, **env_kwargs: Any):
         self.env = make_render_env(env_id, width, height, **env_kwargs)
         self.unwrapped = self.env.unwrapped
-        if not _is_mujoco(self.unwrapped):
+        if not is_mujoco(self.unwrapped):
             self.env.close()
             raise ValueError(f"{env_id} is not a MuJoCo env: its states cannot be rendered.")
         self.env.reset(seed=0)
@@ -173,7 +173,7 @@ def _summary_plot(steps: np.ndarray, similarity: np.ndarray, q: np.ndarray, rewa
 # ---------------------------------------------------------------------- the episode
 def _sim_state_of(env: gym.Env) -> np.ndarray | None:
     unwrapped = env.unwrapped
-    if not _is_mujoco(unwrapped):
+    if not is_mujoco(unwrapped):
         return None
     return np.concatenate((unwrapped.data.qpos, unwrapped.data.qvel))
 

@@ -1,7 +1,8 @@
 """Reading the MuJoCo simulator state (qpos, qvel) of the envs behind a VecEnv, so that a memory row
 can be rendered later (paper Figure 5).
 
-Kept free of torch and matplotlib: the algorithm imports it on its collection path.
+Kept free of torch and matplotlib: the algorithm imports it on its collection path; the
+explanation report reads the rows it filled.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ def base_vec_env(env: VecEnv) -> VecEnv:
     return env
 
 
-def _is_mujoco(unwrapped: Any) -> bool:
+def is_mujoco(unwrapped: Any) -> bool:
     try:
         from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
     except ImportError:  # gymnasium without the mujoco extra
@@ -51,7 +52,7 @@ class SimStateReader:
         self.n_envs = base.num_envs
         if isinstance(base, DummyVecEnv):
             self._unwrapped = [e.unwrapped for e in base.envs]
-            if all(_is_mujoco(u) for u in self._unwrapped):
+            if all(is_mujoco(u) for u in self._unwrapped):
                 self.mode = "direct"
                 self._nq = int(self._unwrapped[0].model.nq)
                 self.dim = self._nq + int(self._unwrapped[0].model.nv)
@@ -84,7 +85,3 @@ def _has_state_vector(base: VecEnv) -> bool:
     except Exception:  # noqa: BLE001 - a VecEnv that cannot answer has none
         return False
 
-
-def sim_state_dim(env: VecEnv | None, allow_round_trip: bool = False) -> int:
-    """Width of the simulator state the memory should keep for ``env`` (0: none can be read)."""
-    return SimStateReader(env, allow_round_trip).dim

@@ -1,0 +1,186 @@
+"""ANQ's model file: SB3's zip plus the memory, its checksum and ANQ's state, written atomically.
+
+The file is SB3's save file (``data``, ``policy.pth``, ...) with three more members:
+
+- ``anq_memory.npz``: the memory's ``state_dict`` (rows, q values, serialised HNSW index);
+- ``anq_memory.sha256``: its SHA-256, checked at load;
+- ``anq_state.json``: the file format version and the RNG states that exact resumption needs.
+
+(Not ``*.pth``: SB3 reads those as torch state dicts.)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import pathlib
+import struct
+import zipfile
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from sb3_anq.common.memory import KeyValueMemory
+
+MEMORY_MEMBER = "anq_memory.npz"
+CHECKSUM_MEMBER = "anq_memory.sha256"
+STATE_MEMBER = "anq_state.json"
+FILE_FORMAT_VERSION = 1
+
+_DAMAGED = "(truncated or corrupted?); it cannot be loaded: use an earlier copy of the model."
+
+
+def memory_to_bytes(memory: KeyValueMemory | None) -> bytes:
+    """The memory's state dict as an uncompressed ``.npz`` file image (empty for no memory)."""
+    if memory is None:
+        return b""
+    buffer = io.BytesIO()
+    np.savez(buffer, **memory.state_dict())
+    return buffer.getvalue()
+
+
+def memory_from_bytes(memory: KeyValueMemory, data: bytes) -> None:
+    with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+        memory.load_state_dict({name: npz[name] for name in npz.files})
+
+
+def add_anq_members(sb3_zip: io.BytesIO, memory_bytes: bytes, state: dict[str, Any]) -> bytes:
+    """Append ANQ's members to the zip SB3 wrote into ``sb3_zip``; returns the whole file."""
+    state = {"format_version": FILE_FORMAT_VERSION, **state}
+    with zipfile.ZipFile(sb3_zip, mode="a") as archive:
+        archive.writestr(MEMORY_MEMBER, memory_bytes)
+        archive.writestr(CHECKSUM_MEMBER, hashlib.sha256(memory_bytes).hexdigest())
+        archive.writestr(STATE_MEMBER, json.dumps(state))
+    return sb3_zip.getvalue()
+
+
+def write_atomically(path: str | pathlib.Path | io.BufferedIOBase, data: bytes) -> None:
+    """
+    Write ``data`` to ``path`` (``.zip`` added where it has no suffix, as SB3 does) so that a crash
+    or a kill leaves any previous file intact: a temporary file beside it (``.<name>.tmp-<pid>``)
+    is filled and fsynced, then renamed over ``path``. A file object is written as it is.
+    """
+    if isinstance(path, io.BufferedIOBase):
+        path.write(data)
+        return
+    path = pathlib.Path(path)
+    if path.suffix == "":
+        path = path.with_suffix(".zip")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as file:
+            file.write(data)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+        _fsync_directory(path.parent)  # the rename itself survives a power cut too
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_model_file(path: str | pathlib.Path | io.BufferedIOBase) -> bytes:
+    """The bytes of a model file (``.zip`` added where the path has none and only that exists)."""
+    if isinstance(path, (io.BufferedIOBase, io.RawIOBase)) or hasattr(path, "read"):
+        return path.read()  # type: ignore[union-attr]
+    path = pathlib.Path(path)
+    if not path.exists() and path.suffix != ".zip" and path.with_suffix(path.suffix + ".zip").exists():
+        path = path.with_suffix(path.suffix + ".zip")
+    if not path.exists():
+        raise FileNotFoundError(f"no ANQ model at {path}")
+    return path.read_bytes()
+
+
+def read_anq_members(raw: bytes, path: Any) -> tuple[bytes, dict[str, Any]]:
+    """
+    ANQ's members of a model file, once the file is known to be whole: every member passes its
+    zip CRC-32, the format version is this one's and the memory matches its SHA-256. Any failure
+    is a ``ValueError`` that names the file and what is wrong with it.
+    """
+    if not _ends_with_its_directory(raw):
+        raise ValueError(f"{path} is not an ANQ model file: not a readable zip archive {_DAMAGED}")
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(raw))
+    except Exception:  # zipfile raises several types on a damaged directory; any of them means the same
+        raise ValueError(f"{path} is not an ANQ model file: not a readable zip archive {_DAMAGED}") from None
+    with archive:
+        missing = {MEMORY_MEMBER, CHECKSUM_MEMBER, STATE_MEMBER, "data"} - set(archive.namelist())
+        if missing:
+            raise ValueError(
+                f"{path} is not an ANQ model file: it lacks {sorted(missing)} (a model of another algorithm, "
+                "one saved by something other than ANQ.save, or a damaged file). Load it with the class that saved it."
+            )
+        try:
+            bad_member = archive.testzip()  # reads every member: a flipped byte anywhere fails its CRC
+            memory_bytes = archive.read(MEMORY_MEMBER)
+            checksum = archive.read(CHECKSUM_MEMBER).decode().strip()
+            state = json.loads(archive.read(STATE_MEMBER).decode())
+        except Exception as error:  # zlib, zipfile, unicode, json: a damaged member can raise any of them
+            raise ValueError(f"{path} is corrupted ({type(error).__name__}: {error}) {_DAMAGED}") from None
+    if bad_member is not None:
+        raise ValueError(f"{path} is corrupted: its member {bad_member!r} fails its CRC check {_DAMAGED}")
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is corrupted: {STATE_MEMBER} does not hold a JSON object {_DAMAGED}")
+    version = state.get("format_version")
+    if version != FILE_FORMAT_VERSION:
+        raise ValueError(
+            f"{path} was written in ANQ file format {version!r}; this sb3-anq reads format {FILE_FORMAT_VERSION} "
+            "only. Load it with the sb3-anq version that saved it."
+        )
+    if hashlib.sha256(memory_bytes).hexdigest() != checksum:
+        raise ValueError(f"{path} is corrupted: the memory does not match its SHA-256 checksum {_DAMAGED}")
+    return memory_bytes, state
+
+
+def _ends_with_its_directory(raw: bytes) -> bool:
+    """
+    Whether the zip's central directory ends where its end record begins, and that record where the
+    file ends. A cut-off model file fails this; without the check zipfile may read a prefix of it as
+    one of the zips nested inside (``policy.pth``, the memory's ``.npz``).
+    """
+    position = raw.rfind(b"PK\x05\x06", max(0, len(raw) - 22 - 65_535))
+    if position < 0 or len(raw) - position < 22:
+        return False
+    directory_size, directory_offset, comment_length = struct.unpack("<IIH", raw[position + 12 : position + 22])
+    if position + 22 + comment_length != len(raw):
+        return False
+    if 0xFFFFFFFF in (directory_size, directory_offset):  # zip64 (over 4 GiB): left to zipfile's checks
+        return True
+    return directory_offset + directory_size == position
+
+
+def _fsync_directory(directory: pathlib.Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # e.g. Windows cannot open a directory: the rename is as durable as the OS makes it
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+# ---------------------------------------------------------------------- RNG states
+def rng_state(action_space: spaces.Space) -> dict[str, Any]:
+    """The numpy, torch and action-space RNG states, as JSON-able values."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()  # type: ignore[misc]
+    space_rng = getattr(action_space, "_np_random", None)
+    return {
+        "rng": {"numpy": [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)], "torch": th.get_rng_state().tolist()},
+        "action_space_rng": None if space_rng is None else json.loads(json.dumps(space_rng.bit_generator.state, default=int)),
+    }
+
+
+def set_rng_state(state: dict[str, Any], action_space: spaces.Space) -> None:
+    kind, keys, pos, has_gauss, cached = state["rng"]["numpy"]
+    np.random.set_state((kind, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
+    th.set_rng_state(th.tensor(state["rng"]["torch"], dtype=th.uint8))
+    if state.get("action_space_rng") is not None:
+        action_space.np_random.bit_generator.state = state["action_space_rng"]
