@@ -10,6 +10,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest
+from conftest import SMALL
 from PIL import Image
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
@@ -19,8 +20,6 @@ from sb3_anq.explain import Explanation, explain, fidelity, write_report
 from sb3_anq.explain.__main__ import get_latest_run_id, main
 
 ENV_ID = "InvertedPendulum-v4"  # its observation is concat(qpos, qvel): the stored sim state must equal s_t
-SMALL = dict(buffer_size=5_000, train_freq=500, gradient_steps=5, batch_size=64,
-             policy_kwargs=dict(net_arch=[32, 32, 32], embedding_dim=16))
 
 
 @pytest.fixture(scope="module")

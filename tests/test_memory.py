@@ -5,6 +5,7 @@ import pytest
 from gymnasium import spaces
 
 from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.common.save_util import memory_from_bytes, memory_to_bytes
 
 OBS = spaces.Box(-np.inf, np.inf, (3,), np.float32)
 ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -142,7 +143,7 @@ def test_state_dict_and_pickle_round_trip():
     memory.update(live, np.arange(5.0))
     for restored in (make_memory(capacity=5), pickle.loads(pickle.dumps(memory))):
         if len(restored) == 0:
-            restored.load_bytes(memory.to_bytes())
+            memory_from_bytes(restored, memory_to_bytes(memory))
         assert restored.live_keys().tolist() == live.tolist()
         for field, value in memory.get(live).items():
             np.testing.assert_array_equal(restored.get(live)[field], value)
@@ -168,8 +169,8 @@ def test_sb3_add_and_sample_api():
 
 
 def test_constructor_rejects_bad_arguments():
-    with pytest.raises(ValueError, match="Box action space"):
-        ANQMemory(10, OBS, spaces.Discrete(3))
+    with pytest.raises(ValueError, match="buffer_size"):
+        ANQMemory(0, OBS, ACT)
     with pytest.raises(ValueError, match="optimize_memory_usage"):
         ANQMemory(10, OBS, ACT, optimize_memory_usage=True)
     with pytest.raises(ValueError, match="hnsw_m"):
@@ -184,19 +185,3 @@ def test_successor_positions_follow_episodes():
     # rows: 0 (env0 ep a), 1 (env1), 2 (env0 ep a, terminal), 3 (env1), 4 (env0 new ep), 5 (env1)
     assert memory.successor_positions(keys).tolist() == [2, 3, -1, 5, -1, -1]
     assert memory.successor_positions(keys[1:]).tolist() == [2, -1, 4, -1, -1]
-
-
-def test_episode_keys_follow_each_env_through_interleaved_rows():
-    from gymnasium import spaces
-
-    box = spaces.Box(-1, 1, (2,))
-    memory = ANQMemory(100, box, box, n_envs=2)
-    done_at = {0: {2}, 1: {4}}  # env 0 ends an episode at step 2, env 1 at step 4
-    for step in range(6):
-        memory.append(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)), np.ones(2),
-                      terminated=[step in done_at[0], step in done_at[1]])
-    # keys: step s -> env 0 at 2s, env 1 at 2s + 1
-    np.testing.assert_array_equal(memory.episode_keys(4), [0, 2, 4])  # env 0's first episode
-    np.testing.assert_array_equal(memory.episode_keys(9), [1, 3, 5, 7, 9])  # env 1's first episode
-    np.testing.assert_array_equal(memory.episode_keys(8), [6, 8])  # env 0's second, so far
-    assert memory.running_episode_first_key(0) == 6 and memory.running_episode_first_key(1) == 11

@@ -3,7 +3,7 @@
 The model is an ordered dict of the live rows; after every operation the memory must agree with it:
 size within capacity, every live key resolves to its row, every other key raises ``KeyError``,
 the oldest rows go first (at capacity and in ``trim``), ``search`` returns only live, indexed keys,
-and the persistence round trips (``state_dict``, ``to_bytes``, pickle) preserve everything.
+and the persistence round trips (``state_dict``, ``memory_to_bytes``, pickle) preserve everything.
 """
 
 import pickle
@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 
 from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.common.save_util import memory_from_bytes, memory_to_bytes
 
 OBS = spaces.Box(-np.inf, np.inf, (2,), np.float32)
 ACT = spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -136,7 +137,7 @@ class MemoryMachine(RuleBasedStateMachine):
             if how == "state_dict":
                 after.load_state_dict(before.state_dict())
             else:
-                after.load_bytes(before.to_bytes())
+                memory_from_bytes(after, memory_to_bytes(before))
         live = before.live_keys()
         np.testing.assert_array_equal(after.live_keys(), live)
         assert (after.next_key, len(after), after.is_indexed) == (before.next_key, len(before), before.is_indexed)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sb3_anq.common.q_iteration import episode_returns, inverse_distance_weights, iterate_q
+from sb3_anq.common.q_iteration import episode_returns, iterate_q
 
 
 def chain(n, terminal_last=True):
@@ -43,81 +43,16 @@ def test_mean_over_neighbours_and_missing_ones():
     neighbors = np.array([[1, 2], [-1, -1], [-1, -1]])
     result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 1.0 - 1e-9, 1e-9, 100)
     np.testing.assert_allclose(result.q_values, [5.0, 0.0, 10.0], rtol=1e-6)
-    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.99, 1e-9, 100, aggregation="max")
-    np.testing.assert_allclose(result.q_values, [9.9, 0.0, 10.0], rtol=1e-6)
-    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.99, 1e-9, 100, aggregation="min")
-    np.testing.assert_allclose(result.q_values, [0.0, 0.0, 10.0], atol=1e-6)
-    # a missing neighbour is ignored by min as by max, not read as -inf or 0
+    # a missing neighbour is left out of the mean, not read as 0
     rewards = np.array([0.0, 4.0, 10.0])
-    result = iterate_q(rewards, terminated, np.array([[1, -1], [-1, -1], [-1, -1]]), np.zeros(3), 0.5, 1e-9, 100,
-                       aggregation="min")
+    result = iterate_q(rewards, terminated, np.array([[1, -1], [-1, -1], [-1, -1]]), np.zeros(3), 0.5, 1e-9, 100)
     np.testing.assert_allclose(result.q_values, [2.0, 4.0, 10.0], rtol=1e-6)
-
-
-def test_optimistic_neighbours_take_the_highest_q():
-    # Row 0's s_t+1 has two neighbours: row 1 (q 0, terminal) and row 2 (terminal, q 10), row 1 unknown.
-    rewards = np.array([0.0, 0.0, 10.0])
-    terminated = np.array([False, True, True])
-    neighbors = np.array([[1, 2], [-1, -1], [-1, -1]])
-    optimistic = np.array([[True, False], [False, False], [False, False]])
-    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100, optimistic=optimistic)
-    np.testing.assert_allclose(result.q_values, [5.0, 0.0, 10.0], rtol=1e-6)  # mean(10, 10) * 0.5
-    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100)
-    np.testing.assert_allclose(result.q_values, [2.5, 0.0, 10.0], rtol=1e-6)  # mean(0, 10) * 0.5
-    # a missing neighbour stays missing even if marked optimistic
-    missing = np.array([[1, -1], [-1, -1], [-1, -1]])
-    result = iterate_q(rewards, terminated, missing, np.zeros(3), 0.5, 1e-9, 100, optimistic=np.ones((3, 2), bool))
-    np.testing.assert_allclose(result.q_values, [5.0, 0.0, 10.0], rtol=1e-6)
-
-
-def test_weighted_mean_over_neighbours():
-    # Row 0's s_t+1 has neighbours row 1 (terminal, q 0) and row 2 (terminal, q 10), weights 1 and 3.
-    rewards = np.array([0.0, 0.0, 10.0])
-    terminated = np.array([False, True, True])
-    neighbors = np.array([[1, 2], [-1, -1], [-1, -1]])
-    weights = np.array([[1.0, 3.0], [0.0, 0.0], [5.0, 5.0]])
-    result = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100, weights=weights)
-    np.testing.assert_allclose(result.q_values, [0.5 * 7.5, 0.0, 10.0], rtol=1e-6)
-    # equal weights give the plain mean of eq. (6), exactly as without weights
-    plain = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100)
-    equal = iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100, weights=np.full((3, 2), 2.0))
-    np.testing.assert_allclose(equal.q_values, plain.q_values, rtol=1e-6)
-    # a missing neighbour weighs nothing whatever its weight says; all weights 0 -> v = 0
-    missing = np.array([[1, -1], [-1, -1], [-1, -1]])
-    result = iterate_q(np.array([0.0, 4.0, 10.0]), terminated, missing, np.zeros(3), 0.5, 1e-9, 100, weights=weights)
-    np.testing.assert_allclose(result.q_values, [2.0, 4.0, 10.0], rtol=1e-6)
-    zero = iterate_q(rewards, terminated, neighbors, np.ones(3), 0.5, 1e-9, 100, weights=np.zeros((3, 2)))
-    np.testing.assert_allclose(zero.q_values, [0.0, 0.0, 10.0], atol=1e-6)
-    # the weighted iteration is still a contraction on a random memory: it converges to its fixed point
-    rng = np.random.default_rng(0)
-    n, k = 200, 5
-    r, nb, w = rng.normal(size=n), rng.integers(0, n, (n, k)), rng.random((n, k))
-    result = iterate_q(r, np.zeros(n, bool), nb, np.zeros(n), 0.9, 1e-7, 1000, weights=w)
-    v = (result.q_values[nb] * w).sum(axis=1) / w.sum(axis=1)
-    assert result.converged
-    np.testing.assert_allclose(result.q_values, r + 0.9 * v, atol=1e-5)
-    with pytest.raises(ValueError, match="aggregation='mean'"):
-        iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100, aggregation="max", weights=weights)
-    with pytest.raises(ValueError, match="shape"):
-        iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100, weights=np.ones((3, 3)))
-    with pytest.raises(ValueError, match=">= 0"):
-        iterate_q(rewards, terminated, neighbors, np.zeros(3), 0.5, 1e-9, 100, weights=-weights)
-
-
-def test_inverse_distance_weights():
-    # unit vectors: d**2 = 2 - 2 cos; an exact duplicate weighs 1 / delta, a missing neighbour 0
-    sims = np.array([[1.0, 0.5, -1.0, -np.inf]])
-    np.testing.assert_allclose(inverse_distance_weights(sims, 0.01), [[100.0, 1 / 1.01, 1 / 4.01, 0.0]])
-    a, b = np.array([0.6, 0.8]), np.array([1.0, 0.0])
-    np.testing.assert_allclose(inverse_distance_weights(np.array([[a @ b]]), 0.1), [[1 / (np.sum((a - b) ** 2) + 0.1)]])
 
 
 def test_max_iterations_is_respected():
     rewards, terminated, neighbors = chain(50)
     result = iterate_q(rewards, terminated, neighbors, np.zeros(50), 0.99, 1e-12, max_iterations=3)
     assert result.n_iterations == 3 and not result.converged
-    with pytest.raises(ValueError, match="aggregation"):
-        iterate_q(rewards, terminated, neighbors, np.zeros(50), 0.99, 1e-3, 3, aggregation="median")
 
 
 def test_episode_returns():
@@ -188,15 +123,3 @@ def test_trajectory_bound_never_lowers_q_and_bootstraps_an_unfinished_episode():
     target = rewards + gamma * v
     target[:-1] = np.maximum(target[:-1], g[:-1])
     assert np.allclose(q, target, atol=1e-3)
-
-
-@pytest.mark.parametrize("n", [0, 1, 7, 256, 1000])
-def test_discounted_returns_equal_the_backward_recursion(n):
-    from sb3_anq.common.q_iteration import discounted_returns
-
-    rewards = np.random.default_rng(n).normal(size=n)
-    expected, g = np.empty(n), 3.5
-    for t in range(n - 1, -1, -1):
-        g = rewards[t] + 0.99 * g
-        expected[t] = g
-    np.testing.assert_allclose(discounted_returns(rewards, 0.99, bootstrap=3.5), expected, rtol=1e-9, atol=1e-9)

@@ -1,36 +1,19 @@
-"""Reliability: bad input gets a clear error, saves never lose data, resumed training is exact.
-
-Everything here runs on tiny models (a few hundred env steps); the long soak run is
-``benchmarks/soak.py`` and ``test_soak`` below, marked ``slow`` (run with ``pytest -m slow``).
+"""Bad input gets a clear error that names the problem, and no data is lost: unsupported spaces,
+wrong observations, NaN or inf from the env, bad hyperparameters. Files and resumption:
+``test_save_load.py``. The long soak run is ``benchmarks/soak.py`` and ``test_soak`` below, marked
+``slow`` (run with ``pytest -m slow``).
 """
 
-import hashlib
-import io
-import json
-import os
-import pathlib
-import signal
-import subprocess
-import sys
-import textwrap
-import zipfile
-
-import faiss
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch as th
+from conftest import TINY, assert_same_model
 from gymnasium import spaces
-from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_anq import ANQ
-from sb3_anq.anq.anq import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER
-
-TINY = dict(buffer_size=600, train_freq=200, gradient_steps=2, batch_size=32, n_neighbors=5,
-            policy_kwargs=dict(net_arch=[16, 16, 16], embedding_dim=8))
-REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 class SpacesEnv(gym.Env):
@@ -67,37 +50,6 @@ class BadValueAt(gym.Wrapper):
 
 BOX3 = spaces.Box(-1, 1, (3,), np.float32)
 BOX1 = spaces.Box(-1, 1, (1,), np.float32)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    # Tiny networks gain nothing from a second thread, and on a loaded 2-core machine torch's pool
-    # made these runs ~8x slower. Nothing here depends on it: resumption is bit-exact at 2 threads too.
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def saved(tmp_path_factory):
-    """A small trained model saved once: (model, path)."""
-    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, **TINY)
-    model.learn(400)
-    path = tmp_path_factory.mktemp("saved") / "anq.zip"
-    model.save(path)
-    return model, path
-
-
-def assert_same_model(a, b):
-    """Same memory (every column, the bookkeeping and the serialised index) and the same Sim-Encoder."""
-    state_a, state_b = a.memory.state_dict(), b.memory.state_dict()
-    assert state_a.keys() == state_b.keys()
-    for name in state_a:
-        assert np.array_equal(state_a[name], state_b[name]), name
-    for (name, p), (_, q) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
-        assert th.equal(p, q), name
-    assert (a.num_timesteps, a._n_learning_phases) == (b.num_timesteps, b._n_learning_phases)
 
 
 # ---------------------------------------------------------------------------------------- bad input
@@ -193,230 +145,26 @@ def test_non_finite_value_in_the_second_of_two_envs(tmp_path):
         (dict(q_tolerance=float("nan")), "q_tolerance must be > 0"),
         (dict(gamma=float("nan")), r"gamma must lie in \[0, 1\)"),
         (dict(noise_std=-1e-3), "noise_std"),
+        (dict(n_neighbors=10_000), "n_neighbors"),
+        (dict(gamma=1.0), "gamma"),
+        (dict(gamma=-0.1), "gamma"),
+        (dict(q_lower_bound="mc"), "q_lower_bound"),
+        (dict(noise_std_final=-1.0), "noise_std_final"),
+        (dict(noise_std_final=0.0, action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), np.ones(1))), "noise_std_final"),
+        (dict(max_q_iterations=0), "max_q_iterations"),
+        (dict(ef_search=0), "ef_search"),
     ],
 )
 def test_hyperparameters_are_checked_at_construction_and_at_load(saved, kwargs, message):
     _, path = saved
     with pytest.raises(ValueError, match=message):
         ANQ("MlpPolicy", "Pendulum-v1", **{**TINY, **kwargs})
-    if "buffer_size" not in kwargs:  # load keeps the saved memory size unless told otherwise
+    if not {"buffer_size", "action_noise"} & set(kwargs):  # load keeps the saved memory size and noise
         with pytest.raises(ValueError, match=message):
             ANQ.load(path, **kwargs)
 
 
 # ---------------------------------------------------------------------------------------- files
-SLOW_SAVE = textwrap.dedent(
-    """
-    import hashlib, sys, time
-    from stable_baselines3.common.env_util import make_vec_env
-    import sb3_anq.anq.anq as anq_module
-    from sb3_anq import ANQ
-
-    path = sys.argv[1]
-    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, **{tiny})
-    model.learn(200)
-    model.save(path)
-    print("SAVED", hashlib.sha256(open(path, "rb").read()).hexdigest(), model.num_timesteps, flush=True)
-    model.learn(200, reset_num_timesteps=False)
-
-    class HalfThenHang:
-        # The file object of the temporary file: write half, make it reach the disk, then hang.
-        def __init__(self, file):
-            self.file = file
-        def __enter__(self):
-            return self
-        def __exit__(self, *exc):
-            return self.file.__exit__(*exc)
-        def write(self, data):
-            self.file.write(data[: len(data) // 2])
-            self.file.flush()
-            print("HALF", len(data), flush=True)
-            time.sleep(120)
-        def __getattr__(self, name):
-            return getattr(self.file, name)
-
-    anq_module.open = lambda *args, **kwargs: HalfThenHang(open(*args, **kwargs))
-    model.save(path)
-    """
-)
-
-
-def test_save_is_atomic_when_killed_mid_write(tmp_path):
-    path = tmp_path / "anq.zip"
-    child = subprocess.Popen(
-        [sys.executable, "-c", SLOW_SAVE.replace("{tiny}", repr(TINY)), str(path)],
-        stdout=subprocess.PIPE, text=True, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    try:
-        _, first_hash, first_timesteps = child.stdout.readline().split()
-        half, full_size = child.stdout.readline().split()
-        assert half == "HALF"
-        temps = list(tmp_path.glob(".anq.zip.tmp-*"))
-        assert len(temps) == 1 and temps[0].stat().st_size == int(full_size) // 2  # the second save is mid-write
-        child.send_signal(signal.SIGKILL)
-        child.wait(timeout=30)
-    finally:
-        if child.poll() is None:
-            child.kill()
-        child.stdout.close()
-    assert child.returncode == -signal.SIGKILL
-    # The previous file is untouched and loads; the half-written temporary file is left beside it,
-    # hidden, and neither load nor the next save trips over it.
-    assert hashlib.sha256(path.read_bytes()).hexdigest() == first_hash
-    loaded = ANQ.load(path)
-    assert loaded.num_timesteps == int(first_timesteps) == len(loaded.memory)
-    loaded.save(path)
-    assert ANQ.load(path).num_timesteps == int(first_timesteps)
-    assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["anq.zip"]
-
-
-def test_failed_save_leaves_the_previous_file_and_no_temporary_file(saved, tmp_path, monkeypatch):
-    model, original = saved
-    path = tmp_path / "anq.zip"
-    path.write_bytes(original.read_bytes())
-
-    def disk_full(*args):
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr("sb3_anq.anq.anq.os.fsync", disk_full)
-    with pytest.raises(OSError, match="No space left"):
-        model.save(path)
-    assert path.read_bytes() == original.read_bytes()
-    assert [p.name for p in tmp_path.iterdir()] == ["anq.zip"]
-
-
-def _rewrite(path, out, **replace):
-    """Copy the zip at ``path`` to ``out``, replacing the named members' bytes (CRCs recomputed)."""
-    with zipfile.ZipFile(path) as src, zipfile.ZipFile(out, "w") as dst:
-        for info in src.infolist():
-            dst.writestr(info, replace.get(info.filename, src.read(info.filename)))
-    return out
-
-
-def test_load_rejects_truncated_random_empty_and_foreign_files(saved, tmp_path):
-    _, path = saved
-    raw = path.read_bytes()
-    for fraction in (0.0, 0.1, 0.5, 0.9, 0.999):
-        (tmp_path / "truncated.zip").write_bytes(raw[: int(len(raw) * fraction)])
-        with pytest.raises(ValueError, match="not a readable zip archive"):
-            ANQ.load(tmp_path / "truncated.zip")
-    (tmp_path / "random.zip").write_bytes(np.random.default_rng(0).bytes(4096))
-    with pytest.raises(ValueError, match="not a readable zip archive"):
-        ANQ.load(tmp_path / "random.zip")
-    SAC("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(net_arch=[8])).save(tmp_path / "sac.zip")
-    with pytest.raises(ValueError, match=r"not an ANQ model file: it lacks \['anq_memory.npz'"):
-        ANQ.load(tmp_path / "sac.zip")
-    with pytest.raises(FileNotFoundError, match="no ANQ model"):
-        ANQ.load(tmp_path / "missing.zip")
-
-
-def test_load_never_gives_a_silently_wrong_model_from_a_flipped_byte(saved, tmp_path):
-    model, path = saved
-    raw = path.read_bytes()
-    with zipfile.ZipFile(path) as archive:
-        # the middle of every member's data: the content itself, which must never load
-        contents = [info.header_offset + 30 + len(info.filename) + info.compress_size // 2 for info in archive.infolist()]
-        # each local header's CRC and bytes of the central directory: these may carry nothing
-        others = [info.header_offset + 14 for info in archive.infolist()] + [0, len(raw) - 10, len(raw) - 60]
-    for position in contents + others:
-        damaged = bytearray(raw)
-        damaged[position] ^= 0x5A
-        (tmp_path / "damaged.zip").write_bytes(bytes(damaged))
-        try:
-            loaded = ANQ.load(tmp_path / "damaged.zip")
-        except ValueError as error:
-            assert str(tmp_path / "damaged.zip") in str(error)
-        else:
-            assert position in others, f"a flipped byte at {position} of the content loaded"
-            assert_same_model(model, loaded)  # whatever loads is the saved model, whole
-
-
-def test_memory_checksum_is_verified(saved, tmp_path):
-    _, path = saved
-    with zipfile.ZipFile(path) as archive:
-        memory = bytearray(archive.read(MEMORY_MEMBER))
-    memory[len(memory) // 2] ^= 0x01  # the zip CRC is recomputed by _rewrite: only the SHA-256 can tell
-    _rewrite(path, tmp_path / "bad.zip", **{MEMORY_MEMBER: bytes(memory)})
-    with pytest.raises(ValueError, match="does not match its SHA-256 checksum"):
-        ANQ.load(tmp_path / "bad.zip")
-
-
-def test_load_rejects_other_format_versions(saved, tmp_path):
-    _, path = saved
-    with zipfile.ZipFile(path) as archive:
-        state = json.loads(archive.read(STATE_MEMBER))
-        memory = dict(np.load(io.BytesIO(archive.read(MEMORY_MEMBER))))
-    _rewrite(path, tmp_path / "v2.zip", **{STATE_MEMBER: json.dumps({**state, "format_version": 2})})
-    with pytest.raises(ValueError, match="written in ANQ file format 2; this sb3-anq reads format 1 only"):
-        ANQ.load(tmp_path / "v2.zip")
-    buffer = io.BytesIO()
-    np.savez(buffer, **{**memory, "format_version": np.array(7)})
-    data = buffer.getvalue()
-    _rewrite(path, tmp_path / "m7.zip", **{MEMORY_MEMBER: data, CHECKSUM_MEMBER: hashlib.sha256(data).hexdigest()})
-    with pytest.raises(ValueError, match="its memory does not fit this model: memory format version 7 is not supported"):
-        ANQ.load(tmp_path / "m7.zip")
-
-
-def test_load_rejects_an_env_whose_spaces_differ(saved):
-    _, path = saved
-    with pytest.raises(ValueError, match="Observation spaces do not match"):
-        ANQ.load(path, env=make_vec_env("InvertedPendulum-v4", n_envs=1))
-    # same shapes, other bounds: the stored actions would mean something else
-    rescaled = make_vec_env("Pendulum-v1", n_envs=1, wrapper_class=gym.wrappers.RescaleAction,
-                            wrapper_kwargs=dict(min_action=-1.0, max_action=1.0))
-    with pytest.raises(ValueError, match="Action spaces do not match"):
-        ANQ.load(path, env=rescaled)
-    with pytest.raises(ValueError, match="Box action space"):
-        ANQ.load(path, env=SpacesEnv(BOX3, spaces.Discrete(2)))
-    with pytest.raises(ValueError, match="its memory does not fit this model.*buffer_size at least as large"):
-        ANQ.load(path, buffer_size=100)
-
-
-# ---------------------------------------------------------------------------------------- resumption
-@pytest.mark.parametrize("n_envs", [1, 2])
-def test_resumed_training_is_bit_exact(tmp_path, n_envs):
-    """learn(N); save; load; learn(M) == learn(N + M): memory, index, q, Sim-Encoder, Adam, actions."""
-    kwargs = {**TINY, "train_freq": 200 // n_envs, "learning_starts": 50}
-    n_steps, m_steps = 400, 400  # 800 rows in a 600-row memory: the ring wraps after the resumption
-
-    obs = np.random.default_rng(0).normal(size=(200, 3)).astype(np.float32)
-    whole = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), seed=0, **kwargs)
-    whole.learn(n_steps + m_steps)
-    whole_noisy = whole.predict(obs, deterministic=False)[0]  # the noise: the global RNG goes on alike
-
-    env = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0)  # the same env object goes on after load
-    ANQ("MlpPolicy", env, seed=0, **kwargs).learn(n_steps).save(tmp_path / "half.zip")
-    resumed = ANQ.load(tmp_path / "half.zip", env=env, force_reset=False)
-    resumed.learn(m_steps, reset_num_timesteps=False)
-    resumed_noisy = resumed.predict(obs, deterministic=False)[0]
-
-    assert whole.num_timesteps == resumed.num_timesteps == n_steps + m_steps
-    assert whole._n_learning_phases == resumed._n_learning_phases == 4
-    assert_same_model(whole, resumed)
-    for a, b in zip(whole.policy.optimizer.state_dict()["state"].values(),
-                    resumed.policy.optimizer.state_dict()["state"].values()):
-        assert all(th.equal(a[name], b[name]) for name in a)
-    assert np.array_equal(whole.predict(obs, deterministic=True)[0], resumed.predict(obs, deterministic=True)[0])
-    assert np.array_equal(whole_noisy, resumed_noisy)
-
-
-def test_hnsw_build_is_deterministic_with_several_threads():
-    """Why resumption can be bit-exact with OpenMP on: FAISS builds the same graph every time."""
-    x = np.random.default_rng(0).normal(size=(3000, 8)).astype(np.float32)
-    faiss.normalize_L2(x)
-    threads = faiss.omp_get_max_threads()
-    graphs = []
-    try:
-        for n_threads in (2, 2, 1):
-            faiss.omp_set_num_threads(n_threads)
-            index = faiss.IndexHNSWFlat(8, 16, faiss.METRIC_INNER_PRODUCT)
-            index.add(x)
-            graphs.append(faiss.serialize_index(index).tobytes())
-    finally:
-        faiss.omp_set_num_threads(threads)
-    assert graphs[0] == graphs[1] == graphs[2]
-
-
 # ---------------------------------------------------------------------------------------- soak
 @pytest.mark.slow
 def test_soak():

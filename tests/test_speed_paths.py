@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import SMALL
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
@@ -10,8 +11,6 @@ from sb3_anq import ANQ
 from sb3_anq.anq.policies import NUMPY_MAX_BATCH, SimEncoder
 from sb3_anq.common.buffers import ANQMemory
 
-SMALL = dict(buffer_size=5_000, train_freq=500, gradient_steps=5, batch_size=64,
-             policy_kwargs=dict(net_arch=[32, 32, 32], embedding_dim=16))
 
 
 def torch_forward(encoder, obs):
@@ -110,13 +109,25 @@ def test_search_from_entry_rows_finds_the_exact_neighbours():
         memory.search(queries[:1], 5, normalized=True, entry_keys=[len(keys) + 10])
 
 
-@pytest.mark.parametrize("search_from_successor", [True, False])
-def test_learning_phase_with_either_search(search_from_successor):
-    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, search_from_successor=search_from_successor,
-                ef_construction=16, **SMALL)
+def test_search_from_entries_where_given_and_from_the_top_elsewhere():
+    memory, keys, embeddings = indexed_memory(n=500)
+    rows = np.arange(0, 500, 7)
+    queries = embeddings[rows]
+    entry_keys = np.where(rows % 2 == 0, keys[rows], -1)  # every other query has no entry node
+    found, sims = memory.search(queries, 5, normalized=True, entry_keys=entry_keys)
+    plain = entry_keys < 0
+    top_found, top_sims = memory.search(queries[plain], 5, normalized=True)
+    np.testing.assert_array_equal(found[plain], top_found)  # the same as a plain search, query by query
+    np.testing.assert_array_equal(sims[plain], top_sims)
+    from_entry = memory.search(queries[~plain], 5, normalized=True, entry_keys=entry_keys[~plain])[0]
+    np.testing.assert_array_equal(found[~plain], from_entry)
+
+
+def test_learning_phase_with_ef_construction():
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, ef_construction=16, **SMALL)
     model.learn(1_000)
     assert model.memory.ef_construction == 16
-    assert model.memory.is_indexed and np.isfinite(model.memory.q_values[: len(model.memory)]).all()
+    assert model.memory.is_indexed and np.isfinite(model.memory.get(model.memory.live_keys())["q"]).all()
 
 
 def test_terminal_rows_keep_q_equal_reward_without_a_search():

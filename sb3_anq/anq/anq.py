@@ -19,26 +19,13 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.policies import ANQPolicy, check_spaces, contrastive_loss
 from sb3_anq.common import save_util
-from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.common.buffers import ANQMemory, step_transitions
 from sb3_anq.common.memory import NonFiniteError, sorted_positions
 from sb3_anq.common.q_iteration import LOWER_BOUNDS, episode_returns, iterate_q
 from sb3_anq.common.sim_state import SimStateReader
 from sb3_anq.common.utils import release_free_heap
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
-
-#: Settings of sb3-anq 0.1 that measured no gain and were removed in 0.2 (docs/results.md, "Removed
-#: levers"), with the value that means "off". A model saved with one of them on cannot be loaded.
-REMOVED_SETTINGS = {
-    "q_aggregation": "mean",
-    "min_similarity": None,
-    "unknown_value": "ignore",
-    "neighbor_weighting": "uniform",
-    "online_writes": False,
-    "softmax_temperature": None,
-    "search_from_successor": True,
-}
-
 
 class ANQ(OffPolicyAlgorithm):
     """
@@ -146,29 +133,12 @@ class ANQ(OffPolicyAlgorithm):
         _init_setup_model: bool = True,
     ):
         super().__init__(
-            policy,
-            env,
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau=1.0,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class or ANQMemory,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=False,
-            policy_kwargs=policy_kwargs,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            sde_support=False,
-            supported_action_spaces=(spaces.Box,),
-            support_multi_env=True,
+            policy, env, learning_rate, buffer_size, learning_starts, batch_size, tau=1.0, gamma=gamma,
+            train_freq=train_freq, gradient_steps=gradient_steps, action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class or ANQMemory, replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=False, policy_kwargs=policy_kwargs, stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed, sde_support=False,
+            supported_action_spaces=(spaces.Box,), support_multi_env=True,
         )
         self.n_neighbors = n_neighbors
         self.noise_mean = noise_mean
@@ -192,33 +162,32 @@ class ANQ(OffPolicyAlgorithm):
             self._setup_model()
 
     def _check_hyperparameters(self) -> None:
-        def need(condition: bool, message: str) -> None:
-            if not condition:
-                raise ValueError(message)
-
         freq = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else self.train_freq
         freq = freq[0] if isinstance(freq, tuple) else freq
-        need(int(self.n_neighbors) >= 1, f"n_neighbors must be at least 1, got {self.n_neighbors}.")
-        need(int(self.batch_size) >= 1, f"batch_size must be at least 1, got {self.batch_size}.")
-        need(int(self.buffer_size) >= int(self.batch_size),
-             f"buffer_size ({self.buffer_size}) must be at least batch_size ({self.batch_size}).")
-        need(int(self.n_neighbors) <= int(self.buffer_size),
-             f"n_neighbors ({self.n_neighbors}) cannot exceed the memory size buffer_size ({self.buffer_size}).")
-        need(0.0 <= float(self.gamma) < 1.0, f"gamma must lie in [0, 1), got {self.gamma}.")
-        need(float(self.noise_std) >= 0.0, f"noise_std (sigma of the exploration noise) must be >= 0, got {self.noise_std}.")
-        need(self.noise_std_final is None or float(self.noise_std_final) >= 0.0,
-             f"noise_std_final must be None (constant noise) or >= 0, got {self.noise_std_final}.")
-        need(self.noise_std_final is None or self._own_noise,
+        checks = [
+            (int(self.n_neighbors) >= 1, f"n_neighbors must be at least 1, got {self.n_neighbors}."),
+            (int(self.batch_size) >= 1, f"batch_size must be at least 1, got {self.batch_size}."),
+            (int(self.buffer_size) >= int(self.batch_size), f"buffer_size ({self.buffer_size}) must be at least batch_size ({self.batch_size})."),
+            (int(self.n_neighbors) <= int(self.buffer_size),
+             f"n_neighbors ({self.n_neighbors}) cannot exceed the memory size buffer_size ({self.buffer_size})."),
+            (0.0 <= float(self.gamma) < 1.0, f"gamma must lie in [0, 1), got {self.gamma}."),
+            (float(self.noise_std) >= 0.0, f"noise_std (sigma of the exploration noise) must be >= 0, got {self.noise_std}."),
+            (self.noise_std_final is None or float(self.noise_std_final) >= 0.0,
+             f"noise_std_final must be None (constant noise) or >= 0, got {self.noise_std_final}."),
+            (self.noise_std_final is None or self._own_noise,
              "noise_std_final decays ANQ's own Gaussian noise (noise_std); it cannot schedule a user's "
-             f"action_noise ({type(self.action_noise).__name__}). Pass one or the other.")
-        need(float(self.q_tolerance) > 0.0, f"q_tolerance must be > 0, got {self.q_tolerance}.")
-        need(int(self.max_q_iterations) >= 1, f"max_q_iterations must be at least 1, got {self.max_q_iterations}.")
-        need(int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}.")
-        need(self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}.")
-        need(int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}.")
-        need(int(freq) >= 1, f"train_freq must be at least 1, got {freq}.")
-        for name in ("hnsw_m", "ef_search", "ef_construction"):
-            need(int(getattr(self, name)) >= 1, f"{name} must be at least 1, got {getattr(self, name)}.")
+             f"action_noise ({type(self.action_noise).__name__}). Pass one or the other."),
+            (float(self.q_tolerance) > 0.0, f"q_tolerance must be > 0, got {self.q_tolerance}."),
+            (int(self.max_q_iterations) >= 1, f"max_q_iterations must be at least 1, got {self.max_q_iterations}."),
+            (int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}."),
+            (self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}."),
+            (int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}."),
+            (int(freq) >= 1, f"train_freq must be at least 1, got {freq}."),
+        ] + [(int(getattr(self, name)) >= 1, f"{name} must be at least 1, got {getattr(self, name)}.")
+             for name in ("hnsw_m", "ef_search", "ef_construction")]
+        for passed, message in checks:
+            if not passed:
+                raise ValueError(message)
 
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
@@ -275,18 +244,11 @@ class ANQ(OffPolicyAlgorithm):
             assert self._last_obs is not None, "self._last_obs was not set"
             scaled = self.policy.scaled_action(self._last_obs, action_noise)  # type: ignore[arg-type]  # eq. (8)-(10)
         if self.replay_buffer.sim_state_dim:  # the state of s_t: env.step comes right after this
-            self._last_sim_states = self._read_sim_states()
+            reader = getattr(self, "_sim_state_reader", None)
+            if reader is None or reader.env is not self.env:
+                reader = self._sim_state_reader = SimStateReader(self.env, bool(self.store_sim_state))
+            self._last_sim_states = reader.read_or_nan(self.replay_buffer.sim_state_dim)
         return self.policy.unscale_action(scaled), scaled
-
-    def _read_sim_states(self) -> np.ndarray:
-        reader = getattr(self, "_sim_state_reader", None)
-        if reader is None or reader.env is not self.env:
-            reader = self._sim_state_reader = SimStateReader(self.env, bool(self.store_sim_state))
-        states = reader.read()
-        if states is None or states.shape[1] != self.replay_buffer.sim_state_dim:
-            # NaN marks "not captured" (e.g. an env without MuJoCo behind a model that stored states)
-            return np.full((self.env.num_envs, self.replay_buffer.sim_state_dim), np.nan)  # type: ignore[union-attr]
-        return states
 
     def _store_transition(
         self,
@@ -298,48 +260,31 @@ class ANQ(OffPolicyAlgorithm):
         infos: list[dict[str, Any]],
     ) -> None:
         # The memory keeps the unnormalised observations and rewards (as SB3's buffers do).
-        if self._vec_normalize_env is not None:
-            new_obs_ = self._vec_normalize_env.get_original_obs()
-            reward_ = self._vec_normalize_env.get_original_reward()
+        vec_normalize = self._vec_normalize_env
+        if vec_normalize is not None:
+            new_obs_, reward_ = vec_normalize.get_original_obs(), vec_normalize.get_original_reward()
         else:
             self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
-        dones = np.asarray(dones, dtype=bool)
+        next_obs, terminated, truncated = step_transitions(
+            new_obs_, dones, infos, None if vec_normalize is None else vec_normalize.unnormalize_obs
+        )
         n_envs = len(dones)
-        env_indices = np.arange(n_envs)
-        if dones.any():
-            next_obs = np.array(new_obs_, dtype=np.float32, copy=True)
-            truncated = np.zeros(n_envs, dtype=bool)
-            for i, done in enumerate(dones):
-                truncated[i] = bool(done and infos[i].get("TimeLimit.truncated", False))
-                if done and infos[i].get("terminal_observation") is not None:
-                    terminal = infos[i]["terminal_observation"]
-                    if self._vec_normalize_env is not None:
-                        terminal = self._vec_normalize_env.unnormalize_obs(terminal)
-                    next_obs[i] = terminal
-            terminated = dones & ~truncated
-        else:  # no episode ended (most steps): nothing to patch, append copies the arrays anyway
-            next_obs, terminated, truncated = new_obs_, dones, dones
+        first_timestep = self.num_timesteps - n_envs + 1
         try:
-            replay_buffer.append(  # type: ignore[attr-defined]
-                self._last_original_obs,
-                next_obs,
-                buffer_action,
-                reward_,
-                terminated=terminated,
-                truncated=truncated,
-                env_indices=env_indices,
-                timesteps=env_indices + (self.num_timesteps - n_envs + 1),
+            replay_buffer.append(  # type: ignore[attr-defined]  # APPEND
+                self._last_original_obs, next_obs, buffer_action, reward_, terminated=terminated, truncated=truncated,
+                env_indices=np.arange(n_envs), timesteps=np.arange(n_envs) + first_timestep,
                 sim_states=getattr(self, "_last_sim_states", None),
             )
         except NonFiniteError as error:
             env_index = error.rows[0]  # one row per env: the row of the batch is the env index
             raise ValueError(
-                f"the env returned a NaN or infinite {error.field} at timestep {self.num_timesteps - n_envs + 1 + env_index} "
+                f"the env returned a NaN or infinite {error.field} at timestep {first_timestep + env_index} "
                 f"(env index {env_index}); the memory was left as it was before this step. "
                 "Check the environment, or wrap it to sanitise its outputs."
             ) from None
         self._last_obs = new_obs  # type: ignore[assignment]
-        if self._vec_normalize_env is not None:
+        if vec_normalize is not None:
             self._last_original_obs = new_obs_
 
     # ------------------------------------------------------------------ the learning loop (Algorithm 1)
@@ -364,15 +309,8 @@ class ANQ(OffPolicyAlgorithm):
                 remaining = -(-(total_timesteps - self.num_timesteps) // self.env.num_envs)
                 until_phase = self.train_freq.frequency - self._steps_since_learning
                 train_freq = TrainFreq(max(1, min(remaining, until_phase)), TrainFrequencyUnit.STEP)
-            rollout = self.collect_rollouts(
-                self.env,
-                train_freq=train_freq,
-                action_noise=self.action_noise,
-                callback=callback,
-                learning_starts=self.learning_starts,
-                replay_buffer=self.replay_buffer,
-                log_interval=log_interval,
-            )
+            rollout = self.collect_rollouts(self.env, callback, train_freq, self.replay_buffer, self.action_noise,
+                                            self.learning_starts, log_interval)
             if per_step:
                 self._steps_since_learning += rollout.episode_timesteps // self.env.num_envs
                 phase_due = self._steps_since_learning >= self.train_freq.frequency
@@ -423,14 +361,11 @@ class ANQ(OffPolicyAlgorithm):
         # 2. Re-embed every row (e_t for SEARCH, e_t+1 for the value of s_t+1), then INDEX.
         tic = time.perf_counter()
         embeddings = policy.embed(self._encoder_inputs(rows["observation"]))
-        # s_t+1 of a row is s_t of the next row of its episode: reuse that embedding (checked, not assumed).
-        successors = memory.successor_positions(keys)
-        reuse = successors >= 0
-        reuse[reuse] = (rows["next_observation"][reuse] == rows["observation"][successors[reuse]]).all(
-            axis=tuple(range(1, rows["observation"].ndim))
-        )
+        # s_t+1 of a row is mostly s_t of the next row of its episode: reuse that embedding.
+        next_rows = memory.next_state_positions(keys)
+        reuse = next_rows >= 0
         next_embeddings = np.empty_like(embeddings)
-        next_embeddings[reuse] = embeddings[successors[reuse]]
+        next_embeddings[reuse] = embeddings[next_rows[reuse]]
         next_embeddings[~reuse] = policy.embed(self._encoder_inputs(rows["next_observation"][~reuse]))
         memory.set_embeddings(keys, embeddings)
         timings["encode"] = time.perf_counter() - tic
@@ -445,7 +380,7 @@ class ANQ(OffPolicyAlgorithm):
         bootstraps = ~rows["terminated"]
         neighbor_keys = np.full((len(keys), self.n_neighbors), -1, dtype=np.int64)
         if bootstraps.any():
-            entry_keys = np.where(reuse, keys[np.maximum(successors, 0)], -1)
+            entry_keys = np.where(reuse, keys[np.maximum(next_rows, 0)], -1)
             neighbor_keys[bootstraps] = memory.search(
                 next_embeddings[bootstraps], self.n_neighbors, normalized=True, entry_keys=entry_keys[bootstraps]
             )[0]
@@ -459,16 +394,9 @@ class ANQ(OffPolicyAlgorithm):
         if new_rows.any():
             returns = episode_returns(rows["episode_id"], rows["episode_step"], rows["reward"], rows["terminated"], self.gamma)
             q_init[new_rows] = returns[new_rows]
-        result = iterate_q(
-            rows["reward"],
-            rows["terminated"],
-            neighbor_rows,
-            q_init,
-            gamma=self.gamma,
-            tolerance=self.q_tolerance,
-            max_iterations=self.max_q_iterations,
-            successors=successors if self.q_lower_bound == "trajectory" else None,
-        )
+        successors = memory.successor_positions(keys) if self.q_lower_bound == "trajectory" else None
+        result = iterate_q(rows["reward"], rows["terminated"], neighbor_rows, q_init, self.gamma, self.q_tolerance,
+                           self.max_q_iterations, successors=successors)
         memory.update(keys, result.q_values)
         self._evaluated_next_key = memory.next_key
         timings["q_iteration"] = time.perf_counter() - tic
@@ -478,14 +406,12 @@ class ANQ(OffPolicyAlgorithm):
         self._n_updates += gradient_steps
         self._n_learning_phases += 1
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/learning_phases", self._n_learning_phases)
         if losses:
             self.logger.record("train/contrastive_loss", float(np.mean(losses)))
-        self.logger.record("train/q_iterations", result.n_iterations)
-        self.logger.record("train/q_max_change", result.max_change)
-        self.logger.record("train/q_converged", int(result.converged))
-        self.logger.record("train/memory_size", len(memory))
-        self.logger.record("train/mean_q", float(np.mean(result.q_values)))
+        for name, value in (("learning_phases", self._n_learning_phases), ("q_iterations", result.n_iterations),
+                            ("q_max_change", result.max_change), ("q_converged", int(result.converged)),
+                            ("memory_size", len(memory)), ("mean_q", float(np.mean(result.q_values)))):
+            self.logger.record(f"train/{name}", value)
         for name, seconds in timings.items():
             self.logger.record(f"time/learn_{name}_s", seconds)
         release_free_heap()
@@ -502,11 +428,9 @@ class ANQ(OffPolicyAlgorithm):
     # ------------------------------------------------------------------ explaining
     def explain(self, observation: np.ndarray) -> Any:
         """
-        Why does the deterministic policy take its action in ``observation``? Returns an
-        :class:`~sb3_anq.explain.Explanation` (a list of them for a batch) holding the action,
-        exactly ``predict(observation, deterministic=True)``, and the retrieved memory rows it came
-        from, best first. Takes what ``predict`` takes. Before the first index exists the action is
-        random and the explanation says so (``random=True``, no evidence).
+        Why does the deterministic policy take its action in ``observation``? An
+        :class:`~sb3_anq.explain.Explanation` (a list for a batch): the action, exactly
+        ``predict(observation, deterministic=True)``, and the retrieved rows it came from, best first.
         """
         from sb3_anq.explain.explanation import explain
 
@@ -520,18 +444,7 @@ class ANQ(OffPolicyAlgorithm):
 
         :return: the keys dropped
         """
-        live = self.replay_buffer.live_keys()
-        keys = np.asarray(keys)
-        if keys.dtype == bool:
-            if keys.shape != live.shape:
-                raise ValueError(f"a mask for forget must have one entry per live row ({live.shape}), got {keys.shape}.")
-            keys = live[keys]
-        elif keys.size and not np.issubdtype(keys.dtype, np.integer):
-            raise ValueError(f"forget takes integer keys or a boolean mask, got dtype {keys.dtype}.")
-        keys = np.unique(keys.astype(np.int64).reshape(-1))
-        if len(keys):
-            self.replay_buffer.forget(keys)
-        return keys
+        return self.replay_buffer.forget(keys)
 
     # ------------------------------------------------------------------ saving and loading
     def _excluded_save_params(self) -> list[str]:
@@ -548,8 +461,7 @@ class ANQ(OffPolicyAlgorithm):
         """
         buffer = io.BytesIO()
         super().save(buffer, exclude=exclude, include=include)
-        memory_bytes = save_util.memory_to_bytes(self.replay_buffer)
-        save_util.write_atomically(path, save_util.add_anq_members(buffer, memory_bytes, save_util.rng_state(self.action_space)))
+        save_util.write_atomically(path, save_util.add_anq_members(buffer, self.replay_buffer, self.action_space))
 
     @classmethod
     def load(  # type: ignore[override]
@@ -567,11 +479,8 @@ class ANQ(OffPolicyAlgorithm):
         zip member's CRC-32 and the memory's SHA-256 are checked), not an ANQ file, of another format
         version, or given with an env whose spaces differ raises a ``ValueError`` naming the file.
 
-        Resuming: with the same env object, ``force_reset=False`` and then
-        ``learn(m, reset_num_timesteps=False)``, training on the CPU continues bit for bit as if it
-        had not stopped (memory, index, q values, Sim-Encoder, Adam and the numpy, torch and
-        action-space RNG states are in the file). Not in the file: the env itself, VecNormalize
-        statistics (``VecNormalize.save``), Python's ``random`` and CUDA RNG states.
+        Resuming (same env object, ``force_reset=False``, then ``learn(m, reset_num_timesteps=False)``)
+        continues bit for bit on the CPU: docs/design.md, "Saving and resuming", says what is in the file.
         """
         raw = save_util.read_model_file(path)
         memory_bytes, state = save_util.read_anq_members(raw, path)
@@ -580,7 +489,7 @@ class ANQ(OffPolicyAlgorithm):
                                  print_system_info=print_system_info, force_reset=force_reset, **kwargs)
         except (KeyError, ValueError, RuntimeError) as error:  # e.g. an env whose spaces differ
             raise ValueError(f"cannot load {path}: {error}") from error
-        model._refuse_removed_settings(path)
+        save_util.refuse_removed_settings(model.__dict__, path)
         try:
             save_util.memory_from_bytes(model.replay_buffer, memory_bytes)
         except (KeyError, ValueError, OSError) as error:
@@ -588,15 +497,3 @@ class ANQ(OffPolicyAlgorithm):
         model._attach_memory()
         save_util.set_rng_state(state, model.action_space)
         return model
-
-    def _refuse_removed_settings(self, path: Any) -> None:
-        """A model of sb3-anq 0.1 loads unless it used a setting removed since; then the error says which."""
-        used = {name: self.__dict__[name] for name in REMOVED_SETTINGS if name in self.__dict__
-                and self.__dict__[name] != REMOVED_SETTINGS[name]}
-        if used:
-            raise ValueError(
-                f"cannot load {path}: it was written by an older sb3-anq (0.1) with settings removed since "
-                f"because they measured no gain: {used}. Load it with sb3-anq 0.1 (docs/results.md, 'Removed levers')."
-            )
-        for name in ("kernel_delta", *REMOVED_SETTINGS):
-            self.__dict__.pop(name, None)

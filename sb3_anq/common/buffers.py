@@ -88,3 +88,25 @@ class ANQMemory(KeyValueMemory, ReplayBuffer):
             self._normalize_reward(rows["reward"].reshape(-1, 1), env),
         )
         return ReplayBufferSamples(*tuple(map(self.to_torch, data)))  # type: ignore[arg-type]
+
+
+def step_transitions(
+    new_obs: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]], unnormalize: Any = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    ``(s_t+1, terminated, truncated)`` of the rows of one VecEnv step. Where an episode ended, the
+    VecEnv's ``new_obs`` already holds the next episode's first observation: s_t+1 is the
+    ``terminal_observation`` of its info (through ``unnormalize``, VecNormalize's, if given), and a
+    ``TimeLimit.truncated`` ending is a truncation (it bootstraps), any other a termination.
+    """
+    dones = np.asarray(dones, dtype=bool)
+    if not dones.any():  # most steps: nothing to patch (append copies the arrays anyway)
+        return new_obs, dones, dones
+    next_obs = np.array(new_obs, dtype=np.float32, copy=True)
+    truncated = np.zeros(len(dones), dtype=bool)
+    for i in np.flatnonzero(dones):
+        truncated[i] = bool(infos[i].get("TimeLimit.truncated", False))
+        terminal = infos[i].get("terminal_observation")
+        if terminal is not None:
+            next_obs[i] = terminal if unnormalize is None else unnormalize(terminal)
+    return next_obs, dones & ~truncated, truncated

@@ -220,6 +220,20 @@ class KeyValueMemory:
         keys = self.live_keys()
         return keys[np.random.randint(0, len(keys), size=batch_size)]
 
+    def next_state_positions(self, keys: np.ndarray) -> np.ndarray:
+        """
+        For each of ``keys`` (live, sorted), the position in ``keys`` of the row whose s_t is this
+        row's s_t+1 (the next row of its episode, checked equal, not assumed), or -1: the learning
+        phase reuses that row's embedding and starts the search of s_t+1 from its graph node.
+        """
+        successors = self.successor_positions(keys)
+        slots = np.asarray(keys, dtype=np.int64) % self.capacity
+        found = successors >= 0
+        found[found] = (self.next_observations[slots[found]] == self.observations[slots[successors[found]]]).all(
+            axis=tuple(range(1, self.observations.ndim))
+        )
+        return np.where(found, successors, -1)
+
     def successor_positions(self, keys: np.ndarray) -> np.ndarray:
         """
         For each of ``keys`` (live, sorted), the position in ``keys`` of the row that follows it in
@@ -394,14 +408,29 @@ class KeyValueMemory:
         self._rows_dropped_since_index = True
         return dropped
 
-    def forget(self, keys: Any) -> None:
-        """Drop the given rows (all must be live) and rebuild the index if one exists."""
-        slots = self._slots(np.unique(np.asarray(keys, dtype=np.int64)))
+    def forget(self, keys: Any) -> np.ndarray:
+        """
+        Drop the rows ``keys`` (all must be live), or, given a boolean mask over ``live_keys()``, the
+        rows it marks, and rebuild the index if one exists. Returns the keys dropped.
+        """
+        keys = np.asarray(keys)
+        if keys.dtype == bool:
+            live = self.live_keys()
+            if keys.shape != live.shape:
+                raise ValueError(f"a mask for forget must have one entry per live row ({live.shape}), got {keys.shape}.")
+            keys = live[keys]
+        elif keys.size and not np.issubdtype(keys.dtype, np.integer):
+            raise ValueError(f"forget takes integer keys or a boolean mask, got dtype {keys.dtype}.")
+        keys = np.unique(keys.astype(np.int64).reshape(-1))
+        if not len(keys):
+            return keys
+        slots = self._slots(keys)
         self.alive[slots] = False
         self.n_live -= len(slots)
         self._rows_dropped_since_index = True
         if self._index is not None:
             self.index()
+        return keys
 
     def get(self, keys: Any, fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         """

@@ -31,6 +31,18 @@ CHECKSUM_MEMBER = "anq_memory.sha256"
 STATE_MEMBER = "anq_state.json"
 FILE_FORMAT_VERSION = 1
 
+#: Settings of sb3-anq 0.1 (ANQ arguments) that measured no gain and were removed in 0.2 (docs/results.md, "Removed
+#: levers"), with the value that means "off". A model saved with one of them on cannot be loaded.
+REMOVED_SETTINGS = {
+    "q_aggregation": "mean",
+    "min_similarity": None,
+    "unknown_value": "ignore",
+    "neighbor_weighting": "uniform",
+    "online_writes": False,
+    "softmax_temperature": None,
+    "search_from_successor": True,
+}
+
 _DAMAGED = "(truncated or corrupted?); it cannot be loaded: use an earlier copy of the model."
 
 
@@ -48,9 +60,10 @@ def memory_from_bytes(memory: KeyValueMemory, data: bytes) -> None:
         memory.load_state_dict({name: npz[name] for name in npz.files})
 
 
-def add_anq_members(sb3_zip: io.BytesIO, memory_bytes: bytes, state: dict[str, Any]) -> bytes:
-    """Append ANQ's members to the zip SB3 wrote into ``sb3_zip``; returns the whole file."""
-    state = {"format_version": FILE_FORMAT_VERSION, **state}
+def add_anq_members(sb3_zip: io.BytesIO, memory: KeyValueMemory | None, action_space: spaces.Space) -> bytes:
+    """Append ANQ's members (the memory, its checksum, the RNG states) to the zip SB3 wrote; returns the whole file."""
+    memory_bytes = memory_to_bytes(memory)
+    state = {"format_version": FILE_FORMAT_VERSION, **rng_state(action_space)}
     with zipfile.ZipFile(sb3_zip, mode="a") as archive:
         archive.writestr(MEMORY_MEMBER, memory_bytes)
         archive.writestr(CHECKSUM_MEMBER, hashlib.sha256(memory_bytes).hexdigest())
@@ -165,6 +178,21 @@ def _fsync_directory(directory: pathlib.Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def refuse_removed_settings(attributes: dict[str, Any], path: Any) -> None:
+    """
+    A model of sb3-anq 0.1 loads unless it used a setting removed since (one not at its "off" value
+    in ``REMOVED_SETTINGS``): then a ``ValueError`` names them. The removed attributes are dropped.
+    """
+    used = {name: attributes[name] for name in REMOVED_SETTINGS if attributes.get(name, REMOVED_SETTINGS[name]) != REMOVED_SETTINGS[name]}
+    if used:
+        raise ValueError(
+            f"cannot load {path}: it was written by an older sb3-anq (0.1) with settings removed since "
+            f"because they measured no gain: {used}. Load it with sb3-anq 0.1 (docs/results.md, 'Removed levers')."
+        )
+    for name in (*REMOVED_SETTINGS, "kernel_delta"):  # kernel_delta: inert unless neighbor_weighting was on
+        attributes.pop(name, None)
 
 
 # ---------------------------------------------------------------------- RNG states

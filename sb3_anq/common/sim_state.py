@@ -65,6 +65,13 @@ class SimStateReader:
             self.dim = int(np.asarray(first).size)
         self._base = base
 
+    def read_or_nan(self, dim: int) -> np.ndarray:
+        """``read()``, or NaN rows (``(n_envs, dim)``: "not captured") where it gives no states of width ``dim``."""
+        states = self.read()
+        if states is None or states.shape[1] != dim:
+            return np.full((self.env.num_envs if self.env is not None else 1, dim), np.nan)
+        return states
+
     def read(self) -> np.ndarray | None:
         """``(n_envs, dim)`` float64 states, or None when this env has none."""
         if self.mode == "direct":

@@ -1,0 +1,326 @@
+"""Saving and loading, in the shape of SB3's tests/test_save_load.py: save, load and continue, with
+and without an env; the replay buffer (the memory) on its own; atomic writes; every damaged,
+foreign or older file refused with a clear error or loaded whole; bit-exact resumption."""
+
+import hashlib
+import io
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import zipfile
+
+import faiss
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from conftest import SMALL, TINY, assert_same_model
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_anq import ANQ
+from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+DATA = pathlib.Path(__file__).parent / "data"
+
+
+class SpacesEnv(gym.Env):
+    """An env with the given spaces that returns random observations."""
+
+    def __init__(self, observation_space, action_space):
+        self.observation_space, self.action_space = observation_space, action_space
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+# ---------------------------------------------------------------------------------------- round trips
+def test_save_load_round_trip(tmp_path):
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model.learn(1_000)
+    model.save(tmp_path / "anq")
+    loaded = ANQ.load(tmp_path / "anq", env=make_vec_env("Pendulum-v1", n_envs=1))
+    obs = np.random.default_rng(0).normal(size=(500, 3)).astype(np.float32)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    assert len(loaded.memory) == len(model.memory)
+    np.testing.assert_array_equal(loaded.memory.get(model.memory.live_keys())["q"],
+                                  model.memory.get(model.memory.live_keys())["q"])
+    loaded.learn(500, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 1_500 and len(loaded.memory) == 1_500 and loaded._n_learning_phases == 3
+
+
+def test_save_and_load_replay_buffer_relinks_policy(tmp_path):
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model.learn(1_000)
+    model.save_replay_buffer(tmp_path / "memory.pkl")
+    fresh = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    fresh.load_replay_buffer(tmp_path / "memory.pkl")
+    assert fresh.policy.memory is fresh.memory and len(fresh.memory) == 1_000 and fresh.memory.is_indexed
+
+
+def test_load_without_env_predicts_and_explains_the_same(saved):
+    model, path = saved
+    loaded = ANQ.load(path)  # no env: predict, explain and evaluation still work
+    assert loaded.get_env() is None
+    obs = np.random.default_rng(1).normal(size=(300, 3)).astype(np.float32)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    assert [e.chosen.key for e in loaded.explain(obs[:20])] == [e.chosen.key for e in model.explain(obs[:20])]
+    reward, _ = evaluate_policy(loaded, make_vec_env("Pendulum-v1", n_envs=1, seed=3), n_eval_episodes=1)
+    assert np.isfinite(reward)
+
+
+def test_set_env_after_load_and_continue(saved):
+    _, path = saved
+    loaded = ANQ.load(path)
+    loaded.set_env(make_vec_env("Pendulum-v1", n_envs=1, seed=5))
+    loaded.learn(200, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 600 and loaded._n_learning_phases == 3 and len(loaded.memory) == 600
+
+
+def test_a_file_of_sb3_anq_0_1_loads_and_acts_the_same():
+    """Written by sb3-anq 0.1 (before the redesign: tests/data/anq-0.1.zip and its recorded actions)."""
+    loaded = ANQ.load(DATA / "anq-0.1.zip")
+    obs = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], np.load(DATA / "anq-0.1-actions.npy"))
+    assert not hasattr(loaded, "softmax_temperature") and not hasattr(loaded, "kernel_delta")
+    loaded.set_env(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
+    loaded.learn(100, reset_num_timesteps=False)
+    assert loaded._n_learning_phases == 3
+
+
+def test_a_file_that_used_a_removed_setting_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"older sb3-anq \(0.1\) with settings removed.*'softmax_temperature': 5.0"):
+        ANQ.load(DATA / "anq-0.1-softmax.zip")
+
+
+def test_trajectory_bound_and_noise_decay_survive_save_load(tmp_path):
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, q_lower_bound="trajectory", noise_std=0.2, noise_std_final=0.0, **SMALL)
+    model.learn(1_000)
+    model.save(tmp_path / "m.zip")
+    loaded = ANQ.load(tmp_path / "m.zip")
+    assert loaded.q_lower_bound == "trajectory" and loaded.noise_std_final == 0.0
+    assert np.allclose(loaded.action_noise._sigma, 0.0, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------- files
+SLOW_SAVE = textwrap.dedent(
+    """
+    import hashlib, sys, time
+    from stable_baselines3.common.env_util import make_vec_env
+    import sb3_anq.common.save_util as save_util
+    from sb3_anq import ANQ
+
+    path = sys.argv[1]
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, **{tiny})
+    model.learn(200)
+    model.save(path)
+    print("SAVED", hashlib.sha256(open(path, "rb").read()).hexdigest(), model.num_timesteps, flush=True)
+    model.learn(200, reset_num_timesteps=False)
+
+    class HalfThenHang:
+        # The file object of the temporary file: write half, make it reach the disk, then hang.
+        def __init__(self, file):
+            self.file = file
+        def __enter__(self):
+            return self
+        def __exit__(self, *exc):
+            return self.file.__exit__(*exc)
+        def write(self, data):
+            self.file.write(data[: len(data) // 2])
+            self.file.flush()
+            print("HALF", len(data), flush=True)
+            time.sleep(120)
+        def __getattr__(self, name):
+            return getattr(self.file, name)
+
+    save_util.open = lambda *args, **kwargs: HalfThenHang(open(*args, **kwargs))
+    model.save(path)
+    """
+)
+
+
+def test_save_is_atomic_when_killed_mid_write(tmp_path):
+    path = tmp_path / "anq.zip"
+    child = subprocess.Popen(
+        [sys.executable, "-c", SLOW_SAVE.replace("{tiny}", repr(TINY)), str(path)],
+        stdout=subprocess.PIPE, text=True, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    try:
+        _, first_hash, first_timesteps = child.stdout.readline().split()
+        half, full_size = child.stdout.readline().split()
+        assert half == "HALF"
+        temps = list(tmp_path.glob(".anq.zip.tmp-*"))
+        assert len(temps) == 1 and temps[0].stat().st_size == int(full_size) // 2  # the second save is mid-write
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+        child.stdout.close()
+    assert child.returncode == -signal.SIGKILL
+    # The previous file is untouched and loads; the half-written temporary file is left beside it,
+    # hidden, and neither load nor the next save trips over it.
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == first_hash
+    loaded = ANQ.load(path)
+    assert loaded.num_timesteps == int(first_timesteps) == len(loaded.memory)
+    loaded.save(path)
+    assert ANQ.load(path).num_timesteps == int(first_timesteps)
+    assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["anq.zip"]
+
+
+def test_failed_save_leaves_the_previous_file_and_no_temporary_file(saved, tmp_path, monkeypatch):
+    model, original = saved
+    path = tmp_path / "anq.zip"
+    path.write_bytes(original.read_bytes())
+
+    def disk_full(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("sb3_anq.common.save_util.os.fsync", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        model.save(path)
+    assert path.read_bytes() == original.read_bytes()
+    assert [p.name for p in tmp_path.iterdir()] == ["anq.zip"]
+
+
+def _rewrite(path, out, **replace):
+    """Copy the zip at ``path`` to ``out``, replacing the named members' bytes (CRCs recomputed)."""
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(out, "w") as dst:
+        for info in src.infolist():
+            dst.writestr(info, replace.get(info.filename, src.read(info.filename)))
+    return out
+
+
+def test_load_rejects_truncated_random_empty_and_foreign_files(saved, tmp_path):
+    _, path = saved
+    raw = path.read_bytes()
+    for fraction in (0.0, 0.1, 0.5, 0.9, 0.999):
+        (tmp_path / "truncated.zip").write_bytes(raw[: int(len(raw) * fraction)])
+        with pytest.raises(ValueError, match="not a readable zip archive"):
+            ANQ.load(tmp_path / "truncated.zip")
+    (tmp_path / "random.zip").write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(ValueError, match="not a readable zip archive"):
+        ANQ.load(tmp_path / "random.zip")
+    SAC("MlpPolicy", "Pendulum-v1", buffer_size=100, policy_kwargs=dict(net_arch=[8])).save(tmp_path / "sac.zip")
+    with pytest.raises(ValueError, match=r"not an ANQ model file: it lacks \['anq_memory.npz'"):
+        ANQ.load(tmp_path / "sac.zip")
+    with pytest.raises(FileNotFoundError, match="no ANQ model"):
+        ANQ.load(tmp_path / "missing.zip")
+
+
+def test_load_never_gives_a_silently_wrong_model_from_a_flipped_byte(saved, tmp_path):
+    model, path = saved
+    raw = path.read_bytes()
+    with zipfile.ZipFile(path) as archive:
+        # the middle of every member's data: the content itself, which must never load
+        contents = [info.header_offset + 30 + len(info.filename) + info.compress_size // 2 for info in archive.infolist()]
+        # each local header's CRC and bytes of the central directory: these may carry nothing
+        others = [info.header_offset + 14 for info in archive.infolist()] + [0, len(raw) - 10, len(raw) - 60]
+    for position in contents + others:
+        damaged = bytearray(raw)
+        damaged[position] ^= 0x5A
+        (tmp_path / "damaged.zip").write_bytes(bytes(damaged))
+        try:
+            loaded = ANQ.load(tmp_path / "damaged.zip")
+        except ValueError as error:
+            assert str(tmp_path / "damaged.zip") in str(error)
+        else:
+            assert position in others, f"a flipped byte at {position} of the content loaded"
+            assert_same_model(model, loaded)  # whatever loads is the saved model, whole
+
+
+def test_memory_checksum_is_verified(saved, tmp_path):
+    _, path = saved
+    with zipfile.ZipFile(path) as archive:
+        memory = bytearray(archive.read(MEMORY_MEMBER))
+    memory[len(memory) // 2] ^= 0x01  # the zip CRC is recomputed by _rewrite: only the SHA-256 can tell
+    _rewrite(path, tmp_path / "bad.zip", **{MEMORY_MEMBER: bytes(memory)})
+    with pytest.raises(ValueError, match="does not match its SHA-256 checksum"):
+        ANQ.load(tmp_path / "bad.zip")
+
+
+def test_load_rejects_other_format_versions(saved, tmp_path):
+    _, path = saved
+    with zipfile.ZipFile(path) as archive:
+        state = json.loads(archive.read(STATE_MEMBER))
+        memory = dict(np.load(io.BytesIO(archive.read(MEMORY_MEMBER))))
+    _rewrite(path, tmp_path / "v2.zip", **{STATE_MEMBER: json.dumps({**state, "format_version": 2})})
+    with pytest.raises(ValueError, match="written in ANQ file format 2; this sb3-anq reads format 1 only"):
+        ANQ.load(tmp_path / "v2.zip")
+    buffer = io.BytesIO()
+    np.savez(buffer, **{**memory, "format_version": np.array(7)})
+    data = buffer.getvalue()
+    _rewrite(path, tmp_path / "m7.zip", **{MEMORY_MEMBER: data, CHECKSUM_MEMBER: hashlib.sha256(data).hexdigest()})
+    with pytest.raises(ValueError, match="its memory does not fit this model: memory format version 7 is not supported"):
+        ANQ.load(tmp_path / "m7.zip")
+
+
+def test_load_rejects_an_env_whose_spaces_differ(saved):
+    _, path = saved
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        ANQ.load(path, env=make_vec_env("InvertedPendulum-v4", n_envs=1))
+    # same shapes, other bounds: the stored actions would mean something else
+    rescaled = make_vec_env("Pendulum-v1", n_envs=1, wrapper_class=gym.wrappers.RescaleAction,
+                            wrapper_kwargs=dict(min_action=-1.0, max_action=1.0))
+    with pytest.raises(ValueError, match="Action spaces do not match"):
+        ANQ.load(path, env=rescaled)
+    with pytest.raises(ValueError, match="Box action space"):
+        ANQ.load(path, env=SpacesEnv(spaces.Box(-1, 1, (3,), np.float32), spaces.Discrete(2)))
+    with pytest.raises(ValueError, match="its memory does not fit this model.*buffer_size at least as large"):
+        ANQ.load(path, buffer_size=100)
+
+
+# ---------------------------------------------------------------------------------------- resumption
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_resumed_training_is_bit_exact(tmp_path, n_envs):
+    """learn(N); save; load; learn(M) == learn(N + M): memory, index, q, Sim-Encoder, Adam, actions."""
+    kwargs = {**TINY, "train_freq": 200 // n_envs, "learning_starts": 50}
+    n_steps, m_steps = 400, 400  # 800 rows in a 600-row memory: the ring wraps after the resumption
+
+    obs = np.random.default_rng(0).normal(size=(200, 3)).astype(np.float32)
+    whole = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), seed=0, **kwargs)
+    whole.learn(n_steps + m_steps)
+    whole_noisy = whole.predict(obs, deterministic=False)[0]  # the noise: the global RNG goes on alike
+
+    env = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0)  # the same env object goes on after load
+    ANQ("MlpPolicy", env, seed=0, **kwargs).learn(n_steps).save(tmp_path / "half.zip")
+    resumed = ANQ.load(tmp_path / "half.zip", env=env, force_reset=False)
+    resumed.learn(m_steps, reset_num_timesteps=False)
+    resumed_noisy = resumed.predict(obs, deterministic=False)[0]
+
+    assert whole.num_timesteps == resumed.num_timesteps == n_steps + m_steps
+    assert whole._n_learning_phases == resumed._n_learning_phases == 4
+    assert_same_model(whole, resumed)
+    for a, b in zip(whole.policy.optimizer.state_dict()["state"].values(),
+                    resumed.policy.optimizer.state_dict()["state"].values()):
+        assert all(th.equal(a[name], b[name]) for name in a)
+    assert np.array_equal(whole.predict(obs, deterministic=True)[0], resumed.predict(obs, deterministic=True)[0])
+    assert np.array_equal(whole_noisy, resumed_noisy)
+
+
+def test_hnsw_build_is_deterministic_with_several_threads():
+    """Why resumption can be bit-exact with OpenMP on: FAISS builds the same graph every time."""
+    x = np.random.default_rng(0).normal(size=(3000, 8)).astype(np.float32)
+    faiss.normalize_L2(x)
+    threads = faiss.omp_get_max_threads()
+    graphs = []
+    try:
+        for n_threads in (2, 2, 1):
+            faiss.omp_set_num_threads(n_threads)
+            index = faiss.IndexHNSWFlat(8, 16, faiss.METRIC_INNER_PRODUCT)
+            index.add(x)
+            graphs.append(faiss.serialize_index(index).tobytes())
+    finally:
+        faiss.omp_set_num_threads(threads)
+    assert graphs[0] == graphs[1] == graphs[2]
