@@ -90,35 +90,38 @@ def recall_at_k(memory, queries: np.ndarray, k: int = 10, n_queries: int = 2000,
     rng = np.random.default_rng(seed)
     sample = queries[rng.choice(len(queries), size=min(n_queries, len(queries)), replace=False)]
     keys = memory.index_keys
-    exact = faiss.IndexFlatIP(memory.embeddings.shape[1])
-    exact.add(memory.embeddings[keys % memory.capacity])
+    exact = _exact_index(memory)
     _, exact_ids = exact.search(np.ascontiguousarray(sample, dtype=np.float32), k)
     found, _ = memory.search(sample, k)
     hits = [len(set(found[i]) & set(keys[exact_ids[i]])) for i in range(len(sample))]
     return float(np.mean(hits)) / k
 
 
+def _exact_index(memory) -> faiss.IndexFlatIP:
+    """Exact inner-product search over the rows the HNSW index holds, in its order."""
+    vectors = memory.get(memory.index_keys, fields=("embedding",))["embedding"]
+    exact = faiss.IndexFlatIP(vectors.shape[1])
+    exact.add(vectors)
+    return exact
+
+
 def phase_recall(model: ANQ, k: int = 10, n_queries: int = 2000, seed: int = 0) -> float:
     """
     Recall@k of the learning phase's own neighbour search of s_t+1 (as ``train`` runs it: from the
-    successor's graph node where ``search_from_successor``), against exact search, on sampled
+    graph node of the row whose s_t it is, where there is one), against exact search, on sampled
     non-terminal rows.
     """
     memory = model.memory
     keys = memory.live_keys()
-    slots = keys % memory.capacity
-    successors = memory.successor_positions(keys)
-    reuse = successors >= 0
-    reuse[reuse] = (memory.next_observations[slots[reuse]] == memory.observations[slots[successors[reuse]]]).all(axis=1)
+    rows = memory.get(keys, fields=("next_observation", "terminated"))
+    next_rows = memory.next_state_positions(keys)
     rng = np.random.default_rng(seed)
-    candidates = np.flatnonzero(~memory.terminated[slots])
+    candidates = np.flatnonzero(~rows["terminated"])
     sample = rng.choice(candidates, size=min(n_queries, len(candidates)), replace=False)
-    queries = model.policy.embed(memory.next_observations[slots[sample]])
-    entry_keys = np.where(reuse[sample], keys[np.maximum(successors[sample], 0)], -1)
-    found = model._search_next_states(queries, np.zeros(len(sample), dtype=bool), entry_keys)[0]
-    exact = faiss.IndexFlatIP(memory.embeddings.shape[1])
-    exact.add(memory.embeddings[memory.index_keys % memory.capacity])
-    _, exact_ids = exact.search(np.ascontiguousarray(queries), k)
+    queries = model.policy.embed(rows["next_observation"][sample])
+    entry_keys = np.where(next_rows[sample] >= 0, keys[np.maximum(next_rows[sample], 0)], -1)
+    found = memory.search(queries, k, normalized=True, entry_keys=entry_keys)[0]
+    _, exact_ids = _exact_index(memory).search(np.ascontiguousarray(queries), k)
     hits = [len(set(found[i]) & set(memory.index_keys[exact_ids[i]])) for i in range(len(sample))]
     return float(np.mean(hits)) / k
 
@@ -163,12 +166,11 @@ def single_query_latency(env_id: str, n_rows: int, n_queries: int = 2000, seed: 
             times.append(time.perf_counter() - tic)
         return float(np.median(times) * 1e6)
 
-    flat = faiss.IndexFlatIP(memory.embeddings.shape[1])
-    flat.add(memory.embeddings[memory.index_keys % memory.capacity])
+    flat = _exact_index(memory)
     return {
         "memory.search (HNSW), unit-norm query as the policy passes it": median_us(lambda q: memory.search(q, k, normalized=True)),
         "memory.search (HNSW), normalising a copy of the query": median_us(lambda q: memory.search(q, k)),
-        "faiss index.search (HNSW)": median_us(lambda q: memory._index.search(q, k)),
+        "faiss index.search (HNSW)": median_us(lambda q: memory._index.faiss_index.search(q, k)),
         "exact flat search": median_us(lambda q: flat.search(q, k)),
         "policy.predict (embed + search + argmax)": median_us(lambda q: model.predict(rows["observation"][0], deterministic=True)),
     }
@@ -183,8 +185,7 @@ def main() -> None:
     parser.add_argument("--gradient-steps", type=int, default=100)
     parser.add_argument("--skip-baselines", action="store_true", help="leave out SAC and PPO")
     parser.add_argument("--threads", type=int, default=0, help="FAISS/torch threads (0: their defaults)")
-    parser.add_argument("--paper-settings", action="store_true",
-                        help="also time the phase with efConstruction 40 and the plain HNSW search of every s_t+1")
+    parser.add_argument("--paper-settings", action="store_true", help="also time the phase with efConstruction 40 (FAISS's default)")
     args = parser.parse_args()
     if args.threads:
         faiss.omp_set_num_threads(args.threads)
@@ -215,7 +216,7 @@ def main() -> None:
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     settings = {"defaults": {}}
     if args.paper_settings:
-        settings["efC 40, plain search"] = dict(ef_construction=40, search_from_successor=False)
+        settings["efConstruction 40"] = dict(ef_construction=40)
     for size in args.sizes:
         for label, kwargs in settings.items():
             r = learning_phase(args.env, size, args.gradient_steps, **kwargs)
