@@ -7,6 +7,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import faiss  # noqa: E402
+import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
@@ -45,3 +46,17 @@ def assert_same_model(a, b):
     for (name, p), (_, q) in zip(a.policy.state_dict().items(), b.policy.state_dict().items()):
         assert torch.equal(p, q), name
     assert (a.num_timesteps, a._n_learning_phases) == (b.num_timesteps, b._n_learning_phases)
+
+
+class SpacesEnv(gym.Env):
+    """An env with the given spaces that returns random observations."""
+
+    def __init__(self, observation_space, action_space):
+        self.observation_space, self.action_space = observation_space, action_space
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}

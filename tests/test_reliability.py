@@ -7,27 +7,13 @@ wrong observations, NaN or inf from the env, bad hyperparameters. Files and resu
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import TINY, assert_same_model
+from conftest import TINY, SpacesEnv, assert_same_model
 from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_anq import ANQ
-
-
-class SpacesEnv(gym.Env):
-    """An env with the given spaces that returns random observations."""
-
-    def __init__(self, observation_space, action_space):
-        self.observation_space, self.action_space = observation_space, action_space
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        return self.observation_space.sample(), {}
-
-    def step(self, action):
-        return self.observation_space.sample(), 0.0, False, False, {}
 
 
 class BadValueAt(gym.Wrapper):
