@@ -185,3 +185,21 @@ def test_successor_positions_follow_episodes():
     # rows: 0 (env0 ep a), 1 (env1), 2 (env0 ep a, terminal), 3 (env1), 4 (env0 new ep), 5 (env1)
     assert memory.successor_positions(keys).tolist() == [2, 3, -1, 5, -1, -1]
     assert memory.successor_positions(keys[1:]).tolist() == [2, -1, 4, -1, -1]
+
+
+def test_search_finds_k_live_neighbours_even_when_k_exceeds_ef_search():
+    memory = make_memory(capacity=3_000, ef_search=4)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(3_000, 3))
+    keys = np.concatenate([memory.append(obs[i], obs[i], np.zeros(2), [0.0], [False]) for i in range(3_000)])
+    embeddings = rng.normal(size=(3_000, 8)).astype(np.float32)
+    memory.set_embeddings(keys, embeddings)
+    memory.index()
+    for k in (4, 10, 64):
+        found, sims = memory.search(rng.normal(size=(500, 8)), k)
+        assert (found >= 0).all() and np.isfinite(sims).all(), k  # exactly k live neighbours, every query
+        assert all(len(set(row)) == k for row in found)
+        entries = keys[rng.integers(0, 3_000, 200)]
+        found = memory.search(embeddings[entries - keys[0]], k, entry_keys=entries)[0]
+        assert (found >= 0).all(), k
+    assert memory._index.faiss_index.hnsw.efSearch == 4  # restored after the wider searches

@@ -55,6 +55,48 @@ def test_random_actions_before_first_index():
     assert actions.std() > 0.3  # uniform on [-2, 2]
 
 
+def test_a_budget_too_short_to_learn_warns_and_so_does_the_random_policy():
+    import warnings
+
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **{**SMALL, "train_freq": 2_000})
+    with pytest.warns(UserWarning, match=r"will run no learning phase: the budget ends at 1500 env steps, but the "
+                                         r"first phase comes after 2000 \(train_freq=2000"):
+        model.learn(1_500)
+    with pytest.warns(UserWarning, match="acts uniformly at random"):
+        model.predict(np.zeros(3, np.float32), deterministic=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model.predict(np.zeros(3, np.float32), deterministic=True)  # said once
+        model.learn(500, reset_num_timesteps=False)  # reaches the phase at 2000: nothing to say
+        assert model.memory.is_indexed
+        ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL).learn(500)
+    with pytest.warns(UserWarning, match=r"comes after 1001 .*learning_starts=1000"):
+        ANQ("MlpPolicy", "Pendulum-v1", seed=0, learning_starts=1_000, **SMALL).learn(1_000)
+
+
+def test_learning_leaves_the_global_random_state_alone():
+    import torch as th
+
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)  # SB3 seeds the global RNGs here, as for SAC
+    np.random.seed(123)
+    numpy_before, torch_before = np.random.get_state(), th.get_rng_state()
+    model.learn(1_000)
+    model.predict(np.zeros((4, 3), np.float32), deterministic=False)
+    assert np.array_equal(np.random.get_state()[1], numpy_before[1]) and np.random.get_state()[2] == numpy_before[2]
+    assert th.equal(th.get_rng_state(), torch_before)
+
+
+def test_noise_differs_between_envs_and_follows_its_own_stream():
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = ANQ("MlpPolicy", env, seed=0, noise_std=0.3, noise_std_final=0.1, **SMALL)
+    model.learn(1_000)
+    noise = model.action_noise
+    assert len(noise.noises) == 2 and noise.noises[0].rng is noise.noises[1].rng
+    draws = noise()
+    assert not np.array_equal(draws[0], draws[1])  # each env its own draw
+    assert np.allclose([n._sigma for n in noise.noises], 0.1, atol=1e-6)  # decayed in every env (0.1 in 0.1: none)
+
+
 def test_learning_phases_fall_on_multiples_of_train_freq():
     model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
     model.learn(700)  # one phase at 500, 200 steps waiting

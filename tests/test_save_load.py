@@ -90,6 +90,21 @@ def test_a_file_that_used_a_removed_setting_is_refused_by_name():
         ANQ.load(DATA / "anq-0.1-softmax.zip")
 
 
+def test_load_leaves_the_global_random_state_alone(tmp_path):
+    model = ANQ("MlpPolicy", "Pendulum-v1", **TINY)  # seed=None: SB3 reseeds nothing at load either
+    model.learn(400)
+    model.save(tmp_path / "unseeded.zip")
+    np.random.seed(7)
+    th.manual_seed(7)
+    numpy_before, torch_before = np.random.get_state(), th.get_rng_state()
+    loaded = ANQ.load(tmp_path / "unseeded.zip")
+    numpy_after = np.random.get_state()
+    assert np.array_equal(numpy_after[1], numpy_before[1]) and numpy_after[2] == numpy_before[2]
+    assert th.equal(th.get_rng_state(), torch_before)
+    assert np.random.random() == np.random.RandomState(7).random()  # the user's next draw is the one they seeded
+    assert loaded._noise_rng.bit_generator.state == model._noise_rng.bit_generator.state  # ANQ's own: restored
+
+
 def test_trajectory_bound_and_noise_decay_survive_save_load(tmp_path):
     model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, q_lower_bound="trajectory", noise_std=0.2, noise_std_final=0.0, **SMALL)
     model.learn(1_000)

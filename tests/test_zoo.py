@@ -325,6 +325,11 @@ def test_search_space_caps_train_freq_by_budget_and_builds_anq():
         assert model.policy.embedding_dim == params["policy_kwargs"]["embedding_dim"]
         assert model.n_neighbors == params["n_neighbors"] and model.ef_search == params["ef_search"]
         study.tell(trial, 0.0)
+    for _ in range(50):  # a search keeps only ef_search candidates: never fewer than the neighbours asked for
+        trial = study.ask()
+        params = sample_anq_params(trial)
+        assert params["ef_search"] >= params["n_neighbors"], params
+        study.tell(trial, 0.0)
 
 
 ZOO_KEYS = {"n_timesteps", "policy", "env_wrapper", "normalize", "n_envs", "noise_type", "frame_stack",
@@ -373,6 +378,13 @@ def test_paper_preset_by_name(tmp_path):
                        Loader=yaml.UnsafeLoader)
     config = dict(config)
     assert config["train_freq"] == 200 and config["n_neighbors"] == 10 and config["gamma"] == 0.99
+
+
+def test_a_zoo_run_too_short_to_learn_says_so(tmp_path):
+    # -conf paper learns every 40,000 steps: a 2,000-step run never learns, and must say so
+    result = zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "2000", "--seed", "0",
+                 "--eval-freq", "-1", "-conf", "paper", "-params", "buffer_size:5000", cwd=tmp_path)
+    assert "learn() will run no learning phase" in result.stderr and "train_freq=40000" in result.stderr
 
 
 def test_fast_offscreen_rendering_wrapper():

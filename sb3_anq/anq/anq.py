@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import pathlib
 import time
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -17,7 +18,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_anq.anq.policies import ANQPolicy, check_spaces, contrastive_loss
+from sb3_anq.anq.policies import ANQPolicy, GaussianActionNoise, check_spaces, contrastive_loss
 from sb3_anq.common import save_util
 from sb3_anq.common.buffers import ANQMemory, step_transitions
 from sb3_anq.common.memory import NonFiniteError, sorted_positions
@@ -89,7 +90,8 @@ class ANQ(OffPolicyAlgorithm):
     :param stats_window_size: episodes averaged in the rollout logs
     :param tensorboard_log: tensorboard log folder (None: no tensorboard)
     :param verbose: 0 none, 1 info, 2 debug
-    :param seed: random seed
+    :param seed: random seed (SB3's global seeding, and ANQ's own generators for the noise and the
+        encoder's minibatches, which never touch numpy's global state)
     :param device: torch device of the Sim-Encoder (``"auto"``: CUDA when available)
     :param _init_setup_model: whether to build the networks and memory at creation
     """
@@ -158,6 +160,10 @@ class ANQ(OffPolicyAlgorithm):
         self._steps_since_learning = 0
         self._n_learning_phases = 0
         self._evaluated_next_key = 0  # rows with a key from here on have not been evaluated yet
+        # ANQ's own random streams (the noise of eq. 10, the encoder's minibatches), never numpy's
+        # global state: saved with the model, so resumption is exact without touching the user's RNG.
+        noise_seed, sample_seed = np.random.SeedSequence(seed).spawn(2)
+        self._noise_rng, self._sample_rng = np.random.default_rng(noise_seed), np.random.default_rng(sample_seed)
         if _init_setup_model:
             self._setup_model()
 
@@ -213,9 +219,9 @@ class ANQ(OffPolicyAlgorithm):
         super()._setup_model()
         if self.action_noise is None and (self.noise_std > 0 or self.noise_std_final is not None):
             action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
-            self.action_noise = NormalActionNoise(
-                mean=np.full(action_dim, self.noise_mean, dtype=np.float32),
-                sigma=np.full(action_dim, self.noise_std, dtype=np.float32),
+            self.action_noise = GaussianActionNoise(
+                np.full(action_dim, self.noise_mean, dtype=np.float32), np.full(action_dim, self.noise_std, dtype=np.float32),
+                self._noise_rng,
             )
         self._attach_memory()
 
@@ -302,6 +308,8 @@ class ANQ(OffPolicyAlgorithm):
         callback.on_training_start(locals(), globals())
         assert self.env is not None and isinstance(self.train_freq, TrainFreq)
         per_step = self.train_freq.unit == TrainFrequencyUnit.STEP
+        if per_step and not self.replay_buffer.is_indexed:
+            self._warn_if_no_phase_can_run(total_timesteps)
         while self.num_timesteps < total_timesteps:
             train_freq = self.train_freq
             if per_step:
@@ -323,6 +331,21 @@ class ANQ(OffPolicyAlgorithm):
                 self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)
         callback.on_training_end()
         return self
+
+    def _warn_if_no_phase_can_run(self, total_timesteps: int) -> None:
+        """A budget that ends before the first learning phase leaves a policy that acts at random: say so."""
+        n_envs = self.env.num_envs  # type: ignore[union-attr]
+        per_env = -(-(total_timesteps - self.num_timesteps) // n_envs)
+        until_phase = self.train_freq.frequency - self._steps_since_learning  # type: ignore[union-attr]
+        first = max(until_phase, (self.learning_starts - self.num_timesteps) // n_envs + 1)
+        if per_env < first:
+            warnings.warn(
+                f"learn() will run no learning phase: the budget ends at {total_timesteps} env steps, but the first "
+                f"phase comes after {self.num_timesteps + first * n_envs} (train_freq={self.train_freq.frequency} "  # type: ignore[union-attr]
+                f"steps per env, learning_starts={self.learning_starts}). Until a phase has run every action is "
+                "uniformly random, also with deterministic=True. Raise the budget or lower train_freq.",
+                stacklevel=3,
+            )
 
     def _encoder_inputs(self, observations: np.ndarray) -> np.ndarray:
         """Stored (unnormalised) observations as the policy sees them: through VecNormalize if used."""
@@ -347,7 +370,7 @@ class ANQ(OffPolicyAlgorithm):
         self._update_learning_rate(policy.optimizer)
         losses = []
         for _ in range(gradient_steps):
-            batch = memory.get(memory.sample_keys(batch_size), fields=("observation", "next_observation"))
+            batch = memory.get(memory.sample_keys(batch_size, self._sample_rng), fields=("observation", "next_observation"))
             obs = th.as_tensor(self._encoder_inputs(batch["observation"]), device=self.device)
             next_obs = th.as_tensor(self._encoder_inputs(batch["next_observation"]), device=self.device)
             loss = contrastive_loss(policy.encoder(obs), policy.encoder(next_obs), policy.temperature)
@@ -485,8 +508,11 @@ class ANQ(OffPolicyAlgorithm):
         raw = save_util.read_model_file(path)
         memory_bytes, state = save_util.read_anq_members(raw, path)
         try:
-            model = super().load(io.BytesIO(raw), env=env, device=device, custom_objects=custom_objects,
-                                 print_system_info=print_system_info, force_reset=force_reset, **kwargs)
+            # SB3 builds a fresh policy (torch draws its initial weights) before loading the saved ones:
+            # fork_rng puts the user's torch RNG state back afterwards.
+            with th.random.fork_rng(devices=[]):
+                model = super().load(io.BytesIO(raw), env=env, device=device, custom_objects=custom_objects,
+                                     print_system_info=print_system_info, force_reset=force_reset, **kwargs)
         except (KeyError, ValueError, RuntimeError) as error:  # e.g. an env whose spaces differ
             raise ValueError(f"cannot load {path}: {error}") from error
         save_util.refuse_removed_settings(model.__dict__, path)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import numpy as np
 import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
-from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import Schedule
@@ -219,6 +220,24 @@ def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) ->
         )
 
 
+class GaussianActionNoise(NormalActionNoise):
+    """
+    The exploration noise N(mu, sigma) of eq. (10), drawn from its own numpy ``Generator`` rather
+    than numpy's global state, so that ANQ never touches the user's random state. Copies (SB3 makes
+    one per env) share the generator: each env draws its own noise from one stream.
+    """
+
+    def __init__(self, mean: np.ndarray, sigma: np.ndarray, rng: np.random.Generator):
+        super().__init__(mean, sigma)
+        self.rng = rng
+
+    def __call__(self) -> np.ndarray:
+        return self.rng.normal(self._mu, self._sigma).astype(self._dtype)
+
+    def __deepcopy__(self, memo: dict) -> GaussianActionNoise:
+        return GaussianActionNoise(np.copy(self._mu), np.copy(self._sigma), self.rng)
+
+
 class ANQPolicy(BasePolicy):
     """
     ANQ's policy: no actor network. It embeds the observation with the Sim-Encoder, SEARCHes the
@@ -275,6 +294,7 @@ class ANQPolicy(BasePolicy):
         self.n_neighbors = 10
         self.action_noise = None
         self._numpy_forward: Any = None  # the encoder's numpy forward while it can run in numpy (else False)
+        self._warned_random = False
         self._set_action_bounds()
 
     def _apply(self, *args: Any, **kwargs: Any) -> ANQPolicy:
@@ -361,6 +381,14 @@ class ANQPolicy(BasePolicy):
         actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
         actions[rows_with] = memory.action_of(picked[rows_with])
         if not rows_with.all():  # no neighbour at all (nothing indexed yet)
+            if not memory.is_indexed and not self._warned_random:
+                warnings.warn(
+                    "ANQ acts uniformly at random (also with deterministic=True): no learning phase has run yet, "
+                    "so the memory has no index to act from. The first phase comes after train_freq env steps "
+                    "of learn(); train longer or lower train_freq.",
+                    stacklevel=3,
+                )
+                self._warned_random = True
             actions[~rows_with] = self.random_actions(int((~rows_with).sum()))
         return actions, chosen, keys, sims
 
@@ -378,7 +406,8 @@ class ANQPolicy(BasePolicy):
             return actions
         noise = action_noise()
         if not (np.ndim(noise) == 2 and len(noise) == len(actions)) and not (np.ndim(noise) == 1 and len(actions) == 1):
-            noise = np.stack([np.reshape(action_noise(), -1) for _ in range(len(actions))])  # one draw per row
+            # a batch that is not one row per env: one draw (of the first env's noise) per row
+            noise = np.stack([np.reshape(action_noise(), (-1, actions.shape[1]))[0] for _ in range(len(actions))])
         actions = actions + noise
         np.minimum(actions, 1.0, out=actions)  # np.clip, in fewer microseconds
         np.maximum(actions, -1.0, out=actions)

@@ -8,6 +8,9 @@ which memory row an id is, is the memory's business.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import faiss
 import numpy as np
 from faiss import swig_ptr
@@ -28,6 +31,7 @@ class HNSWIndex:
             faiss_index = faiss.IndexHNSWFlat(int(dim), int(m), faiss.METRIC_INNER_PRODUCT)
             faiss_index.hnsw.efConstruction = int(ef_construction)
         faiss_index.hnsw.efSearch = int(ef_search)
+        self.ef_search = int(ef_search)
         self.faiss_index = faiss_index
         # The bound method, looked up once: attribute access on SWIG objects costs microseconds.
         self._search_c = faiss_index.search_c
@@ -45,6 +49,9 @@ class HNSWIndex:
         ``(similarities, ids)``, both ``(n, k)``, best first; id ``-1`` where fewer were found.
         ``queries`` must be a C-contiguous float32 ``(n, d)`` array (not copied: the per-step path).
         """
+        if k > self.ef_search:
+            with self._candidates_for(k):
+                return self.search(queries, k)
         n = len(queries)
         sims = np.empty((n, k), dtype=np.float32)
         ids = np.empty((n, k), dtype=np.int64)
@@ -64,10 +71,28 @@ class HNSWIndex:
         entry_ids = np.ascontiguousarray(entry_ids, dtype=np.int32)  # locals: swig_ptr holds no reference
         # FAISS's HNSW keeps similarities (not negated distances) for inner-product indexes.
         entry_sims = np.ascontiguousarray(np.einsum("ij,ij->i", queries, entry_vectors), dtype=np.float32)
-        self.faiss_index.search_level_0(
-            n, swig_ptr(queries), k, swig_ptr(entry_ids), swig_ptr(entry_sims), swig_ptr(sims), swig_ptr(ids)
-        )
+        with self._candidates_for(k):
+            self.faiss_index.search_level_0(
+                n, swig_ptr(queries), k, swig_ptr(entry_ids), swig_ptr(entry_sims), swig_ptr(sims), swig_ptr(ids)
+            )
         return sims, ids
+
+    @contextlib.contextmanager
+    def _candidates_for(self, k: int) -> Iterator[None]:
+        """
+        HNSW keeps ``efSearch`` candidates, so it finds at most that many neighbours: a search for
+        more raises efSearch to k for that call (FAISS's advice: efSearch >= k).
+        """
+        if k <= self.ef_search:
+            yield
+            return
+        ef_search, self.ef_search = self.ef_search, int(k)
+        self.faiss_index.hnsw.efSearch = int(k)
+        try:
+            yield
+        finally:
+            self.ef_search = ef_search
+            self.faiss_index.hnsw.efSearch = ef_search
 
     def serialize(self) -> np.ndarray:
         return faiss.serialize_index(self.faiss_index)

@@ -213,12 +213,13 @@ class KeyValueMemory:
         """Stored (scaled) actions of rows that ``search`` just returned (not checked, like ``q_of``)."""
         return self.actions[keys % self.capacity]
 
-    def sample_keys(self, batch_size: int) -> np.ndarray:
-        """Keys of ``batch_size`` live rows drawn uniformly with replacement (numpy's global RNG, as SB3)."""
+    def sample_keys(self, batch_size: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Keys of ``batch_size`` live rows drawn uniformly with replacement (from ``rng``; without, numpy's global RNG, as SB3)."""
         if self.n_live == 0:
             raise ValueError("cannot sample from an empty memory.")
         keys = self.live_keys()
-        return keys[np.random.randint(0, len(keys), size=batch_size)]
+        draw = np.random.randint(0, len(keys), size=batch_size) if rng is None else rng.integers(0, len(keys), size=batch_size)
+        return keys[draw]
 
     def next_state_positions(self, keys: np.ndarray) -> np.ndarray:
         """

@@ -4,7 +4,7 @@ The file is SB3's save file (``data``, ``policy.pth``, ...) with three more memb
 
 - ``anq_memory.npz``: the memory's ``state_dict`` (rows, q values, serialised HNSW index);
 - ``anq_memory.sha256``: its SHA-256, checked at load;
-- ``anq_state.json``: the file format version and the RNG states that exact resumption needs.
+- ``anq_state.json``: the file format version and the action space's RNG state.
 
 (Not ``*.pth``: SB3 reads those as torch state dicts.)
 """
@@ -21,7 +21,6 @@ import zipfile
 from typing import Any
 
 import numpy as np
-import torch as th
 from gymnasium import spaces
 
 from sb3_anq.common.memory import KeyValueMemory
@@ -61,7 +60,7 @@ def memory_from_bytes(memory: KeyValueMemory, data: bytes) -> None:
 
 
 def add_anq_members(sb3_zip: io.BytesIO, memory: KeyValueMemory | None, action_space: spaces.Space) -> bytes:
-    """Append ANQ's members (the memory, its checksum, the RNG states) to the zip SB3 wrote; returns the whole file."""
+    """Append ANQ's members (the memory, its checksum, ANQ's state) to the zip SB3 wrote; returns the whole file."""
     memory_bytes = memory_to_bytes(memory)
     state = {"format_version": FILE_FORMAT_VERSION, **rng_state(action_space)}
     with zipfile.ZipFile(sb3_zip, mode="a") as archive:
@@ -197,18 +196,15 @@ def refuse_removed_settings(attributes: dict[str, Any], path: Any) -> None:
 
 # ---------------------------------------------------------------------- RNG states
 def rng_state(action_space: spaces.Space) -> dict[str, Any]:
-    """The numpy, torch and action-space RNG states, as JSON-able values."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()  # type: ignore[misc]
+    """
+    The action space's RNG state (the uniform random actions), as JSON. ANQ's own generators are
+    attributes of the model, saved by SB3 with the rest; numpy's and torch's global states are the
+    user's and are neither saved nor restored (files of sb3-anq 0.1 carry them: they are ignored).
+    """
     space_rng = getattr(action_space, "_np_random", None)
-    return {
-        "rng": {"numpy": [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)], "torch": th.get_rng_state().tolist()},
-        "action_space_rng": None if space_rng is None else json.loads(json.dumps(space_rng.bit_generator.state, default=int)),
-    }
+    return {"action_space_rng": None if space_rng is None else json.loads(json.dumps(space_rng.bit_generator.state, default=int))}
 
 
 def set_rng_state(state: dict[str, Any], action_space: spaces.Space) -> None:
-    kind, keys, pos, has_gauss, cached = state["rng"]["numpy"]
-    np.random.set_state((kind, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
-    th.set_rng_state(th.tensor(state["rng"]["torch"], dtype=th.uint8))
     if state.get("action_space_rng") is not None:
         action_space.np_random.bit_generator.state = state["action_space_rng"]

@@ -33,15 +33,17 @@ def sample_anq_params(
     budget = trial.user_attrs.get("n_timesteps")
     if budget is not None:
         high = max(low, min(high, int(budget) // (MIN_LEARNING_PHASES * max(1, n_envs))))
+    n_neighbors = trial.suggest_int("n_neighbors", 1, 32, log=True)
     params = {
-        "n_neighbors": trial.suggest_int("n_neighbors", 1, 32, log=True),
+        "n_neighbors": n_neighbors,
         "noise_std": trial.suggest_float("noise_std", 0.01, 0.5, log=True),  # sigma of eq. (10)
         "embedding_dim": trial.suggest_categorical("embedding_dim", [16, 32, 64, 128]),
         "learning_rate": trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True),
         "one_minus_gamma": trial.suggest_float("one_minus_gamma", 1e-3, 0.1, log=True),
         "train_freq": trial.suggest_int("train_freq", low, high, log=True),
         "q_tolerance": trial.suggest_float("q_tolerance", 1e-3, 0.1, log=True),
-        "ef_search": trial.suggest_int("ef_search", 4, 64, log=True),  # HNSW efSearch
+        # HNSW efSearch; at least n_neighbors (a search keeps only efSearch candidates)
+        "ef_search": trial.suggest_int("ef_search", max(4, n_neighbors), 64, log=True),
     }
     trial.set_user_attr("gamma", 1.0 - params["one_minus_gamma"])
     return convert_anq_params(params)
