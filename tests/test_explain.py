@@ -251,7 +251,8 @@ def test_cli_finds_the_latest_zoo_run_and_vec_normalize(saved_agent, tmp_path, c
     assert "vecnormalize.pkl" in printed.err and "Wrote" in printed.out
     text = out.read_text()
     _images(text)
-    assert "no frame: see the observation plot" in text and "VecNormalize</th><td>yes" in text
+    assert text.count('<img class="obs" alt="observation vector (now)"') == 2 and "no frame" not in text  # --no-render: plots on the cards
+    assert "VecNormalize</th><td>yes" in text
     with pytest.raises(FileNotFoundError, match="best_model.zip"):
         main(["--env", ENV_ID, "-f", str(tmp_path / "logs"), "--load-best"])
     direct = main(["--model", str(path), "--env", ENV_ID, "-o", str(tmp_path / "direct.html"), "--n-samples", "1", "--top", "1"])
@@ -262,3 +263,35 @@ def test_explain_function_matches_method(saved_agent):
     model, _ = saved_agent
     obs = _observations(model, 20, seed=6)
     assert [e.chosen.key for e in explain(model.policy, obs)] == [e.chosen.key for e in model.explain(obs)]
+
+
+def test_report_chart_legends_cover_no_bar(saved_agent, tmp_path, monkeypatch):
+    """Every legend of the report's charts sits where no bar is (outside the axes), and inside the saved image."""
+    from matplotlib.patches import Rectangle
+
+    from sb3_anq.explain import report
+
+    figures = []
+    original = report._figure_png
+
+    def keep(figure, *args, **kwargs):
+        figures.append(figure)
+        return original(figure, *args, **kwargs)
+
+    monkeypatch.setattr(report, "_figure_png", keep)
+    model, _ = saved_agent
+    write_report(model, ENV_ID, tmp_path / "report.html", n_samples=3, top=4, render=False)
+    legends = 0
+    for figure in figures:
+        figure.canvas.draw()
+        renderer = figure.canvas.get_renderer()
+        saved = figure.get_tightbbox(renderer).transformed(figure.dpi_scale_trans)  # what bbox_inches="tight" keeps, px
+        bars = [patch.get_window_extent(renderer) for ax in figure.axes for patch in ax.patches
+                if isinstance(patch, Rectangle) and patch.get_height() != 0]
+        for legend in [ax.get_legend() for ax in figure.axes if ax.get_legend()] + list(figure.legends):
+            legends += 1
+            box = legend.get_window_extent(renderer)
+            covered = [bar for bar in bars if bar.overlaps(box)]
+            assert not covered, f"a legend at {box} covers {len(covered)} bars"
+            assert saved.x0 <= box.x0 and box.x1 <= saved.x1 and saved.y0 <= box.y0 and box.y1 <= saved.y1
+    assert legends >= 3  # one per step at least: the actions chart

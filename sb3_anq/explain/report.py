@@ -3,7 +3,9 @@ what it did there and what they were worth (paper Figures 4 and 5).
 
 MuJoCo states are rendered offscreen (``MUJOCO_GL=egl`` unless set: Mesa's software EGL works with no
 display and no GPU) by setting a stored (qpos, qvel) into a separate env. Envs that cannot be
-rendered that way, and rows stored without a simulator state, are shown as observation vectors.
+rendered that way, and rows stored without a simulator state, get a small bar plot of their
+observation vector on their card instead (the current observation marked on each neighbour's).
+Each step shows one row of cards: the current state, the chosen row, then the other neighbours.
 Every image is inlined as a base64 PNG: the HTML file is the whole report.
 """
 
@@ -108,26 +110,36 @@ def _png(image: np.ndarray) -> str:
     return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
 
 
-def _figure_png(figure: Figure) -> str:
+def _figure_png(figure: Figure, tight: bool = True) -> str:
     buffer = io.BytesIO()
     FigureCanvasAgg(figure)
-    figure.savefig(buffer, format="png", dpi=100, bbox_inches="tight")
+    figure.savefig(buffer, format="png", dpi=100, bbox_inches="tight" if tight else None)
     return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
 
 
-def _observation_plot(vectors: list[np.ndarray], labels: list[str], colours: list[str]) -> str:
-    """Observation vectors as grouped bars (for states that cannot be rendered)."""
-    figure = Figure(figsize=(4.2, 2.4))
+def _observation_card_plot(vector: np.ndarray, colour: str, limit: float, width: int, now: np.ndarray | None = None) -> str:
+    """
+    One observation vector as bars, ``width`` px wide (a card's picture where there is no frame).
+
+    ``limit``: the y range is [-limit, limit], the same for every card of a step so that they compare;
+    ``now``: the current observation, drawn as black ticks over the bars (on the neighbours' cards).
+    """
+    vector = np.asarray(vector, dtype=np.float64).reshape(-1)
+    dim = len(vector)
+    figure = Figure(figsize=(width / 100, 0.6 * width / 100), dpi=100, layout="constrained")
     ax = figure.add_subplot()
-    dim = len(vectors[0])
-    width = 0.8 / len(vectors)
-    for i, (vector, label, colour) in enumerate(zip(vectors, labels, colours)):
-        ax.bar(np.arange(dim) + i * width - 0.4 + width / 2, vector, width, label=label, color=colour, alpha=0.6 + 0.4 * (i == 0))
-    ax.set_xlabel("observation dimension")
+    x = np.arange(dim)
+    ax.bar(x, vector, 0.8, color=colour, alpha=0.85)
+    if now is not None:
+        ax.scatter(x, np.asarray(now, dtype=np.float64).reshape(-1), marker="_", s=max(20.0, 3000.0 / dim), color="black",
+                   linewidths=1.5, zorder=3)
     ax.axhline(0, color="black", linewidth=0.5)
-    ax.legend(fontsize=6, ncol=2)
-    ax.tick_params(labelsize=7)
-    return _figure_png(figure)
+    ax.set_ylim(-limit, limit)
+    ax.set_xlim(-0.6, dim - 0.4)
+    ax.set_xticks(x if dim <= 12 else x[:: int(np.ceil(dim / 12))])
+    ax.tick_params(labelsize=6, length=2, pad=1)
+    ax.set_xlabel("observation dimension", fontsize=6, labelpad=1)
+    return _figure_png(figure, tight=False)
 
 
 def _evidence_plot(explanation: Explanation, shown: list[int]) -> str:
@@ -147,7 +159,9 @@ def _evidence_plot(explanation: Explanation, shown: list[int]) -> str:
     ax_action.set_title("actions taken there", fontsize=8)
     ax_action.set_xlabel("action dimension", fontsize=7)
     ax_action.set_xticks(np.arange(dim))
-    ax_action.legend(fontsize=6, ncol=2)
+    # under the axes (below the x label), where it can cover no bar
+    ax_action.legend(fontsize=7, ncol=min(5, len(shown)), loc="upper center", bbox_to_anchor=(0.5, -0.25), frameon=False,
+                     borderaxespad=0, handlelength=1.2, columnspacing=1.0)
     ranks = np.arange(1, len(evidence) + 1)
     ax_q.bar(ranks, [e.q for e in evidence], color=[CHOSEN_COLOUR if e.rank == explanation.chosen_rank else OTHER_COLOUR for e in evidence])
     ax_q.set_title("q of each neighbour (by similarity rank)", fontsize=8)
@@ -246,7 +260,7 @@ def write_report(
         renderer = StateRenderer(env_id, width, height, **(env_kwargs or {}))
     sections = []
     for step in sampled:
-        sections.append(_step_section(step, explanations[step], observations[step], states[step], rewards[step], renderer, top))
+        sections.append(_step_section(step, explanations[step], observations[step], states[step], rewards[step], renderer, top, width))
     if renderer is not None:
         renderer.close()
 
@@ -270,7 +284,7 @@ def write_report(
         "simulator states kept": "yes" if model.memory.sim_state_dim else "no",
         "VecNormalize": "yes" if vec_normalize is not None else "no",
     }
-    path.write_text(_page(env_id, facts, summary_png, sections), encoding="utf-8")
+    path.write_text(_page(env_id, facts, summary_png, sections, width), encoding="utf-8")
     if json_path is not None:
         pathlib.Path(json_path).write_text(json.dumps([e.to_dict() for e in explanations]), encoding="utf-8")
     return ReportSummary(path, length, episode_return, sampled, n_frames, render_ms, time.perf_counter() - started)
@@ -284,42 +298,53 @@ def _step_section(
     reward: float,
     renderer: StateRenderer | None,
     top: int,
+    width: int = 240,
 ) -> str:
+    """One step: a row of cards (now, the chosen row, the other shown neighbours), the charts, the words."""
     if explanation.random:
         return f"<section><h2>Step {step}</h2><pre>{html.escape(str(explanation))}</pre></section>"
     shown = list(range(min(top, len(explanation.evidence))))
     if explanation.chosen_rank not in shown:
         shown.append(explanation.chosen_rank)  # type: ignore[arg-type]
-    cards = []
-    now_caption = f"now (step {step})<br>action {_fmt(explanation.action)}<br>reward {reward:.3f}"
-    if renderer is not None and state is not None:
-        cards.append(_card(_png(renderer.render(state)), now_caption, "now"))
-    vectors, labels, colours = [observation], ["now"], ["black"]
-    for rank in shown:
-        row = explanation.evidence[rank]
-        chosen = rank == explanation.chosen_rank
+    # the chosen row right after the current state, then the others by similarity
+    card_ranks = [explanation.chosen_rank] + [rank for rank in shown if rank != explanation.chosen_rank]
+    rows = [explanation.evidence[rank] for rank in card_ranks]
+
+    def frame_of(sim_state: np.ndarray | None) -> str | None:
+        if renderer is None or sim_state is None or sim_state.size != renderer.nq + renderer.nv:
+            return None
+        return _png(renderer.render(sim_state))
+
+    vectors = [np.asarray(observation, dtype=np.float64).reshape(-1)] + [np.asarray(r.observation, dtype=np.float64).reshape(-1) for r in rows]
+    limit = 1.1 * max(float(np.max(np.abs(np.concatenate(vectors)))), 1e-6)
+
+    def picture(sim_state: np.ndarray | None, vector: np.ndarray, kind: str, colour: str, now: np.ndarray | None) -> str:
+        frame = frame_of(sim_state)
+        if frame is not None:
+            return f'<img alt="{kind}" src="{frame}">'
+        plot = _observation_card_plot(vector, colour, limit, width, now)
+        return f'<img class="obs" alt="observation vector ({kind})" src="{plot}">'
+
+    cards = [_card(picture(state, vectors[0], "now", "#444444", None),
+                   f"now (step {step})<br>action {_fmt(explanation.action)}<br>reward {reward:.3f}", "now")]
+    for row, vector in zip(rows, vectors[1:]):
+        chosen = row.rank == explanation.chosen_rank
+        kind = "chosen" if chosen else "other"
         caption = (
-            f"#{rank + 1}{' chosen' if chosen else ''}: key {row.key}<br>similarity {row.similarity:.4f}<br>"
+            f"#{row.rank + 1}{' chosen' if chosen else ''}: key {row.key}<br>similarity {row.similarity:.4f}<br>"
             f"q {row.q:.3f}, reward {row.reward:.3f}<br>action {_fmt(row.action)}<br>"
             f"episode {row.episode_id}, step {row.episode_step}<br>timestep {row.timestep}"
         )
-        if renderer is not None and row.sim_state is not None and row.sim_state.size == renderer.nq + renderer.nv:
-            cards.append(_card(_png(renderer.render(row.sim_state)), caption, "chosen" if chosen else "other"))
-        else:
-            cards.append(_card(None, caption, "chosen" if chosen else "other"))
-            vectors.append(row.observation)
-            labels.append(f"#{rank + 1} key {row.key}")
-            colours.append(CHOSEN_COLOUR if chosen else OTHER_COLOUR)
+        cards.append(_card(picture(row.sim_state, vector, kind, CHOSEN_COLOUR if chosen else OTHER_COLOUR, vectors[0]), caption, kind))
     parts = [f"<section><h2>Step {step}</h2>", '<div class="cards">', *cards, "</div>"]
-    if len(vectors) > 1 or renderer is None:  # what could not be drawn as a frame, as vectors
-        parts.append(f'<img class="plot" alt="observations of step {step}" src="{_observation_plot(vectors, labels, colours)}">')
+    if any('class="obs"' in card for card in cards[1:]):
+        parts.append('<p class="note">Observation plots: bars are the state of the card, black ticks the current state.</p>')
     parts.append(f'<img class="plot" alt="actions and q of step {step}" src="{_evidence_plot(explanation, shown)}">')
     parts.append(f"<details><summary>The answer in words</summary><pre>{html.escape(str(explanation))}</pre></details></section>")
     return "\n".join(parts)
 
 
-def _card(image: str | None, caption: str, kind: str) -> str:
-    picture = f'<img alt="{kind}" src="{image}">' if image is not None else '<div class="noimage">no frame: see the observation plot</div>'
+def _card(picture: str, caption: str, kind: str) -> str:
     return f'<figure class="{kind}">{picture}<figcaption>{caption}</figcaption></figure>'
 
 
@@ -327,27 +352,29 @@ def _fmt(values: np.ndarray) -> str:
     return html.escape("[" + ", ".join(f"{v:.2f}" for v in np.asarray(values).reshape(-1)) + "]")
 
 
-def _page(env_id: str, facts: dict[str, Any], summary_png: str, sections: list[str]) -> str:
+def _page(env_id: str, facts: dict[str, Any], summary_png: str, sections: list[str], card_width: int = 240) -> str:
     rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in facts.items())
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Why? ANQ on {html.escape(env_id)}</title>
 <style>
-body {{ font-family: sans-serif; max-width: 1200px; margin: 1em auto; color: #222; }}
+body {{ font-family: sans-serif; max-width: 1600px; margin: 1em auto; padding: 0 12px; color: #222; }}
+p {{ max-width: 80ch; }}
 table {{ border-collapse: collapse; }} th, td {{ text-align: left; padding: 2px 10px; border-bottom: 1px solid #ddd; }}
-.cards {{ display: flex; flex-wrap: wrap; gap: 8px; }}
-figure {{ margin: 0; padding: 4px; border: 3px solid #ccc; font-size: 11px; width: 240px; }}
-figure img {{ max-width: 100%; }}
+/* one row: cards shrink to fit the width, and scroll sideways (the chosen one comes second) past ~10 */
+.cards {{ display: flex; flex-wrap: nowrap; gap: 8px; overflow-x: auto; align-items: flex-start; }}
+figure {{ margin: 0; padding: 4px; border: 3px solid #ccc; font-size: 11px; flex: 0 1 {card_width}px; min-width: 120px; overflow-wrap: anywhere; }}
+figure img {{ display: block; width: 100%; max-width: {card_width}px; height: auto; }}
 figure.now {{ border-color: #222; }} figure.chosen {{ border-color: {CHOSEN_COLOUR}; }} figure.other {{ border-color: #9ecae1; }}
-.noimage {{ height: 60px; color: #888; }}
-img.plot {{ display: block; margin-top: 6px; }}
+p.note {{ font-size: 11px; color: #555; margin: 4px 0; }}
+img.plot {{ display: block; margin-top: 6px; max-width: 100%; }}
 pre {{ font-size: 11px; background: #f6f6f6; padding: 6px; overflow-x: auto; }}
 section {{ margin-top: 1.5em; border-top: 1px solid #aaa; }}
 </style></head><body>
 <h1>Why did the agent act as it did? ANQ on {html.escape(env_id)}</h1>
 <p>ANQ's policy is its memory: in each state it retrieves the most similar past states and repeats
 the action taken in the one worth the most (the highest q). Below, for a few steps of one episode of
-the deterministic policy: the current state (black), the most similar retrieved states (blue) and the
-one whose action was repeated (red), with their actions and q values.</p>
+the deterministic policy: the current state (black), the one retrieved state whose action was repeated
+(red) and the other most similar retrieved states (blue), with their actions and q values.</p>
 <table>{rows}</table>
 <h2>The evidence over the episode</h2>
 <img class="plot" alt="summary of the episode" src="{summary_png}">
