@@ -16,6 +16,16 @@ job that fails is reported (its log is kept) and the others go on. Finished jobs
 again skips them, so a sweep that was interrupted resumes where it stopped (a job that was
 interrupted is moved aside and run again; a job whose settings changed is moved aside and rerun).
 
+Which machine made a number: ``done.json`` also records, under ``machine``, what the job ran on,
+measured in the job's own environment just before it starts (``machine_info``): the CPU model and
+flags, the SIMD paths numpy, torch and FAISS chose, the thread settings (OMP_NUM_THREADS,
+MKL_NUM_THREADS, torch's and FAISS's thread counts, the zoo's ``--num-threads``) and the versions of
+python, numpy, torch, faiss, stable-baselines3, rl_zoo3, gymnasium, mujoco and sb3-anq (and its git
+commit). The summary lists the machines and which jobs ran on each. Runs are deterministic on one
+machine, not across CPUs (floating-point kernels differ, RL amplifies the differences): a single
+seed's curve is a sample, and only means over seeds compare across machines. Every table cell over
+seeds is ``mean ± std [min, max]``.
+
 Equal wall-clock: ``--time-budget SECONDS`` gives every algorithm the same training wall-clock
 (``--n-timesteps`` stays the cap); ``--match-wall-clock sac=anq`` gives each SAC job the training
 wall-clock that ANQ took on the same env and seed (SAC jobs then wait for those ANQ jobs).
@@ -59,6 +69,7 @@ class Job:
     message: str = ""
     process: "subprocess.Popen | None" = field(default=None, repr=False)
     time_budget_used: float | None = None  # the wall-clock budget it ran under (None: none)
+    machine: dict | None = None  # what it ran on (machine_info), recorded in done.json
     started: float = 0.0
 
     @property
@@ -204,14 +215,163 @@ def job_command(job: Job, time_budget: float | None, threads: int) -> list[str]:
     return cmd
 
 
+# ---------------------------------------------------------------- which machine
+
+
+#: CPU flags that decide which floating-point kernels numpy, torch and FAISS take (the rest of
+#: /proc/cpuinfo's flags are kept in done.json too).
+SIMD_FLAGS = ("sse4_1", "sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512dq", "avx512bw", "avx512vl",
+              "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8", "asimd", "sve")
+#: The distributions whose versions are recorded (import name, reported name).
+VERSIONED = (("numpy", "numpy"), ("torch", "torch"), ("faiss", "faiss"), ("stable_baselines3", "stable-baselines3"),
+             ("rl_zoo3", "rl_zoo3"), ("gymnasium", "gymnasium"), ("mujoco", "mujoco"), ("sb3_anq", "sb3-anq"))
+
+
+def cpu_info() -> dict:
+    """CPU model and flags (Linux ``/proc/cpuinfo``; ``platform`` elsewhere)."""
+    import platform
+
+    model, flags = None, []
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "Model", "cpu model") and model is None:
+                    model = value.strip()
+                elif key in ("flags", "Features") and not flags:
+                    flags = value.split()
+    except OSError:
+        pass
+    model = model or platform.processor() or platform.machine()
+    return {"model": model, "machine": platform.machine(), "logical_cores": os.cpu_count(),
+            "simd_flags": [f for f in SIMD_FLAGS if f in flags], "flags": flags}
+
+
+def _kernels() -> dict:
+    """The SIMD paths the libraries chose at run time (what differs between CPUs)."""
+    kernels: dict = {}
+    try:
+        try:
+            from numpy._core._multiarray_umath import __cpu_baseline__, __cpu_dispatch__, __cpu_features__
+        except ImportError:  # numpy < 2
+            from numpy.core._multiarray_umath import __cpu_baseline__, __cpu_dispatch__, __cpu_features__
+        kernels["numpy_baseline"] = list(__cpu_baseline__)
+        kernels["numpy_dispatch"] = [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
+    except Exception as error:  # noqa: BLE001 - a numpy without these internals
+        kernels["numpy"] = f"unknown ({error})"
+    try:
+        import torch
+
+        kernels["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+    except Exception as error:  # noqa: BLE001
+        kernels["torch_cpu_capability"] = f"unknown ({error})"
+    try:
+        import faiss
+
+        kernels["faiss_compile_options"] = faiss.get_compile_options().strip()
+        if hasattr(faiss, "SIMDConfig"):  # faiss >= 1.12 with dynamic dispatch: the level it runs at
+            kernels["faiss_simd_level"] = faiss.SIMDConfig.get_level_name()
+    except Exception as error:  # noqa: BLE001
+        kernels["faiss_compile_options"] = f"unknown ({error})"
+    return kernels
+
+
+def _threads() -> dict:
+    threads: dict = {name: os.environ.get(name) for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    try:
+        import torch
+
+        threads["torch_num_threads"] = torch.get_num_threads()
+        threads["torch_interop_threads"] = torch.get_num_interop_threads()
+    except Exception as error:  # noqa: BLE001
+        threads["torch_num_threads"] = f"unknown ({error})"
+    try:
+        import faiss
+
+        threads["faiss_omp_threads"] = faiss.omp_get_max_threads()
+    except Exception as error:  # noqa: BLE001
+        threads["faiss_omp_threads"] = f"unknown ({error})"
+    return threads
+
+
+def _versions() -> dict:
+    import importlib
+    import platform
+
+    versions = {"python": platform.python_version()}
+    for module, name in VERSIONED:
+        try:
+            versions[name] = str(importlib.import_module(module).__version__)
+        except Exception as error:  # noqa: BLE001 - not installed, or broken: say so
+            versions[name] = f"not importable ({type(error).__name__})"
+    return versions
+
+
+def _git_commit() -> str | None:
+    """The commit of the sb3-anq checkout the jobs import (``+dirty`` with uncommitted changes), if a git checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        if commit.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+        return commit.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def local_machine_info() -> dict:
+    """What this interpreter runs on, as seen from inside it (``machine_info`` runs it in the job's environment)."""
+    import platform
+
+    return {"cpu": cpu_info(), "platform": platform.platform(), "kernels": _kernels(), "threads": _threads(),
+            "versions": _versions(), "sb3_anq_commit": _git_commit()}
+
+
+def _print_machine_info() -> None:
+    print(json.dumps(local_machine_info()))
+
+
+def job_environment(threads: int) -> dict[str, str]:
+    """The environment a job runs in: one thread count for OpenMP/MKL, the repository on PYTHONPATH."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH")]))
+    return env
+
+
+_MACHINE_CACHE: dict[int, dict] = {}
+
+
+def machine_info(threads: int) -> dict:
+    """
+    The machine record of a job with ``threads`` threads, measured by the job's interpreter in the
+    job's environment (one short subprocess per thread count and sweep, cached). Never raises: a
+    probe that fails is recorded as ``{"error": ...}`` and the job runs anyway.
+    """
+    if threads not in _MACHINE_CACHE:
+        code = "import benchmarks.compare as c; c._print_machine_info()"
+        try:
+            probe = subprocess.run([sys.executable, "-c", code], env=job_environment(threads), capture_output=True,
+                                   text=True, timeout=300)
+            info = json.loads(probe.stdout.strip().splitlines()[-1]) if probe.returncode == 0 else \
+                {"error": f"probe exit code {probe.returncode}: {probe.stderr.strip().splitlines()[-1:]}"}
+        except (OSError, subprocess.SubprocessError, ValueError, IndexError) as error:
+            info = {"error": f"probe failed: {error}"}
+        info.setdefault("threads", {})["zoo_num_threads"] = threads  # the zoo's --num-threads (torch.set_num_threads)
+        _MACHINE_CACHE[threads] = info
+    return json.loads(json.dumps(_MACHINE_CACHE[threads]))  # a copy per job
+
+
 def start(job: Job, threads: int) -> None:
     budget = job.settings["time_budget"]
     if job.wait_for is not None:
         ref = json.loads((job.wait_for.run_dir / "timing.json").read_text())
         budget = ref["train_seconds"] if budget is None else min(budget, ref["train_seconds"])
     job.run_dir.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH")]))
+    job.machine = machine_info(threads)
+    env = job_environment(threads)
     log = open(job.run_dir / "output.log", "w")
     job.time_budget_used = budget
     job.process = subprocess.Popen(job_command(job, budget, threads), stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -228,7 +388,7 @@ def finish(job: Job) -> None:
     if rc == 0 and summary_file.exists():
         summary = json.loads(summary_file.read_text())
         record = {"settings": job.settings, "summary": summary, "wall_seconds": round(took, 1),
-                  "time_budget_used": job.time_budget_used}
+                  "time_budget_used": job.time_budget_used, "machine": job.machine}
         job.done_file.write_text(json.dumps(record, indent=1))
         job.status = "done"
         print(f"[{time.strftime('%H:%M:%S')}] done  {job.name}: {summary['timesteps']} steps, "
@@ -297,11 +457,100 @@ def per_seed_curves(rows: list[dict], env: str, algo: str) -> list[list[dict]]:
 
 
 def fmt(values: list[float], digits: int = 0) -> str:
+    """One table cell over seeds: ``mean ± std [min, max]`` (the seed spread beside the moments)."""
     if not values:
         return "-"
     if len(values) == 1:
         return f"{values[0]:.{digits}f}"
-    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
+    return (f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f} "
+            f"[{np.min(values):.{digits}f}, {np.max(values):.{digits}f}]")
+
+
+def machine_of(job: Job) -> dict | None:
+    """The machine record of a finished job (None: run before machines were recorded, or not done)."""
+    if job.status != "done" or not job.done_file.exists():
+        return None
+    return json.loads(job.done_file.read_text()).get("machine")
+
+
+def _machine_key(machine: dict) -> str:
+    """Jobs on the same machine with the same software share a label (the commit is listed, not keyed)."""
+    return json.dumps({k: v for k, v in machine.items() if k != "sb3_anq_commit"}, sort_keys=True)
+
+
+def machine_labels(jobs: list[Job]) -> tuple[dict[str, str], dict[str, dict]]:
+    """``({job name: "M1"}, {"M1": machine record})``, numbered in job order, over all envs of a sweep."""
+    labels: dict[str, str] = {}
+    machines: dict[str, dict] = {}
+    by_key: dict[str, str] = {}
+    for job in jobs:
+        machine = machine_of(job)
+        if machine is None:
+            continue
+        key = _machine_key(machine)
+        if key not in by_key:
+            by_key[key] = f"M{len(by_key) + 1}"
+            machines[by_key[key]] = machine
+        labels[job.name] = by_key[key]
+    return labels, machines
+
+
+def _describe_machine(machine: dict, commits: list[str]) -> str:
+    if "error" in machine and "cpu" not in machine:
+        return f"not measured ({machine['error']})"
+    cpu, kernels, threads, versions = (machine.get(k, {}) for k in ("cpu", "kernels", "threads", "versions"))
+    numpy_kernels = "+".join(kernels.get("numpy_baseline", [])) + (
+        " dispatch " + ",".join(kernels["numpy_dispatch"]) if kernels.get("numpy_dispatch") else "")
+    faiss_kernels = kernels.get("faiss_simd_level", "") + f" ({kernels.get('faiss_compile_options', '?')})"
+    thread_text = (f"OMP_NUM_THREADS={threads.get('OMP_NUM_THREADS')}, MKL_NUM_THREADS={threads.get('MKL_NUM_THREADS')}, "
+                   f"torch {threads.get('torch_num_threads')} (interop {threads.get('torch_interop_threads')}), "
+                   f"faiss {threads.get('faiss_omp_threads')}, zoo --num-threads {threads.get('zoo_num_threads')}")
+    version_text = ", ".join(f"{name} {version}" for name, version in versions.items())
+    commit_text = f"; sb3-anq commit {', '.join(commits)}" if commits else ""
+    return (f"{cpu.get('model', '?')} ({cpu.get('machine', '?')}, {cpu.get('logical_cores', '?')} logical cores; "
+            f"SIMD flags {' '.join(cpu.get('simd_flags', [])) or 'none found'}); {machine.get('platform', '?')}; "
+            f"kernels: numpy {numpy_kernels or '?'}, torch {kernels.get('torch_cpu_capability', '?')}, faiss {faiss_kernels}; "
+            f"threads: {thread_text}; {version_text}{commit_text}")
+
+
+def machines_section(env: str, jobs: list[Job], labels: dict[str, str], machines: dict[str, dict]) -> str:
+    """The summary's list of the machines this env's jobs ran on, and which jobs ran where."""
+    done = [j for j in jobs if j.env == env and j.status == "done"]
+    lines = ["### Machines", "",
+             "Runs are deterministic on one machine but not across CPUs (floating-point kernels differ, and RL "
+             "amplifies the differences): a single seed's curve is a sample, and only means over seeds compare "
+             "across machines. Every job's record is the `machine` entry of its `done.json`.", ""]
+    for label, machine in machines.items():
+        on = [j for j in done if labels.get(j.name) == label]
+        if not on:
+            continue
+        commits = sorted({str(json.loads(j.done_file.read_text())["machine"].get("sb3_anq_commit")) for j in on})
+        lines.append(f"- **{label}** ({_jobs_text(on)}): {_describe_machine(machine, commits)}")
+    unrecorded = [j for j in done if j.name not in labels]
+    if unrecorded:
+        lines.append(f"- not recorded ({_jobs_text(unrecorded)}): run before `benchmarks.compare` recorded machines")
+    return "\n".join(lines)
+
+
+def _jobs_text(jobs: list[Job]) -> str:
+    by_algo: dict[str, list[int]] = {}
+    for job in jobs:
+        by_algo.setdefault(job.algo, []).append(job.seed)
+    return "; ".join(f"{algo} seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
+                     for algo, seeds in by_algo.items())
+
+
+def _machine_cell(algo_jobs: list[Job], labels: dict[str, str]) -> str:
+    done = [j for j in algo_jobs if j.status == "done"]
+    if not done:
+        return "-"
+    counts: dict[str, int] = {}
+    for job in done:
+        label = labels.get(job.name, "not recorded")
+        counts[label] = counts.get(label, 0) + 1
+    if len(counts) == 1:
+        return next(iter(counts))
+    return ", ".join(f"{label} ×{n}" for label, n in counts.items())
 
 
 def value_at(curve: list[dict], timestep: int) -> float | None:
@@ -312,7 +561,7 @@ def value_at(curve: list[dict], timestep: int) -> float | None:
 
 def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict], n_timesteps: int,
                   fraction: float, variants: dict[str, str], params: dict[str, list[str]],
-                  target: float | None = None) -> str:
+                  target: float | None = None, labels: dict[str, str] | None = None) -> str:
     at = int(n_timesteps * fraction)
     target_head = f" first eval >= {target:g} (steps) |" if target is not None else ""
 
@@ -321,8 +570,8 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
 
     lines = [
         f"| algo | zoo hyperparameters | seeds done | env steps | final return | return at {at // 1000}k steps "
-        f"| best return |{target_head} training wall-clock s | env steps/s | peak RSS MiB | published (RL Zoo) |",
-        "|---|---|---:|---:|---:|---:|---:|" + ("---:|" if target is not None else "") + "---:|---:|---:|---:|",
+        f"| best return |{target_head} training wall-clock s | env steps/s | peak RSS MiB | published (RL Zoo) | machine |",
+        "|---|---|---:|---:|---:|---:|---:|" + ("---:|" if target is not None else "") + "---:|---:|---:|---:|---|",
     ]
     for algo in algos:
         algo_jobs = [j for j in jobs if j.env == env and j.algo == algo]
@@ -351,7 +600,7 @@ def summary_table(env: str, algos: list[str], jobs: list[Job], rows: list[dict],
         lines.append(
             f"| {algo} | {zoo_hyperparams_entry(variants.get(algo, algo), env, conf)}{params_text(algo)} | {seeds_text} | {fmt(steps)}{budget} | {fmt(finals)} "
             f"| {fmt(at_fraction)} | {fmt(best)} |{target_cell} {fmt(seconds)} | {fmt(speed)} | {fmt(rss)}{rss_note} "
-            f"| {published(env, algo)} |"
+            f"| {published(env, algo)} | {_machine_cell(algo_jobs, labels or {})} |"
         )
     return "\n".join(lines)
 
@@ -393,6 +642,7 @@ def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
         if job.status == "pending" and job.done_file.exists():
             job.status = "done"
     rows = load_evaluations(jobs)
+    labels, machines = machine_labels(jobs)  # numbered over the whole sweep: M1 is the same machine in every env
     for env in args.envs:
         out_dir = args.out / env
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -405,7 +655,7 @@ def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
                 writer.writerow({k: r[k] for k in writer.fieldnames})
         table = summary_table(env, args.algos, jobs, rows, args.n_timesteps, args.fraction,
                               parse_variants(args.variant, args.algos), parse_params(args.hyperparams),
-                              args.target_return)
+                              args.target_return, labels)
         failures = [f"- {j.name}: {j.status}, {j.message}" for j in jobs if j.env == env and j.status in
                     ("failed", "skipped")]
         header = (f"## {env}\n\nBudget {args.n_timesteps} env steps"
@@ -413,12 +663,14 @@ def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
                   + "".join(f", {m} at {r}'s wall-clock (same env and seed)" for m, r in
                             (v.split("=") for v in args.match_wall_clock))
                   + f"; evaluation every {args.eval_freq} steps, {args.eval_episodes} deterministic episodes on a "
-                  f"separate env; returns are mean ± std over seeds of each seed's evaluation mean. "
+                  f"separate env; a seed's return is its evaluation mean, and every cell is mean ± std [min, max] "
+                  f"over seeds; only means over seeds compare across machines (see Machines). "
                   f"Wall-clock excludes evaluation. Published column: RL Zoo benchmark, one run, not measured here.\n")
         extra = "\n\nFailed or skipped jobs:\n" + "\n".join(failures) if failures else ""
-        (out_dir / "summary.md").write_text(header + "\n" + table + extra + "\n")
+        machines_text = "\n\n" + machines_section(env, jobs, labels, machines)
+        (out_dir / "summary.md").write_text(header + "\n" + table + extra + machines_text + "\n")
         plot_curves(env, args.algos, env_rows, out_dir, args.eval_episodes)
-        print(f"\n{header}\n{table}{extra}\n(wrote {out_dir}/evaluations.csv, summary.md, curves_*.png)")
+        print(f"\n{header}\n{table}{extra}{machines_text}\n(wrote {out_dir}/evaluations.csv, summary.md, curves_*.png)")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

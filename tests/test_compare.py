@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -57,7 +58,8 @@ def test_conf_preset_is_passed_and_recorded_only_when_given(tmp_path):
         compare.parse_confs(["paper"])
 
 
-def write_fake_run(job: compare.Job, returns: list[float], seconds: list[float], timesteps: list[int]) -> None:
+def write_fake_run(job: compare.Job, returns: list[float], seconds: list[float], timesteps: list[int],
+                   machine: dict | None = None) -> None:
     job.run_dir.mkdir(parents=True)
     with open(job.timing_file, "w", newline="") as f:
         writer = csv.writer(f)
@@ -67,7 +69,10 @@ def write_fake_run(job: compare.Job, returns: list[float], seconds: list[float],
     summary = {"timesteps": timesteps[-1], "train_seconds": seconds[-1], "eval_seconds": 0.2,
                "time_budget": None, "stopped_by_budget": False}
     (job.run_dir / "timing.json").write_text(json.dumps(summary))
-    job.done_file.write_text(json.dumps({"settings": job.settings, "summary": summary}))
+    record = {"settings": job.settings, "summary": summary}
+    if machine is not None:  # runs from before machine records have none
+        record["machine"] = machine
+    job.done_file.write_text(json.dumps(record))
 
 
 def test_resume_skips_done_jobs_and_moves_stale_ones_aside(tmp_path):
@@ -103,8 +108,9 @@ def test_report_from_runs(tmp_path):
     assert len(rows) == 8 and {r["algo"] for r in rows} == {"anq", "sac"}
     table = (out / "summary.md").read_text()
     anq_line = next(line for line in table.splitlines() if line.startswith("| anq"))
-    assert "-850 ± 50" in anq_line  # final returns -900 and -800
-    assert "300 ± 0" in anq_line  # env steps per second: 600 steps in 2 s
+    assert "| -850 ± 50 [-900, -800] |" in anq_line  # final returns -900 and -800: mean ± std [min, max]
+    assert "| 300 ± 0 [300, 300] |" in anq_line  # env steps per second: 600 steps in 2 s
+    assert "mean ± std [min, max] over seeds" in table
     sac_line = next(line for line in table.splitlines() if line.startswith("| sac"))
     assert "-157 (20k, v1)" in sac_line  # the published reference column
     args = _parse(args_for(tmp_path, "--seeds", "0", "1", "--target-return", "-850"))
@@ -113,8 +119,91 @@ def test_report_from_runs(tmp_path):
     assert "first eval >= -850 (steps)" in table
     anq_line = next(line for line in table.splitlines() if line.startswith("| anq"))
     assert "| 600 (1 of 2 seeds) |" in anq_line  # seed 1 reached -800 at 600 steps, seed 0 never
+    assert "| -850 ± 50 [-900, -800] |" in anq_line
     assert (out / "curves_steps.png").stat().st_size > 1000
     assert (out / "curves_wallclock.png").stat().st_size > 1000
+
+
+def _fake_machine(model: str, torch_version: str = "2.13.0") -> dict:
+    return {"cpu": {"model": model, "machine": "x86_64", "logical_cores": 2, "simd_flags": ["avx2", "fma"],
+                    "flags": ["fpu", "avx2", "fma"]},
+            "platform": "Linux", "kernels": {"numpy_baseline": ["X86_V2"], "numpy_dispatch": ["X86_V3"],
+                                             "torch_cpu_capability": "AVX2", "faiss_compile_options": "OPTIMIZE AVX2",
+                                             "faiss_simd_level": "AVX2"},
+            "threads": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "torch_num_threads": 1,
+                        "torch_interop_threads": 2, "faiss_omp_threads": 1, "zoo_num_threads": 1},
+            "versions": {"python": "3.11.7", "numpy": "2.4.6", "torch": torch_version, "faiss": "1.16.1",
+                         "stable-baselines3": "2.9.2", "rl_zoo3": "2.9.2"},
+            "sb3_anq_commit": "abc123"}
+
+
+def test_machine_record_is_measured_in_the_jobs_environment():
+    """machine_info runs the job's interpreter with the job's thread settings and reports what it finds there."""
+    import platform
+
+    import faiss
+    import numpy
+    import rl_zoo3
+    import stable_baselines3
+    import torch
+
+    compare._MACHINE_CACHE.clear()
+    for threads in (1, 2):
+        machine = compare.machine_info(threads)
+        assert "error" not in machine, machine
+        assert machine["threads"] == {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
+                                      "torch_num_threads": threads, "faiss_omp_threads": threads,
+                                      "torch_interop_threads": machine["threads"]["torch_interop_threads"],
+                                      "zoo_num_threads": threads}
+        versions = machine["versions"]
+        assert versions["python"] == platform.python_version()
+        assert versions["numpy"] == numpy.__version__ and versions["torch"] == torch.__version__
+        assert versions["faiss"] == faiss.__version__ and versions["stable-baselines3"] == stable_baselines3.__version__
+        assert versions["rl_zoo3"] == rl_zoo3.__version__ and versions["sb3-anq"] == __import__("sb3_anq").__version__
+        cpu = machine["cpu"]
+        if Path("/proc/cpuinfo").exists():
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+            models = [line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")]
+            assert not models or cpu["model"] == models[0]
+            assert cpu["flags"] and set(cpu["simd_flags"]) <= set(cpu["flags"])
+        assert machine["kernels"]["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+        assert machine["kernels"]["faiss_compile_options"] == faiss.get_compile_options().strip()
+    assert compare.machine_info(1) is not compare.machine_info(1)  # a copy per job, probed once
+
+
+def test_done_json_and_summary_say_which_machine(tmp_path):
+    args = _parse(args_for(tmp_path, "--seeds", "0", "1"))
+    jobs = {(j.algo, j.seed): j for j in compare.build_jobs(args)}
+    # finish() writes what start() measured into done.json
+    job = jobs[("anq", 0)]
+    job.run_dir.mkdir(parents=True)
+    (job.run_dir / "timing.json").write_text(json.dumps({"timesteps": 600, "train_seconds": 2.0}))
+    job.process, job.started, job.machine = type("Done", (), {"returncode": 0})(), 0.0, _fake_machine("CPU A")
+    compare.finish(job)
+    assert json.loads(job.done_file.read_text())["machine"] == _fake_machine("CPU A")
+    shutil.rmtree(job.run_dir)
+
+    write_fake_run(jobs[("anq", 0)], [-1500, -900], [1.0, 2.0], [300, 600], _fake_machine("CPU A"))
+    write_fake_run(jobs[("sac", 0)], [-1500, -900], [1.0, 2.0], [300, 600], _fake_machine("CPU A"))
+    write_fake_run(jobs[("anq", 1)], [-1500, -800], [1.0, 2.0], [300, 600], _fake_machine("CPU B", "2.12.0"))
+    write_fake_run(jobs[("sac", 1)], [-1500, -800], [1.0, 2.0], [300, 600])  # an old run: no record
+    compare.write_report(args, list(jobs.values()))
+    table = (tmp_path / "out" / "Pendulum-v1" / "summary.md").read_text()
+    lines = table.splitlines()
+    assert next(line for line in lines if line.startswith("| algo")).endswith("| published (RL Zoo) | machine |")
+    anq_line = next(line for line in lines if line.startswith("| anq"))
+    sac_line = next(line for line in lines if line.startswith("| sac"))
+    assert anq_line.endswith("| M1 ×1, M2 ×1 |") and sac_line.endswith("| M1 ×1, not recorded ×1 |")
+    assert "### Machines" in table and "only means over seeds compare across machines" in table
+    m1 = next(line for line in lines if line.startswith("- **M1**"))
+    m2 = next(line for line in lines if line.startswith("- **M2**"))
+    assert m1.startswith("- **M1** (anq seed 0; sac seed 0): CPU A (x86_64, 2 logical cores; SIMD flags avx2 fma)")
+    assert "torch AVX2" in m1 and "faiss AVX2 (OPTIMIZE AVX2)" in m1 and "sb3-anq commit abc123" in m1
+    for text in ("OMP_NUM_THREADS=1", "MKL_NUM_THREADS=1", "torch 1 (interop 2)", "faiss 1", "zoo --num-threads 1",
+                 "python 3.11.7", "numpy 2.4.6", "torch 2.13.0", "faiss 1.16.1", "stable-baselines3 2.9.2", "rl_zoo3 2.9.2"):
+        assert text in m1, text
+    assert m2.startswith("- **M2** (anq seed 1): CPU B") and "torch 2.12.0" in m2
+    assert "- not recorded (sac seed 1): run before" in table
 
 
 def test_sweep_through_the_zoo_with_a_failure_and_equal_wall_clock(tmp_path):
@@ -132,10 +221,16 @@ def test_sweep_through_the_zoo_with_a_failure_and_equal_wall_clock(tmp_path):
     assert anq["timesteps"] == 600 and not anq["stopped_by_budget"]
     assert sac["stopped_by_budget"] and sac["time_budget"] == pytest.approx(anq["train_seconds"], abs=1e-3)
     assert sac["train_seconds"] >= anq["train_seconds"]
+    for algo in ("anq", "sac"):  # each job's machine, measured in its own environment (one thread)
+        machine = json.loads((run / algo / "seed0" / "done.json").read_text())["machine"]
+        assert machine["threads"]["OMP_NUM_THREADS"] == "1" and machine["threads"]["torch_num_threads"] == 1
+        assert machine["threads"]["faiss_omp_threads"] == 1 and machine["threads"]["zoo_num_threads"] == 1
+        assert machine["cpu"]["model"] and {"python", "numpy", "torch", "faiss", "stable-baselines3", "rl_zoo3"} <= set(machine["versions"])
     timing = list(csv.DictReader(open(run / "anq" / "seed0" / "timing.csv")))
     assert [int(r["timestep"]) for r in timing] == [300, 600]
     table = (tmp_path / "out" / "Pendulum-v1" / "summary.md").read_text()
     assert "ppo Pendulum-v1 seed 0: failed" in table
+    assert "- **M1** (anq seed 0; sac seed 0): " in table
     # Running it again resumes: nothing left to do but the failed job.
     again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert "2 of 3 jobs already done" in again.stdout
