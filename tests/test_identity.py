@@ -1,11 +1,13 @@
 """
-The structural redesign (issue 16) changes no result: fixed small training runs give bit-identical
-deterministic actions, chosen rows and q values to those recorded before it
-(``tests/data/identity.npz``, written by ``python -m tests.test_identity`` on the code before the
-redesign). Float kernels differ between CPU models (AVX2 against AVX-512 paths in numpy, torch and
-FAISS), so the comparison runs only on the CPU model that recorded the file; elsewhere it is skipped
-and says why. Keep this test while the refactor lands; drop it (and its data) once a later change is
-meant to change results.
+Refactoring changes no result: fixed small training runs give bit-identical deterministic actions,
+chosen rows, q values and embeddings to those recorded in ``tests/data/identity.npz``.
+
+The structural redesign of 0.2 passed it against data recorded on the code before it. ANQ's own
+random generators (issue 18) then changed the random draws on purpose, and the data was recorded
+again (``python -m tests.test_identity``) on that commit. A change meant to change results records
+it again and says so in its commit. Float kernels differ between CPU models (AVX2 against AVX-512
+paths in numpy, torch and FAISS), so the comparison runs only on the CPU model that recorded the
+file; elsewhere it is skipped and says why.
 """
 
 from __future__ import annotations
