@@ -20,8 +20,8 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.policies import ANQPolicy, GaussianActionNoise, check_spaces, contrastive_loss
 from sb3_anq.common import save_util
-from sb3_anq.common.buffers import ANQMemory, step_transitions
-from sb3_anq.common.memory import NonFiniteError, sorted_positions
+from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.common.memory import sorted_positions
 from sb3_anq.common.q_iteration import LOWER_BOUNDS, episode_returns, iterate_q
 from sb3_anq.common.sim_state import SimStateReader
 from sb3_anq.common.utils import release_free_heap
@@ -43,9 +43,8 @@ class ANQ(OffPolicyAlgorithm):
       mean(q[neighbours])`` over all rows until the largest change is below ``q_tolerance``
       (eq. 6-7), then UPDATE the q column.
 
-    New rows enter their first policy evaluation with q initialised to the discounted return of
-    their episode from that row on. Any start converges to the same fixed point (the iteration is
-    a gamma-contraction), but a start close to it needs far fewer sweeps than zeros.
+    New rows start their first policy evaluation from the discounted return of their episode: any
+    start converges to the same fixed point (a gamma-contraction), a close one in fewer sweeps.
 
     The defaults are the paper's settings (section 4.1) where it gives them: learning rate 3e-4,
     batch 512, Adam, memory of 500,000 rows, HNSW M=16 and ef=10, learning every 40,000 env steps,
@@ -66,24 +65,22 @@ class ANQ(OffPolicyAlgorithm):
     :param noise_mean: mean mu of the Gaussian exploration noise, in scaled action units ([-1, 1])
     :param noise_std: its standard deviation sigma, scaled units (paper: not stated; 0.1)
     :param noise_std_final: None (paper: constant noise) or the ``noise_std`` reached at the end of
-        the ``learn()`` budget, decayed linearly and stepped at each learning phase. Not in the paper.
+        the ``learn()`` budget, decayed linearly at each learning phase (not in the paper)
     :param action_noise: an SB3 ``ActionNoise`` to use instead of the Gaussian one
     :param q_tolerance: stop the Q iteration when the largest change of a sweep is below this (> 0)
     :param max_q_iterations: at most this many sweeps per learning phase
     :param q_lower_bound: ``"none"`` (paper: eq. 7 alone) or ``"trajectory"``: each sweep takes
-        ``q = max(r + gamma v, G)`` with G the discounted return along the row's own stored
-        trajectory to its last stored row, bootstrapped there by that row's q (GEM/MFEC-style).
-        Not in the paper.
+        ``q = max(r + gamma v, G)``, G the discounted return along the row's own stored trajectory
+        (GEM/MFEC-style; not in the paper)
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (paper: not stated; FAISS's default is 40). 16
         builds the index about twice as fast at the same recall on the learned embeddings
-    :param normalize_observations: standardise the Sim-Encoder's inputs with the mean and std of
-        the memory's observations, recomputed at each learning phase (not in the paper: False).
-        With ``VecNormalize`` this is redundant.
-    :param store_sim_state: keep the simulator state (MuJoCo qpos, qvel) of s_t in every memory row,
-        so that retrieved states can be rendered (``sb3_anq.explain``). None: on for MuJoCo envs in a
-        DummyVecEnv (free), off for SubprocVecEnv (a pipe round trip per step); True: on for both
+    :param normalize_observations: standardise the Sim-Encoder's inputs with the memory's mean and
+        std at each learning phase (not in the paper: False; redundant with ``VecNormalize``)
+    :param store_sim_state: keep the MuJoCo state (qpos, qvel) of s_t in every row, so that retrieved
+        states can be rendered (``sb3_anq.explain``). None: for MuJoCo envs in a DummyVecEnv (free)
+        but not through SubprocVecEnv (a pipe round trip per step); True: both; False: never
     :param replay_buffer_class: the memory class (default :class:`ANQMemory`)
     :param replay_buffer_kwargs: extra arguments of the memory
     :param policy_kwargs: arguments of the policy (``net_arch``, ``embedding_dim``, ``temperature``, ...)
@@ -211,11 +208,7 @@ class ANQ(OffPolicyAlgorithm):
             **(self.replay_buffer_kwargs or {}),
         }
         if "sim_state_dim" not in self.replay_buffer_kwargs:  # a loaded model keeps its saved width
-            # None (auto): only where reading it is free (DummyVecEnv); True: also via SubprocVecEnv's pipes
-            dim = SimStateReader(self.env, bool(self.store_sim_state)).dim if self.store_sim_state is not False else 0
-            if self.store_sim_state and dim == 0:
-                raise ValueError("store_sim_state=True needs MuJoCo envs (their qpos, qvel); this env has none.")
-            self.replay_buffer_kwargs["sim_state_dim"] = dim
+            self.replay_buffer_kwargs["sim_state_dim"] = SimStateReader.width(self.env, self.store_sim_state)
         super()._setup_model()
         if self.action_noise is None and (self.noise_std > 0 or self.noise_std_final is not None):
             action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
@@ -271,24 +264,11 @@ class ANQ(OffPolicyAlgorithm):
             new_obs_, reward_ = vec_normalize.get_original_obs(), vec_normalize.get_original_reward()
         else:
             self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
-        next_obs, terminated, truncated = step_transitions(
-            new_obs_, dones, infos, None if vec_normalize is None else vec_normalize.unnormalize_obs
+        replay_buffer.append_step(  # type: ignore[attr-defined]  # APPEND
+            self._last_original_obs, new_obs_, buffer_action, reward_, dones, infos,
+            first_timestep=self.num_timesteps - len(dones) + 1, sim_states=getattr(self, "_last_sim_states", None),
+            unnormalize=None if vec_normalize is None else vec_normalize.unnormalize_obs,
         )
-        n_envs = len(dones)
-        first_timestep = self.num_timesteps - n_envs + 1
-        try:
-            replay_buffer.append(  # type: ignore[attr-defined]  # APPEND
-                self._last_original_obs, next_obs, buffer_action, reward_, terminated=terminated, truncated=truncated,
-                env_indices=np.arange(n_envs), timesteps=np.arange(n_envs) + first_timestep,
-                sim_states=getattr(self, "_last_sim_states", None),
-            )
-        except NonFiniteError as error:
-            env_index = error.rows[0]  # one row per env: the row of the batch is the env index
-            raise ValueError(
-                f"the env returned a NaN or infinite {error.field} at timestep {first_timestep + env_index} "
-                f"(env index {env_index}); the memory was left as it was before this step. "
-                "Check the environment, or wrap it to sanitise its outputs."
-            ) from None
         self._last_obs = new_obs  # type: ignore[assignment]
         if vec_normalize is not None:
             self._last_original_obs = new_obs_

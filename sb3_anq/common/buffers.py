@@ -13,7 +13,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_anq.common.memory import KeyValueMemory
+from sb3_anq.common.memory import KeyValueMemory, NonFiniteError
 
 
 class ANQMemory(KeyValueMemory, ReplayBuffer):
@@ -76,6 +76,37 @@ class ANQMemory(KeyValueMemory, ReplayBuffer):
         done = np.asarray(done, dtype=bool).reshape(-1)
         truncated = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos], dtype=bool)
         self.append(obs, next_obs, action, reward, done & ~truncated, done & truncated)
+
+    def append_step(
+        self,
+        obs: np.ndarray,
+        new_obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+        first_timestep: int,
+        unnormalize: Any = None,
+        sim_states: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """
+        APPEND the rows of one VecEnv step, one per env (env i's row has timestep
+        ``first_timestep + i``), with s_t+1 and the flags from ``step_transitions``. A NaN or inf
+        from the env writes nothing and raises a ``ValueError`` naming the timestep and the env.
+        """
+        next_obs, terminated, truncated = step_transitions(new_obs, dones, infos, unnormalize)
+        n_envs = len(dones)
+        try:
+            return self.append(obs, next_obs, actions, rewards, terminated=terminated, truncated=truncated,
+                               env_indices=np.arange(n_envs), timesteps=np.arange(n_envs) + first_timestep,
+                               sim_states=sim_states)
+        except NonFiniteError as error:
+            env_index = error.rows[0]  # one row per env: the row of the batch is the env index
+            raise ValueError(
+                f"the env returned a NaN or infinite {error.field} at timestep {first_timestep + env_index} "
+                f"(env index {env_index}); the memory was left as it was before this step. "
+                "Check the environment, or wrap it to sanitise its outputs."
+            ) from None
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         """SB3's ``ReplayBuffer.sample``: uniform over live rows, as torch tensors."""

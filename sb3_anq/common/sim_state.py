@@ -35,7 +35,7 @@ class SimStateReader:
     - ``DummyVecEnv`` of MuJoCo envs: read directly from each env's ``data`` (a few microseconds).
     - Other VecEnvs (``SubprocVecEnv``) whose envs have ``state_vector``, only if
       ``allow_round_trip``: one ``env_method`` round trip per step to the workers (about +10% per
-      collection step measured, see the README), so ANQ does it only when asked explicitly.
+      collection step measured, docs/explanations.md), so ANQ does it only when asked explicitly.
     - Anything else: ``dim == 0``, nothing is read.
 
     :param env: the VecEnv the algorithm collects from (wrappers allowed)
@@ -64,6 +64,20 @@ class SimStateReader:
             self.mode = "env_method"
             self.dim = int(np.asarray(first).size)
         self._base = base
+
+    @staticmethod
+    def width(env: VecEnv | None, store_sim_state: bool | None) -> int:
+        """
+        How many simulator-state columns the memory keeps for ``env`` under ANQ's ``store_sim_state``:
+        None (auto) only where reading is free (DummyVecEnv of MuJoCo envs), True also through
+        SubprocVecEnv's pipes (an error where nothing can be read), False none.
+        """
+        if store_sim_state is False:
+            return 0
+        dim = SimStateReader(env, bool(store_sim_state)).dim
+        if store_sim_state and dim == 0:
+            raise ValueError("store_sim_state=True needs MuJoCo envs (their qpos, qvel); this env has none.")
+        return dim
 
     def read_or_nan(self, dim: int) -> np.ndarray:
         """``read()``, or NaN rows (``(n_envs, dim)``: "not captured") where it gives no states of width ``dim``."""
