@@ -174,7 +174,7 @@ class MemoryMachine(RuleBasedStateMachine):
 
     @invariant()
     def restores_exactly(self):
-        self._restored(self.memory, "state_dict")  # to_bytes, what ANQ.save writes, wraps it: see round_trip
+        self._restored(self.memory, "state_dict")  # memory_to_bytes, what ANQ.save writes, wraps it: see round_trip
 
     @invariant()
     def dead_keys_raise(self):
