@@ -3,8 +3,8 @@
     python -m benchmarks.ablation_table --results results/ablation --budget 300000
 
 Reads ``<results>/<env>/evaluations.csv`` (written by ``benchmarks.compare``) and prints a markdown
-table: one row per column of the ablation, per env the final return (mean ± std over the seeds
-that finished the budget, and how many), and, where ``--target ENV=R`` is given, the first
+table: one row per column of the ablation, per env the final return (mean ± std [min, max] over
+the seeds that finished the budget, and how many), and, where ``--target ENV=R`` is given, the first
 evaluation step at which each seed reached R. Seeds that did not finish are left out of the mean and
 counted apart, so a partial sweep reads as one.
 """
@@ -36,7 +36,8 @@ def cell(curves: dict[int, list[tuple[int, float]]], budget: int, target: float 
     if len(finished) == 1:
         text = f"{finals[0]:.0f} (best {best[0]:.0f})"
     else:
-        text = f"{finals.mean():.0f} ± {finals.std():.0f} (best {best.mean():.0f}; {len(finished)} seeds)"
+        text = (f"{finals.mean():.0f} ± {finals.std():.0f} [{finals.min():.0f}, {finals.max():.0f}] "
+                f"(best {best.mean():.0f}; {len(finished)} seeds)")
     if target is not None:
         firsts = [next((t for t, r in c if r >= target), None) for c in finished.values()]
         hit = [f for f in firsts if f is not None]
@@ -62,7 +63,7 @@ def main() -> None:
             if (args.results / env / "evaluations.csv").exists()}
     columns = args.columns or sorted(dict.fromkeys(algo for runs in data.values() for algo in runs),
                                      key=lambda c: (c != "paper", c.startswith("small"), c))
-    print(f"Final return at {args.budget} env steps (mean ± std over the seeds that finished; best: highest evaluation):\n")
+    print(f"Final return at {args.budget} env steps (mean ± std [min, max] over the seeds that finished; best: highest evaluation):\n")
     print("| column | " + " | ".join(data) + " |")
     print("|---|" + "---:|" * len(data))
     for algo in columns:

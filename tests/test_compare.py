@@ -255,7 +255,7 @@ def test_ablation_table_counts_only_finished_seeds(tmp_path, capsys):
     sys.argv = ["ablation_table", "--results", str(tmp_path), "--budget", "30000", "--envs", "InvertedPendulum-v4"]
     ablation_table.main()
     out = capsys.readouterr().out
-    assert "| small | 950 ± 50 (best 950; 2 seeds); >= 950 at 20k (1 seeds never) |" in out
+    assert "| small | 950 ± 50 [900, 1000] (best 950; 2 seeds); >= 950 at 20k (1 seeds never) |" in out
     assert "| paper | - |" in out
 
 
