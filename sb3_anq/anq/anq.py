@@ -350,7 +350,7 @@ class ANQ(OffPolicyAlgorithm):
         self._update_learning_rate(policy.optimizer)
         losses = []
         for _ in range(gradient_steps):
-            batch = memory.get(memory.sample_keys(batch_size, self._sample_rng), fields=("observation", "next_observation"))
+            batch = memory.get(memory.sample_keys(batch_size, self._sample_rng, among=keys), fields=("observation", "next_observation"))
             obs = th.as_tensor(self._encoder_inputs(batch["observation"]), device=self.device)
             next_obs = th.as_tensor(self._encoder_inputs(batch["next_observation"]), device=self.device)
             loss = contrastive_loss(policy.encoder(obs), policy.encoder(next_obs), policy.temperature)
@@ -365,7 +365,8 @@ class ANQ(OffPolicyAlgorithm):
         tic = time.perf_counter()
         embeddings = policy.embed(self._encoder_inputs(rows["observation"]))
         # s_t+1 of a row is mostly s_t of the next row of its episode: reuse that embedding.
-        next_rows = memory.next_state_positions(keys)
+        successors = memory.successor_positions(keys)
+        next_rows = memory.next_state_positions(keys, successors)
         reuse = next_rows >= 0
         next_embeddings = np.empty_like(embeddings)
         next_embeddings[reuse] = embeddings[next_rows[reuse]]
@@ -397,9 +398,8 @@ class ANQ(OffPolicyAlgorithm):
         if new_rows.any():
             returns = episode_returns(rows["episode_id"], rows["episode_step"], rows["reward"], rows["terminated"], self.gamma)
             q_init[new_rows] = returns[new_rows]
-        successors = memory.successor_positions(keys) if self.q_lower_bound == "trajectory" else None
         result = iterate_q(rows["reward"], rows["terminated"], neighbor_rows, q_init, self.gamma, self.q_tolerance,
-                           self.max_q_iterations, successors=successors)
+                           self.max_q_iterations, successors=successors if self.q_lower_bound == "trajectory" else None)
         memory.update(keys, result.q_values)
         self._evaluated_next_key = memory.next_key
         timings["q_iteration"] = time.perf_counter() - tic

@@ -213,21 +213,27 @@ class KeyValueMemory:
         """Stored (scaled) actions of rows that ``search`` just returned (not checked, like ``q_of``)."""
         return self.actions[keys % self.capacity]
 
-    def sample_keys(self, batch_size: int, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Keys of ``batch_size`` live rows drawn uniformly with replacement (from ``rng``; without, numpy's global RNG, as SB3)."""
+    def sample_keys(self, batch_size: int, rng: np.random.Generator | None = None, among: np.ndarray | None = None) -> np.ndarray:
+        """
+        Keys of ``batch_size`` live rows drawn uniformly with replacement, from ``rng`` (without:
+        numpy's global RNG, as SB3). ``among``: the live keys, when the caller has them already
+        (a learning phase draws many minibatches from one memory).
+        """
         if self.n_live == 0:
             raise ValueError("cannot sample from an empty memory.")
-        keys = self.live_keys()
+        keys = self.live_keys() if among is None else among
         draw = np.random.randint(0, len(keys), size=batch_size) if rng is None else rng.integers(0, len(keys), size=batch_size)
         return keys[draw]
 
-    def next_state_positions(self, keys: np.ndarray) -> np.ndarray:
+    def next_state_positions(self, keys: np.ndarray, successors: np.ndarray | None = None) -> np.ndarray:
         """
         For each of ``keys`` (live, sorted), the position in ``keys`` of the row whose s_t is this
         row's s_t+1 (the next row of its episode, checked equal, not assumed), or -1: the learning
         phase reuses that row's embedding and starts the search of s_t+1 from its graph node.
+        ``successors``: ``successor_positions(keys)``, when the caller has it already.
         """
-        successors = self.successor_positions(keys)
+        if successors is None:
+            successors = self.successor_positions(keys)
         slots = np.asarray(keys, dtype=np.int64) % self.capacity
         found = successors >= 0
         found[found] = (self.next_observations[slots[found]] == self.observations[slots[successors[found]]]).all(
