@@ -18,7 +18,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_anq.anq.policies import ANQPolicy, GaussianActionNoise, check_spaces, contrastive_loss
+from sb3_anq.anq.policies import ANQPolicy, EliteEpisodes, GaussianActionNoise, check_spaces, contrastive_loss
 from sb3_anq.common import save_util
 from sb3_anq.common.buffers import ANQMemory
 from sb3_anq.common.memory import sorted_positions
@@ -72,6 +72,11 @@ class ANQ(OffPolicyAlgorithm):
     :param q_lower_bound: ``"none"`` (paper: eq. 7 alone) or ``"trajectory"``: each sweep takes
         ``q = max(r + gamma v, G)``, G the discounted return along the row's own stored trajectory
         (GEM/MFEC-style; not in the paper)
+    :param elite_episodes: 0 (paper) or how many of the best finished episodes stored the policy
+        replays: the deterministic policy takes the stored action of the nearest elite row
+        (standardised observation distance), and so do ``elite_fraction`` of the exploring episodes
+        (the others take the paper's choice); not in the paper (docs/research/learning-redesign.md)
+    :param elite_fraction: the probability that an exploring episode follows the elite
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (paper: not stated; FAISS's default is 40). 16
@@ -116,6 +121,8 @@ class ANQ(OffPolicyAlgorithm):
         q_tolerance: float = 0.01,
         max_q_iterations: int = 1000,
         q_lower_bound: str = "none",
+        elite_episodes: int = 0,
+        elite_fraction: float = 0.8,
         hnsw_m: int = 16,
         ef_search: int = 10,
         ef_construction: int = 16,
@@ -147,6 +154,10 @@ class ANQ(OffPolicyAlgorithm):
         self.q_tolerance = q_tolerance
         self.max_q_iterations = max_q_iterations
         self.q_lower_bound = q_lower_bound
+        self.elite_episodes = elite_episodes
+        self.elite_fraction = elite_fraction
+        self.elite: EliteEpisodes | None = None
+        self._following_elite = np.zeros(0, dtype=bool)  # per env: does its current episode follow the elite?
         self.hnsw_m = hnsw_m
         self.ef_search = ef_search
         self.ef_construction = ef_construction
@@ -159,8 +170,9 @@ class ANQ(OffPolicyAlgorithm):
         self._evaluated_next_key = 0  # rows with a key from here on have not been evaluated yet
         # ANQ's own random streams (the noise of eq. 10, the encoder's minibatches), never numpy's
         # global state: saved with the model, so resumption is exact without touching the user's RNG.
-        noise_seed, sample_seed = np.random.SeedSequence(seed).spawn(2)
+        noise_seed, sample_seed, elite_seed = np.random.SeedSequence(seed).spawn(3)
         self._noise_rng, self._sample_rng = np.random.default_rng(noise_seed), np.random.default_rng(sample_seed)
+        self._elite_rng = np.random.default_rng(elite_seed)
         if _init_setup_model:
             self._setup_model()
 
@@ -184,6 +196,8 @@ class ANQ(OffPolicyAlgorithm):
             (int(self.max_q_iterations) >= 1, f"max_q_iterations must be at least 1, got {self.max_q_iterations}."),
             (int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}."),
             (self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}."),
+            (int(self.elite_episodes) >= 0, f"elite_episodes must be >= 0 (0: no elite), got {self.elite_episodes}."),
+            (0.0 <= float(self.elite_fraction) <= 1.0, f"elite_fraction must lie in [0, 1], got {self.elite_fraction}."),
             (int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}."),
             (int(freq) >= 1, f"train_freq must be at least 1, got {freq}."),
         ] + [(int(getattr(self, name)) >= 1, f"{name} must be at least 1, got {getattr(self, name)}.")
@@ -222,6 +236,7 @@ class ANQ(OffPolicyAlgorithm):
         self.policy.memory = self.replay_buffer
         self.policy.n_neighbors = int(self.n_neighbors)
         self.policy.action_noise = self.action_noise
+        self.policy.elite = self.elite
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer`` (a pickled memory), then the policy searches the loaded memory."""
@@ -241,13 +256,24 @@ class ANQ(OffPolicyAlgorithm):
             scaled = self.policy.random_actions(n_envs)
         else:
             assert self._last_obs is not None, "self._last_obs was not set"
-            scaled = self.policy.scaled_action(self._last_obs, action_noise)  # type: ignore[arg-type]  # eq. (8)-(10)
+            scaled = self.policy.scaled_action(self._last_obs, action_noise, self._elite_followers(n_envs))  # type: ignore[arg-type]  # eq. (8)-(10)
         if self.replay_buffer.sim_state_dim:  # the state of s_t: env.step comes right after this
             reader = getattr(self, "_sim_state_reader", None)
             if reader is None or reader.env is not self.env:
                 reader = self._sim_state_reader = SimStateReader(self.env, bool(self.store_sim_state))
             self._last_sim_states = reader.read_or_nan(self.replay_buffer.sim_state_dim)
         return self.policy.unscale_action(scaled), scaled
+
+    def _elite_followers(self, n_envs: int) -> np.ndarray | None:
+        """Which envs' current episodes follow the elite, drawn at each episode's first step."""
+        if self.elite is None:
+            return None
+        if len(self._following_elite) != n_envs:
+            self._following_elite = np.zeros(n_envs, dtype=bool)
+        starts = self.replay_buffer.steps_into_episode() == 0
+        if starts.any():
+            self._following_elite[starts] = self._elite_rng.random(int(starts.sum())) < self.elite_fraction
+        return self._following_elite
 
     def _store_transition(
         self,
@@ -404,6 +430,10 @@ class ANQ(OffPolicyAlgorithm):
         self._evaluated_next_key = memory.next_key
         timings["q_iteration"] = time.perf_counter() - tic
 
+        # 5. The elite (not in the paper): the best finished episodes, which the policy replays.
+        if self.elite_episodes:
+            self._choose_elite(keys, rows)
+
         if self.noise_std_final is not None:
             self._decay_noise()
         self._n_updates += gradient_steps
@@ -418,6 +448,18 @@ class ANQ(OffPolicyAlgorithm):
         for name, seconds in timings.items():
             self.logger.record(f"time/learn_{name}_s", seconds)
         release_free_heap()
+
+    def _choose_elite(self, keys: np.ndarray, rows: dict[str, np.ndarray]) -> None:
+        positions, returns = self.replay_buffer.best_episodes(keys, self.elite_episodes)
+        if not len(positions):
+            return
+        inputs = self._encoder_inputs(rows["observation"])
+        self.elite = EliteEpisodes(keys[positions], inputs[positions], self.replay_buffer.action_of(keys[positions]),
+                                   returns, inputs.mean(axis=0), inputs.std(axis=0))
+        self.policy.elite = self.elite
+        self.logger.record("train/elite_rows", len(self.elite))
+        self.logger.record("train/elite_return_min", float(returns.min()))
+        self.logger.record("train/elite_return_max", float(returns.max()))
 
     def _decay_noise(self) -> None:
         """``noise_std_final``: sigma falls linearly over the learn() budget, stepped at each learning phase."""
@@ -447,7 +489,11 @@ class ANQ(OffPolicyAlgorithm):
 
         :return: the keys dropped
         """
-        return self.replay_buffer.forget(keys)
+        dropped = self.replay_buffer.forget(keys)
+        if self.elite is not None:
+            self.elite = self.elite.without(dropped)
+            self.policy.elite = self.elite
+        return dropped
 
     # ------------------------------------------------------------------ saving and loading
     def _excluded_save_params(self) -> list[str]:

@@ -238,6 +238,54 @@ class GaussianActionNoise(NormalActionNoise):
         return GaussianActionNoise(np.copy(self._mu), np.copy(self._sigma), self.rng)
 
 
+class EliteEpisodes:
+    """
+    The best stored episodes, as the policy replays them (not in the paper: issue 17's research,
+    docs/research/learning-redesign.md). After each learning phase the ``elite_episodes`` finished
+    episodes of highest return are chosen; acting from them means taking the stored action of the
+    elite row nearest to the state, by the Euclidean distance of the observations standardised with
+    the memory's mean and std at that phase. A closed-loop replay of the best behaviour stored: a
+    noisy replay that survives longer becomes elite in turn (hill-climbing in trajectory space).
+
+    :param keys: the elite rows' memory keys
+    :param observations: their observations (as the policy sees them), ``(m, obs_dim)``
+    :param actions: their stored (scaled) actions
+    :param returns: the return of each row's episode
+    :param mean: per-dimension mean of the memory's observations at the phase
+    :param std: their standard deviation
+    """
+
+    def __init__(self, keys: np.ndarray, observations: np.ndarray, actions: np.ndarray, returns: np.ndarray,
+                 mean: np.ndarray, std: np.ndarray):
+        self.keys = np.asarray(keys, dtype=np.int64)
+        self.observations = np.asarray(observations, dtype=np.float32).reshape(len(self.keys), -1)
+        self.actions = np.asarray(actions, dtype=np.float32)
+        self.returns = np.asarray(returns, dtype=np.float64)
+        self.mean = np.asarray(mean, dtype=np.float64).reshape(-1)
+        self.std = np.maximum(np.asarray(std, dtype=np.float64).reshape(-1), 1e-6)
+        self._points = ((self.observations - self.mean) / self.std).astype(np.float32)
+        self._sq_norms = np.einsum("ij,ij->i", self._points, self._points)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def nearest(self, observations: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` nearest elite rows of each observation: ``(keys (n, k), distances (n, k))``, nearest first."""
+        z = ((np.asarray(observations, dtype=np.float64).reshape(len(observations), -1) - self.mean) / self.std).astype(np.float32)
+        sq = np.maximum(np.einsum("ij,ij->i", z, z)[:, None] - 2 * z @ self._points.T + self._sq_norms, 0.0)
+        k = min(int(k), len(self.keys))
+        near = np.argpartition(sq, k - 1, axis=1)[:, :k] if k < len(self.keys) else np.tile(np.arange(k), (len(z), 1))
+        near = np.take_along_axis(near, np.argsort(np.take_along_axis(sq, near, 1), axis=1, kind="stable"), 1)
+        return near, np.sqrt(np.take_along_axis(sq, near, 1))
+
+    def without(self, keys: np.ndarray) -> EliteEpisodes | None:
+        """The elite less the rows ``keys`` (``model.forget``); None when nothing is left."""
+        kept = ~np.isin(self.keys, keys)
+        if not kept.any():
+            return None
+        return EliteEpisodes(self.keys[kept], self.observations[kept], self.actions[kept], self.returns[kept], self.mean, self.std)
+
+
 class ANQPolicy(BasePolicy):
     """
     ANQ's policy: no actor network. It embeds the observation with the Sim-Encoder, SEARCHes the
@@ -289,8 +337,10 @@ class ANQPolicy(BasePolicy):
         self.obs_dim = int(np.prod(observation_space.shape))
         self.encoder = SimEncoder(self.obs_dim, self.embedding_dim, self.net_arch, activation_fn)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
-        # Set by the algorithm: the memory searched, how many neighbours, the exploration noise.
+        # Set by the algorithm: the memory searched, how many neighbours, the exploration noise,
+        # and the elite episodes the policy replays (None: the paper's choice, eq. 9, alone).
         self.memory = None
+        self.elite: EliteEpisodes | None = None
         self.n_neighbors = 10
         self.action_noise = None
         self._numpy_forward: Any = None  # the encoder's numpy forward while it can run in numpy (else False)
@@ -355,14 +405,39 @@ class ANQPolicy(BasePolicy):
             raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
         return self.memory.search(self.embed(observations), self.n_neighbors, normalized=True)
 
-    def choose(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def choose(
+        self, observations: np.ndarray, from_elite: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
-        The choice of eq. (8)-(9): among the neighbours, the row with the highest q (the first on
-        ties). Before any index exists (nothing learnt yet) the action is uniform random.
+        The action choice. The paper's, eq. (8)-(9): among the neighbours, the row with the highest
+        q (the first on ties); before any index exists (nothing learnt yet) the action is uniform
+        random. With an elite (``elite_episodes``), the stored action of the nearest elite row
+        instead: for every observation, or for those marked in ``from_elite`` (the exploring policy
+        draws per episode which one it follows).
 
         :return: ``(scaled_actions (n, action_dim), chosen_keys (n,), neighbour_keys (n, k),
-            similarities (n, k))``; chosen key ``-1`` where the action was random
+            similarities (n, k))``; chosen key ``-1`` where the action was random. For an elite
+            choice the neighbours are the nearest elite rows and the similarity is minus the
+            standardised distance.
         """
+        if self.elite is None or (from_elite is not None and not from_elite.any()):
+            return self._choose_by_q(observations)
+        if from_elite is None or from_elite.all():
+            return self._choose_from_elite(observations)
+        actions, chosen, keys, sims = self._choose_by_q(observations)
+        actions[from_elite], chosen[from_elite], keys[from_elite], sims[from_elite] = self._choose_from_elite(
+            observations[from_elite])
+        return actions, chosen, keys, sims
+
+    def _choose_from_elite(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        assert self.elite is not None
+        near, distances = self.elite.nearest(observations, self.n_neighbors)
+        keys = np.full((len(near), self.n_neighbors), -1, dtype=np.int64)
+        sims = np.full((len(near), self.n_neighbors), -np.inf, dtype=np.float32)
+        keys[:, : near.shape[1]], sims[:, : near.shape[1]] = self.elite.keys[near], -distances
+        return self.elite.actions[near[:, 0]], keys[:, 0].copy(), keys, sims
+
+    def _choose_by_q(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         assert self.memory is not None
         memory = self.memory
         keys, sims = self.neighbors(observations)
@@ -396,12 +471,14 @@ class ANQPolicy(BasePolicy):
         """``n`` uniformly random actions, scaled to [-1, 1] (from the action space's own RNG)."""
         return self.scale_action(np.array([self.action_space.sample() for _ in range(n)]))
 
-    def scaled_action(self, observations: np.ndarray, action_noise: ActionNoise | None = None) -> np.ndarray:
+    def scaled_action(
+        self, observations: np.ndarray, action_noise: ActionNoise | None = None, from_elite: np.ndarray | None = None
+    ) -> np.ndarray:
         """
         Action in [-1, 1]: the chosen neighbour's, plus one draw of ``action_noise`` (eq. 10; the
         exploring policy), clipped to the bounds. Without noise, exactly a stored action.
         """
-        actions, _, _, _ = self.choose(observations)
+        actions, _, _, _ = self.choose(observations, from_elite)
         if action_noise is None:
             return actions
         noise = action_noise()

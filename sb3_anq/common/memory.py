@@ -255,6 +255,24 @@ class KeyValueMemory:
         successors[order[:-1][follows]] = order[1:][follows]
         return successors
 
+    def best_episodes(self, keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """
+        The ``n`` finished episodes among the rows ``keys`` (live) with the highest return (the sum
+        of their stored rewards): ``(positions in keys of their rows, each row's episode return)``.
+        """
+        slots = np.asarray(keys, dtype=np.int64) % self.capacity
+        episodes, order = np.unique(self.episode_ids[slots], return_inverse=True)
+        returns = np.bincount(order, weights=self.rewards[slots].astype(np.float64), minlength=len(episodes))
+        finished = np.zeros(len(episodes), dtype=bool)
+        np.logical_or.at(finished, order, self.terminated[slots] | self.truncated[slots])
+        ranked = np.flatnonzero(finished)[np.argsort(-returns[finished], kind="stable")][: int(n)]
+        positions = np.flatnonzero(np.isin(order, ranked))
+        return positions, returns[order[positions]]
+
+    def steps_into_episode(self) -> np.ndarray:
+        """For each env, how many steps of its current episode are stored (0: the episode starts now)."""
+        return self._env_episode_steps.copy()
+
     # ------------------------------------------------------------------ the six operations
     def append(
         self,
