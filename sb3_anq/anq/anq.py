@@ -77,6 +77,9 @@ class ANQ(OffPolicyAlgorithm):
         (standardised observation distance), and so do ``elite_fraction`` of the exploring episodes
         (the others take the paper's choice); not in the paper (docs/research/learning-redesign.md)
     :param elite_fraction: the probability that an exploring episode follows the elite
+    :param elite_neighbors: 1: act with the nearest elite row's action; k > 1: with a locally
+        weighted linear regression of the action over the k nearest elite rows (a feedback
+        controller; its weights on the stored actions are exact)
     :param hnsw_m: HNSW graph degree (paper 16)
     :param ef_search: HNSW efSearch (paper "ef" 10)
     :param ef_construction: HNSW efConstruction (paper: not stated; FAISS's default is 40). 16
@@ -123,6 +126,7 @@ class ANQ(OffPolicyAlgorithm):
         q_lower_bound: str = "none",
         elite_episodes: int = 0,
         elite_fraction: float = 0.8,
+        elite_neighbors: int = 1,
         hnsw_m: int = 16,
         ef_search: int = 10,
         ef_construction: int = 16,
@@ -156,6 +160,7 @@ class ANQ(OffPolicyAlgorithm):
         self.q_lower_bound = q_lower_bound
         self.elite_episodes = elite_episodes
         self.elite_fraction = elite_fraction
+        self.elite_neighbors = elite_neighbors
         self.elite: EliteEpisodes | None = None
         self._following_elite = np.zeros(0, dtype=bool)  # per env: does its current episode follow the elite?
         self.hnsw_m = hnsw_m
@@ -197,6 +202,7 @@ class ANQ(OffPolicyAlgorithm):
             (int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}."),
             (self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}."),
             (int(self.elite_episodes) >= 0, f"elite_episodes must be >= 0 (0: no elite), got {self.elite_episodes}."),
+            (int(self.elite_neighbors) >= 1, f"elite_neighbors must be at least 1, got {self.elite_neighbors}."),
             (0.0 <= float(self.elite_fraction) <= 1.0, f"elite_fraction must lie in [0, 1], got {self.elite_fraction}."),
             (int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}."),
             (int(freq) >= 1, f"train_freq must be at least 1, got {freq}."),
@@ -237,6 +243,7 @@ class ANQ(OffPolicyAlgorithm):
         self.policy.n_neighbors = int(self.n_neighbors)
         self.policy.action_noise = self.action_noise
         self.policy.elite = self.elite
+        self.policy.elite_neighbors = int(self.elite_neighbors)
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer`` (a pickled memory), then the policy searches the loaded memory."""

@@ -278,6 +278,26 @@ class EliteEpisodes:
         near = np.take_along_axis(near, np.argsort(np.take_along_axis(sq, near, 1), axis=1, kind="stable"), 1)
         return near, np.sqrt(np.take_along_axis(sq, near, 1))
 
+    def regression_weights(self, observations: np.ndarray, k: int, ridge: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Locally weighted linear regression of the action on the state over the ``k`` nearest elite
+        rows (Atkeson, Moore & Schaal 1997): fit ``a_j = b + K (z_j - z)`` with tricube weights of
+        the distance and a ridge penalty on ``K``, and act with ``b``. ``b`` is linear in the stored
+        actions, ``b = sum_j w_j a_j``: this returns ``(near (n, k), distances (n, k), w (n, k))``.
+        """
+        near, distances = self.nearest(observations, k)
+        z = ((np.asarray(observations, dtype=np.float64).reshape(len(observations), -1) - self.mean) / self.std)
+        diffs = self._points[near].astype(np.float64) - z[:, None, :]  # (n, k, d)
+        scale = np.maximum(distances[:, -1:], 1e-9) * 1.0001
+        kernel = (1 - np.minimum(distances / scale, 1.0) ** 3) ** 3  # tricube
+        design = np.concatenate([np.ones(diffs.shape[:2] + (1,)), diffs], axis=2)  # (n, k, d + 1)
+        weighted = design * kernel[:, :, None]
+        gram = np.einsum("nki,nkj->nij", weighted, design)
+        penalty = np.eye(design.shape[2]) * ridge
+        penalty[0, 0] = 1e-9
+        rows = np.linalg.solve(gram + penalty, np.transpose(weighted, (0, 2, 1)))  # (n, d + 1, k)
+        return near, distances, rows[:, 0, :]
+
     def without(self, keys: np.ndarray) -> EliteEpisodes | None:
         """The elite less the rows ``keys`` (``model.forget``); None when nothing is left."""
         kept = ~np.isin(self.keys, keys)
@@ -341,6 +361,7 @@ class ANQPolicy(BasePolicy):
         # and the elite episodes the policy replays (None: the paper's choice, eq. 9, alone).
         self.memory = None
         self.elite: EliteEpisodes | None = None
+        self.elite_neighbors = 1
         self.n_neighbors = 10
         self.action_noise = None
         self._numpy_forward: Any = None  # the encoder's numpy forward while it can run in numpy (else False)
@@ -431,11 +452,17 @@ class ANQPolicy(BasePolicy):
 
     def _choose_from_elite(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         assert self.elite is not None
-        near, distances = self.elite.nearest(observations, self.n_neighbors)
-        keys = np.full((len(near), self.n_neighbors), -1, dtype=np.int64)
-        sims = np.full((len(near), self.n_neighbors), -np.inf, dtype=np.float32)
+        width = max(self.n_neighbors, self.elite_neighbors)
+        if self.elite_neighbors > 1:
+            near, distances, weights = self.elite.regression_weights(observations, self.elite_neighbors)
+            actions = np.clip(np.einsum("nk,nka->na", weights, self.elite.actions[near]), -1.0, 1.0).astype(np.float32)
+        else:
+            near, distances = self.elite.nearest(observations, self.n_neighbors)
+            actions = self.elite.actions[near[:, 0]]
+        keys = np.full((len(near), width), -1, dtype=np.int64)
+        sims = np.full((len(near), width), -np.inf, dtype=np.float32)
         keys[:, : near.shape[1]], sims[:, : near.shape[1]] = self.elite.keys[near], -distances
-        return self.elite.actions[near[:, 0]], keys[:, 0].copy(), keys, sims
+        return actions, keys[:, 0].copy(), keys, sims
 
     def _choose_by_q(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         assert self.memory is not None
