@@ -283,10 +283,10 @@ def test_load_rejects_an_env_whose_spaces_differ(saved):
 
 
 # ---------------------------------------------------------------------------------------- resumption
-@pytest.mark.parametrize("n_envs", [1, 2])
-def test_resumed_training_is_bit_exact(tmp_path, n_envs):
+@pytest.mark.parametrize("n_envs, extra", [(1, {}), (2, {}), (2, {"elite_episodes": 2})], ids=["1env", "2envs", "elite"])
+def test_resumed_training_is_bit_exact(tmp_path, n_envs, extra):
     """learn(N); save; load; learn(M) == learn(N + M): memory, index, q, Sim-Encoder, Adam, actions."""
-    kwargs = {**TINY, "train_freq": 200 // n_envs, "learning_starts": 50}
+    kwargs = {**TINY, "train_freq": 200 // n_envs, "learning_starts": 50, **extra}
     n_steps, m_steps = 400, 400  # 800 rows in a 600-row memory: the ring wraps after the resumption
 
     obs = np.random.default_rng(0).normal(size=(200, 3)).astype(np.float32)

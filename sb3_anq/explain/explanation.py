@@ -29,7 +29,7 @@ class Evidence:
 
     rank: int  #: 0 = the most similar
     key: int  #: memory key (``memory.get(key)`` returns this row while it is kept)
-    similarity: float  #: cosine similarity of its embedding to the query's
+    similarity: float  #: cosine similarity of its embedding to the query's (elite: minus the standardised distance)
     observation: np.ndarray  #: stored s_t (unnormalised)
     next_observation: np.ndarray  #: stored s_t+1
     action: np.ndarray  #: the action taken there, in the env's bounds
@@ -69,6 +69,10 @@ class Explanation:
     chosen_rank: int | None
     random: bool = False
     reason: str = ""
+    #: how the action was chosen: "q" (the highest q among the neighbours, eq. 9) or "elite" (the
+    #: nearest state of the best stored episodes, ``elite_episodes``)
+    rule: str = "q"
+    elite_returns: tuple[float, ...] = ()  #: for ``rule == "elite"``: each evidence row's episode return
 
     @property
     def chosen(self) -> Evidence | None:
@@ -80,6 +84,8 @@ class Explanation:
         if self.random or self.chosen is None:
             return f"Why {act}?\nI have no evidence for it: {self.reason}."
         best = self.chosen
+        if self.rule == "elite":
+            return self._elite_text()
         n = len(self.evidence)
         sims = [e.similarity for e in self.evidence]
         others = [e.q for e in self.evidence if e.rank != best.rank]
@@ -109,9 +115,33 @@ class Explanation:
         lines.append("(* = the row whose action I repeat: the highest q among the neighbours.)")
         return "\n".join(lines)
 
+    def _elite_text(self) -> str:
+        best = self.chosen
+        assert best is not None
+        lines = [
+            f"Why {_vector(self.action)}?",
+            "I chose this action because it is what I did in the most similar state of my best episodes "
+            f"(the finished episodes of highest return in my memory): memory row {best.key} (episode {best.episode_id}, "
+            f"step {best.episode_step}, an episode that returned {self.elite_returns[best.rank]:.1f}; collected at "
+            f"timestep {best.timestep}; standardised observation distance {-best.similarity:.3f}), where it earned "
+            f"a reward of {best.reward:.3f} and is worth q = {best.q:.3f}.",
+            f"The {len(self.evidence)} nearest states of my best episodes:",
+            f"  {'':1}{'rank':>4} {'key':>8} {'distance':>10} {'q':>10} {'reward':>9} {'episode:step':>13} {'ep. return':>10}  action",
+        ]
+        for e in self.evidence:
+            mark = "*" if e.rank == best.rank else " "
+            lines.append(
+                f"  {mark}{e.rank + 1:>4} {e.key:>8} {-e.similarity:>10.4f} {e.q:>10.3f} {e.reward:>9.3f} "
+                f"{f'{e.episode_id}:{e.episode_step}':>13} {self.elite_returns[e.rank]:>10.1f}  {_vector(e.action)}"
+            )
+        lines.append("(* = the row whose action I repeat: the nearest state of my best episodes.)")
+        return "\n".join(lines)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain lists, numbers and strings (JSON-ready)."""
         return {
+            "rule": self.rule,
+            "elite_returns": list(self.elite_returns),
             "action": self.action.tolist(),
             "random": self.random,
             "reason": self.reason,
@@ -147,6 +177,8 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
     rows = memory.get(keys[found])  # one GET for the whole batch, rows in (observation, rank) order
     all_evidence = _evidence_rows(rows, sims[found], policy)
     reason = NO_INDEX_REASON if not memory.is_indexed else NO_NEIGHBOUR_REASON
+    elite = policy.elite  # with an elite the deterministic choice comes from it (ANQPolicy.choose)
+    returns_of = {} if elite is None else dict(zip(elite.keys.tolist(), elite.returns.tolist()))
     n_found = found.sum(axis=1).tolist()
     chosen_list = chosen.tolist()
     explanations = []
@@ -161,7 +193,11 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
                 row.rank = rank
                 if row.key == chosen_list[i]:
                     chosen_rank = rank
-            explanations.append(Explanation(obs[i], actions[i], tuple(evidence), chosen_rank))
+            if elite is None:
+                explanations.append(Explanation(obs[i], actions[i], tuple(evidence), chosen_rank))
+            else:
+                explanations.append(Explanation(obs[i], actions[i], tuple(evidence), chosen_rank, rule="elite",
+                                                elite_returns=tuple(returns_of[e.key] for e in evidence)))
         offset += n_found[i]
     return explanations if vectorized else explanations[0]
 

@@ -1,0 +1,71 @@
+"""The elite (``elite_episodes``): the policy replays the best finished episodes stored."""
+
+import numpy as np
+import pytest
+from conftest import TINY
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_anq import ANQ
+from sb3_anq.common.memory import KeyValueMemory
+
+
+@pytest.fixture(scope="module")
+def elite_model():
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, elite_episodes=2, **TINY)
+    model.learn(800)
+    return model
+
+
+def test_best_episodes_are_the_finished_ones_of_highest_return():
+    memory = KeyValueMemory(100, obs_shape=(1,), action_dim=1)
+    # episodes: A return 3 (finished), B return 10 (finished), C return 20 (still running)
+    for reward, done in [(1, 0), (2, 1), (5, 0), (5, 1), (10, 0), (10, 0)]:
+        memory.append(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.array([reward]), np.array([bool(done)]))
+    keys = memory.live_keys()
+    positions, returns = memory.best_episodes(keys, 1)
+    assert positions.tolist() == [2, 3] and returns.tolist() == [10, 10]
+    positions, returns = memory.best_episodes(keys, 5)
+    assert positions.tolist() == [0, 1, 2, 3] and returns.tolist() == [3, 3, 10, 10]
+
+
+def test_the_deterministic_policy_takes_the_nearest_elite_rows_action(elite_model):
+    elite = elite_model.elite
+    assert elite is not None and len(np.unique(elite.returns)) <= 2
+    rows = elite_model.memory.get(elite.keys)
+    obs = np.random.default_rng(1).normal(size=(50, 3)).astype(np.float32)
+    z, points = (obs - elite.mean) / elite.std, (rows["observation"] - elite.mean) / elite.std
+    nearest = np.argmin(((z[:, None, :] - points[None]) ** 2).sum(-1), axis=1)
+    actions, _ = elite_model.predict(obs, deterministic=True)
+    assert np.allclose(actions, elite_model.policy.unscale_action(rows["action"][nearest]), atol=1e-6)
+    explanations = elite_model.explain(obs)
+    assert [e.chosen.key for e in explanations] == elite.keys[nearest].tolist()
+    assert all(np.array_equal(e.action, a) for e, a in zip(explanations, actions))
+    assert "best episodes" in str(explanations[0])
+
+
+def test_exploring_episodes_draw_whether_they_follow_the_elite(elite_model):
+    obs = np.random.default_rng(2).normal(size=(20, 3)).astype(np.float32)
+    by_q = elite_model.policy.choose(obs, from_elite=np.zeros(20, bool))
+    from_elite = elite_model.policy.choose(obs, from_elite=np.ones(20, bool))
+    mask = np.arange(20) % 2 == 0
+    mixed = elite_model.policy.choose(obs, from_elite=mask)
+    for got, a, b in zip(mixed, by_q, from_elite):
+        assert np.array_equal(got[mask], b[mask]) and np.array_equal(got[~mask], a[~mask])
+    assert set(elite_model.elite.keys.tolist()) >= set(from_elite[1].tolist())
+    assert not set(elite_model.elite.keys.tolist()) >= set(by_q[1].tolist())
+
+
+def test_forgetting_an_elite_row_removes_it_from_the_elite(tmp_path):
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, elite_episodes=1, **TINY)
+    model.learn(400)
+    obs = np.zeros((1, 3), np.float32)
+    chosen = model.explain(obs[0]).chosen.key
+    model.forget([chosen])
+    assert chosen not in model.elite.keys and model.explain(obs[0]).chosen.key != chosen
+
+
+def test_elite_settings_are_checked():
+    env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
+    for name, value in [("elite_episodes", -1), ("elite_fraction", 1.5), ("elite_neighbors", 0)]:
+        with pytest.raises(ValueError, match=name):
+            ANQ("MlpPolicy", env, **{**TINY, name: value})
