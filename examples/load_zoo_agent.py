@@ -50,10 +50,6 @@ print(f"memory: {len(model.memory)} rows after {model.num_timesteps} steps; {mod
 mean_return, std_return = evaluate_policy(model, env, n_eval_episodes=args.n_episodes, deterministic=True)
 print(f"mean return {mean_return:.1f} +- {std_return:.1f} over {args.n_episodes} deterministic episodes")
 
-# Every action is a stored action: the row it came from, and the states it was retrieved by.
+# Why the first action: the memory rows it came from, as model.explain reports them (docs/explanations.md).
 obs = env.reset()
-_, chosen_keys, neighbor_keys, similarities = model.policy.choose(obs)
-row = model.memory.get(chosen_keys)
-print(f"first action {row['action'][0]} is row {int(chosen_keys[0])} (q = {float(row['q'][0]):.2f}, collected at "
-      f"step {int(row['timestep'][0])}), the best of {neighbor_keys.shape[1]} neighbours with cosine similarities "
-      f"{similarities[0].round(3)}")
+print(model.explain(obs[0]))

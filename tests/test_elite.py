@@ -49,8 +49,9 @@ def test_exploring_episodes_draw_whether_they_follow_the_elite(elite_model):
     from_elite = elite_model.policy.choose(obs, from_elite=np.ones(20, bool))
     mask = np.arange(20) % 2 == 0
     mixed = elite_model.policy.choose(obs, from_elite=mask)
-    for got, a, b in zip(mixed, by_q, from_elite):
+    for got, a, b in zip(mixed[:4], by_q[:4], from_elite[:4]):
         assert np.array_equal(got[mask], b[mask]) and np.array_equal(got[~mask], a[~mask])
+    assert np.array_equal(mixed.weights, (mixed.keys == mixed.chosen[:, None]).astype(np.float32))
     assert set(elite_model.elite.keys.tolist()) >= set(from_elite[1].tolist())
     assert not set(elite_model.elite.keys.tolist()) >= set(by_q[1].tolist())
 
@@ -69,3 +70,31 @@ def test_elite_settings_are_checked():
     for name, value in [("elite_episodes", -1), ("elite_fraction", 1.5), ("elite_neighbors", 0)]:
         with pytest.raises(ValueError, match=name):
             ANQ("MlpPolicy", env, **{**TINY, name: value})
+
+
+def test_the_regression_over_elite_rows_is_an_exact_combination_of_stored_actions(elite_model):
+    """elite_neighbors > 1: action = clip(sum_j w_j a_j) with the weights the explanation reports."""
+    elite_model.policy.elite_neighbors = 8  # more than n_neighbors (5)
+    try:
+        obs = np.random.default_rng(3).normal(size=(30, 3)).astype(np.float32)
+        actions, _ = elite_model.predict(obs, deterministic=True)
+        for explanation, action in zip(elite_model.explain(obs), actions):
+            assert explanation.rule == "elite regression" and len(explanation.evidence) == 8
+            weights = np.array([e.weight for e in explanation.evidence])
+            combined = np.clip(weights @ np.stack([e.scaled_action for e in explanation.evidence]), -1, 1)
+            assert np.isclose(weights.sum(), 1.0, atol=1e-4)
+            assert np.allclose(elite_model.policy.unscale_action(combined), action, atol=1e-5)
+            assert np.array_equal(explanation.action, action)
+            assert explanation.chosen.weight == weights.max()
+        assert "locally weighted linear regression" in str(explanation)
+        mixed = elite_model.policy.choose(obs, from_elite=np.arange(30) % 2 == 0)
+        assert mixed.keys.shape == (30, 8) and np.allclose(mixed.weights.sum(axis=1), 1.0, atol=1e-4)
+    finally:
+        elite_model.policy.elite_neighbors = 1
+
+
+def test_two_envs_learn_with_an_elite_regression():
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), seed=0, elite_episodes=2,
+                elite_neighbors=8, elite_fraction=0.5, **{**TINY, "train_freq": 100})
+    model.learn(800)
+    assert model.elite is not None and model.policy.elite_neighbors == 8

@@ -55,7 +55,7 @@ def run(name: str) -> dict[str, np.ndarray]:
     rows = memory.get(keys)
     queries = np.concatenate([rows["observation"][::7], rows["next_observation"][::11]])
     actions, _ = model.predict(queries, deterministic=True)
-    _, chosen, _, _ = model.policy.choose(queries)
+    chosen = model.policy.choose(queries).chosen
     return {"keys": keys, "q": rows["q"], "embeddings": rows["embedding"], "actions": actions, "chosen": chosen}
 
 

@@ -35,7 +35,7 @@ def test_deterministic_action_is_a_stored_action():
     model.learn(1_000)
     obs = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
     actions, _ = model.predict(obs, deterministic=True)
-    scaled, chosen, keys, _ = model.policy.choose(obs)
+    scaled, chosen, keys, _, _ = model.policy.choose(obs)
     rows = model.memory.get(chosen)
     np.testing.assert_array_equal(scaled, rows["action"])  # exactly the stored action
     np.testing.assert_array_equal(model.policy.unscale_action(rows["action"]), actions)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -238,6 +238,18 @@ class GaussianActionNoise(NormalActionNoise):
         return GaussianActionNoise(np.copy(self._mu), np.copy(self._sigma), self.rng)
 
 
+class Choice(NamedTuple):
+    """What ``ANQPolicy.choose`` decided, for a batch of ``n`` observations and ``k`` neighbours."""
+
+    actions: np.ndarray  #: (n, action_dim) scaled to [-1, 1]
+    chosen: np.ndarray  #: (n,) the key of the row whose action was taken (the largest weight); -1: random
+    keys: np.ndarray  #: (n, k) the neighbours' keys, nearest first (-1: none)
+    similarities: np.ndarray  #: (n, k) cosine similarity (elite: minus the standardised distance)
+    #: (n, k) the action as ``clip(sum_j weights_j * stored_action_j)`` over the neighbours; None
+    #: when every action is the chosen row's stored action itself
+    weights: np.ndarray | None = None
+
+
 class EliteEpisodes:
     """
     The best stored episodes, as the policy replays them (not in the paper: issue 17's research,
@@ -294,7 +306,7 @@ class EliteEpisodes:
         weighted = design * kernel[:, :, None]
         gram = np.einsum("nki,nkj->nij", weighted, design)
         penalty = np.eye(design.shape[2]) * ridge
-        penalty[0, 0] = 1e-9
+        penalty[0, 0] = 0.0  # the intercept is not shrunk: the weights sum to 1
         rows = np.linalg.solve(gram + penalty, np.transpose(weighted, (0, 2, 1)))  # (n, d + 1, k)
         return near, distances, rows[:, 0, :]
 
@@ -426,55 +438,61 @@ class ANQPolicy(BasePolicy):
             raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
         return self.memory.search(self.embed(observations), self.n_neighbors, normalized=True)
 
-    def choose(
-        self, observations: np.ndarray, from_elite: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def choose(self, observations: np.ndarray, from_elite: np.ndarray | None = None) -> Choice:
         """
         The action choice. The paper's, eq. (8)-(9): among the neighbours, the row with the highest
         q (the first on ties); before any index exists (nothing learnt yet) the action is uniform
-        random. With an elite (``elite_episodes``), the stored action of the nearest elite row
-        instead: for every observation, or for those marked in ``from_elite`` (the exploring policy
-        draws per episode which one it follows).
-
-        :return: ``(scaled_actions (n, action_dim), chosen_keys (n,), neighbour_keys (n, k),
-            similarities (n, k))``; chosen key ``-1`` where the action was random. For an elite
-            choice the neighbours are the nearest elite rows and the similarity is minus the
-            standardised distance.
+        random. With an elite (``elite_episodes``), an action from the best stored episodes instead
+        (``_choose_from_elite``): for every observation, or for those marked in ``from_elite`` (the
+        exploring policy draws per episode which one it follows).
         """
         if self.elite is None or (from_elite is not None and not from_elite.any()):
             return self._choose_by_q(observations)
         if from_elite is None or from_elite.all():
             return self._choose_from_elite(observations)
-        actions, chosen, keys, sims = self._choose_by_q(observations)
-        actions[from_elite], chosen[from_elite], keys[from_elite], sims[from_elite] = self._choose_from_elite(
-            observations[from_elite])
-        return actions, chosen, keys, sims
+        by_q, elite = self._choose_by_q(observations), self._choose_from_elite(observations[from_elite])
+        width = max(by_q.keys.shape[1], elite.keys.shape[1])
+        merged = []
+        for name, fill in (("actions", None), ("chosen", None), ("keys", -1), ("similarities", -np.inf), ("weights", 0.0)):
+            mine, theirs = getattr(by_q, name), getattr(elite, name)
+            if name == "weights":
+                mine, theirs = _one_hot_weights(by_q) if mine is None else mine, _one_hot_weights(elite) if theirs is None else theirs
+            if fill is not None:
+                mine, theirs = _pad_columns(mine, width, fill), _pad_columns(theirs, width, fill)
+            mine = mine.copy()
+            mine[from_elite] = theirs
+            merged.append(mine)
+        return Choice(*merged)
 
-    def _choose_from_elite(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _choose_from_elite(self, observations: np.ndarray) -> Choice:
+        """
+        The nearest elite row's stored action (``elite_neighbors=1``), or a locally weighted linear
+        regression of the action over the ``elite_neighbors`` nearest elite rows, ``clip(sum_j w_j
+        a_j)`` (``EliteEpisodes.regression_weights``; the chosen row is the one of largest weight).
+        """
         assert self.elite is not None
-        width = max(self.n_neighbors, self.elite_neighbors)
+        weights = None
         if self.elite_neighbors > 1:
             near, distances, weights = self.elite.regression_weights(observations, self.elite_neighbors)
             actions = np.clip(np.einsum("nk,nka->na", weights, self.elite.actions[near]), -1.0, 1.0).astype(np.float32)
+            chosen = self.elite.keys[np.take_along_axis(near, weights.argmax(axis=1)[:, None], 1)[:, 0]]
+            weights = weights.astype(np.float32)
         else:
             near, distances = self.elite.nearest(observations, self.n_neighbors)
-            actions = self.elite.actions[near[:, 0]]
-        keys = np.full((len(near), width), -1, dtype=np.int64)
-        sims = np.full((len(near), width), -np.inf, dtype=np.float32)
-        keys[:, : near.shape[1]], sims[:, : near.shape[1]] = self.elite.keys[near], -distances
-        return actions, keys[:, 0].copy(), keys, sims
+            actions, chosen = self.elite.actions[near[:, 0]], self.elite.keys[near[:, 0]]
+        return Choice(actions, chosen, self.elite.keys[near], (-distances).astype(np.float32), weights)
 
-    def _choose_by_q(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _choose_by_q(self, observations: np.ndarray) -> Choice:
         assert self.memory is not None
         memory = self.memory
         keys, sims = self.neighbors(observations)
         n = len(keys)
         if n == 1 and min(keys[0].tolist()) >= 0:  # one env step, every neighbour found: kept lean
             chosen = keys[:, memory.q_of(keys[0]).argmax()]
-            return memory.action_of(chosen), chosen, keys, sims
+            return Choice(memory.action_of(chosen), chosen, keys, sims)
         if (keys >= 0).all():
             chosen = keys[np.arange(n), np.argmax(memory.q_of(keys), axis=1)]
-            return memory.action_of(chosen), chosen, keys, sims
+            return Choice(memory.action_of(chosen), chosen, keys, sims)
         found = keys >= 0
         rows_with = found.any(axis=1)
         q = np.where(found, memory.q_of(np.where(found, keys, 0)), -np.inf)  # a missing neighbour never wins
@@ -492,7 +510,7 @@ class ANQPolicy(BasePolicy):
                 )
                 self._warned_random = True
             actions[~rows_with] = self.random_actions(int((~rows_with).sum()))
-        return actions, chosen, keys, sims
+        return Choice(actions, chosen, keys, sims)
 
     def random_actions(self, n: int) -> np.ndarray:
         """``n`` uniformly random actions, scaled to [-1, 1] (from the action space's own RNG)."""
@@ -505,7 +523,7 @@ class ANQPolicy(BasePolicy):
         Action in [-1, 1]: the chosen neighbour's, plus one draw of ``action_noise`` (eq. 10; the
         exploring policy), clipped to the bounds. Without noise, exactly a stored action.
         """
-        actions, _, _, _ = self.choose(observations, from_elite)
+        actions = self.choose(observations, from_elite).actions
         if action_noise is None:
             return actions
         noise = action_noise()
@@ -566,6 +584,16 @@ class ANQPolicy(BasePolicy):
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
         actions = self.scaled_action(observation.cpu().numpy(), None if deterministic else self.action_noise)
         return th.as_tensor(actions, device=self.device)
+
+
+def _one_hot_weights(choice: Choice) -> np.ndarray:
+    return ((choice.keys == choice.chosen[:, None]) & (choice.chosen[:, None] >= 0)).astype(np.float32)
+
+
+def _pad_columns(values: np.ndarray, width: int, fill: float) -> np.ndarray:
+    if values.shape[1] >= width:
+        return values
+    return np.concatenate([values, np.full((len(values), width - values.shape[1]), fill, dtype=values.dtype)], axis=1)
 
 
 MlpPolicy = ANQPolicy

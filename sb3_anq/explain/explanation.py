@@ -43,6 +43,9 @@ class Evidence:
     env_index: int
     timestep: int  #: global env step at which it was collected
     sim_state: np.ndarray | None = None  #: MuJoCo concat(qpos, qvel) of s_t, if kept
+    #: its weight in the action, which is ``clip(sum of weight * stored action)`` over the evidence
+    #: (``elite_neighbors > 1``); None where the action is the chosen row's own
+    weight: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -69,8 +72,9 @@ class Explanation:
     chosen_rank: int | None
     random: bool = False
     reason: str = ""
-    #: how the action was chosen: "q" (the highest q among the neighbours, eq. 9) or "elite" (the
-    #: nearest state of the best stored episodes, ``elite_episodes``)
+    #: how the action was chosen: "q" (the highest q among the neighbours, eq. 9), "elite" (the
+    #: nearest state of the best stored episodes, ``elite_episodes``) or "elite regression" (a
+    #: weighted combination of the actions of the nearest states of the best episodes)
     rule: str = "q"
     elite_returns: tuple[float, ...] = ()  #: for ``rule == "elite"``: each evidence row's episode return
 
@@ -84,7 +88,7 @@ class Explanation:
         if self.random or self.chosen is None:
             return f"Why {act}?\nI have no evidence for it: {self.reason}."
         best = self.chosen
-        if self.rule == "elite":
+        if self.rule.startswith("elite"):
             return self._elite_text()
         n = len(self.evidence)
         sims = [e.similarity for e in self.evidence]
@@ -118,23 +122,36 @@ class Explanation:
     def _elite_text(self) -> str:
         best = self.chosen
         assert best is not None
-        lines = [
-            f"Why {_vector(self.action)}?",
-            "I chose this action because it is what I did in the most similar state of my best episodes "
-            f"(the finished episodes of highest return in my memory): memory row {best.key} (episode {best.episode_id}, "
-            f"step {best.episode_step}, an episode that returned {self.elite_returns[best.rank]:.1f}; collected at "
-            f"timestep {best.timestep}; standardised observation distance {-best.similarity:.3f}), where it earned "
-            f"a reward of {best.reward:.3f} and is worth q = {best.q:.3f}.",
-            f"The {len(self.evidence)} nearest states of my best episodes:",
-            f"  {'':1}{'rank':>4} {'key':>8} {'distance':>10} {'q':>10} {'reward':>9} {'episode:step':>13} {'ep. return':>10}  action",
-        ]
+        where = (f"memory row {best.key} (episode {best.episode_id}, step {best.episode_step}, an episode that "
+                 f"returned {self.elite_returns[best.rank]:.1f}; collected at timestep {best.timestep}; standardised "
+                 f"observation distance {-best.similarity:.3f})")
+        if self.rule == "elite regression":
+            lines = [
+                f"Why {_vector(self.action)}?",
+                f"My action combines the actions I took in the {len(self.evidence)} most similar states of my best "
+                "episodes (the finished episodes of highest return in my memory): a locally weighted linear regression "
+                "of the action on the state, evaluated here, i.e. the sum of weight * action over the rows below "
+                "(the weights sum to 1; the result clipped to the action bounds). "
+                f"The largest weight, {best.weight:.3f}, is on {where}.",
+            ]
+        else:
+            lines = [
+                f"Why {_vector(self.action)}?",
+                "I chose this action because it is what I did in the most similar state of my best episodes "
+                f"(the finished episodes of highest return in my memory): {where}, where it earned a reward of "
+                f"{best.reward:.3f} and is worth q = {best.q:.3f}.",
+            ]
+        lines.append(f"The {len(self.evidence)} nearest states of my best episodes:")
+        lines.append(f"  {'':1}{'rank':>4} {'key':>8} {'distance':>10} {'weight':>7} {'q':>10} {'reward':>9} "
+                     f"{'episode:step':>13} {'ep. return':>10}  action")
         for e in self.evidence:
             mark = "*" if e.rank == best.rank else " "
+            weight = (1.0 if e.rank == best.rank else 0.0) if e.weight is None else e.weight
             lines.append(
-                f"  {mark}{e.rank + 1:>4} {e.key:>8} {-e.similarity:>10.4f} {e.q:>10.3f} {e.reward:>9.3f} "
+                f"  {mark}{e.rank + 1:>4} {e.key:>8} {-e.similarity:>10.4f} {weight:>7.3f} {e.q:>10.3f} {e.reward:>9.3f} "
                 f"{f'{e.episode_id}:{e.episode_step}':>13} {self.elite_returns[e.rank]:>10.1f}  {_vector(e.action)}"
             )
-        lines.append("(* = the row whose action I repeat: the nearest state of my best episodes.)")
+        lines.append("(* = the row of largest weight" + ("." if self.rule == "elite regression" else ": the nearest state of my best episodes, whose action I repeat.") + ")")
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
@@ -170,8 +187,9 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
     if memory is None:
         raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
     obs, vectorized = policy.check_observation(observation)
-    scaled, chosen, keys, sims = policy.choose(obs)
-    actions = policy.unscale_action(scaled).reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
+    choice = policy.choose(obs)
+    chosen, keys, sims = choice.chosen, choice.keys, choice.similarities
+    actions = policy.unscale_action(choice.actions).reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
 
     found = keys >= 0
     rows = memory.get(keys[found])  # one GET for the whole batch, rows in (observation, rank) order
@@ -196,8 +214,12 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
             if elite is None:
                 explanations.append(Explanation(obs[i], actions[i], tuple(evidence), chosen_rank))
             else:
-                explanations.append(Explanation(obs[i], actions[i], tuple(evidence), chosen_rank, rule="elite",
-                                                elite_returns=tuple(returns_of[e.key] for e in evidence)))
+                if choice.weights is not None:
+                    for row, weight in zip(evidence, choice.weights[i][found[i]].tolist()):
+                        row.weight = weight
+                explanations.append(Explanation(
+                    obs[i], actions[i], tuple(evidence), chosen_rank, rule="elite" if choice.weights is None else "elite regression",
+                    elite_returns=tuple(returns_of[e.key] for e in evidence)))
         offset += n_found[i]
     return explanations if vectorized else explanations[0]
 
