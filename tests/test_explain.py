@@ -200,13 +200,13 @@ def _images(html_text):
 
 def _need_offscreen_rendering():
     """Skip where MuJoCo cannot render offscreen (no EGL); in CI (SB3_ANQ_CI=1) fail instead."""
-    from sb3_anq.explain.report import make_render_env
+    from sb3_anq.explain.report import close_render_env, make_render_env
 
     try:
         env = make_render_env(ENV_ID, 32, 32)
         env.reset(seed=0)
         env.render()
-        env.close()
+        close_render_env(env)  # a GL context left to the garbage collector blanks the next one
     except Exception as error:  # noqa: BLE001 - whatever the GL stack raises
         message = f"offscreen MuJoCo rendering (MUJOCO_GL={os.environ.get('MUJOCO_GL')}) fails: {error}. Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
         if os.environ.get("SB3_ANQ_CI"):

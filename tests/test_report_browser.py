@@ -73,13 +73,13 @@ def browser():
 
 
 def _need_offscreen_rendering() -> None:
-    from sb3_anq.explain.report import make_render_env
+    from sb3_anq.explain.report import close_render_env, make_render_env
 
     try:
         env = make_render_env("InvertedPendulum-v4", 32, 32)
         env.reset(seed=0)
         env.render()
-        env.close()
+        close_render_env(env)  # a GL context left to the garbage collector blanks the next one
     except Exception as error:  # noqa: BLE001 - whatever the GL stack raises
         skip_or_fail(f"offscreen MuJoCo rendering (MUJOCO_GL={os.environ.get('MUJOCO_GL')}) fails: {error}. "
                      "Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0")

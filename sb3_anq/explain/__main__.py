@@ -3,6 +3,7 @@
     python -m sb3_anq.explain --algo anq --env Hopper-v4 -f logs/          # the zoo's layout, latest run
     python -m sb3_anq.explain --algo anq --env Hopper-v4 -f logs/ --exp-id 2 --load-best
     python -m sb3_anq.explain --model anq_hopper.zip --env Hopper-v4 -o why.html
+    python -m sb3_anq.explain --model anq_hopper.zip --env Hopper-v4 --interactive -o why.html   # the viewer
 
 An agent is found the way rl_zoo3's enjoy finds one: ``{folder}/{algo}/{env}_{exp_id}/{env}.zip``
 (``best_model.zip`` with ``--load-best``, ``rl_model_{N}_steps.zip`` with ``--load-checkpoint N``),
@@ -98,6 +99,22 @@ def saved_env_settings(stats_path: str) -> tuple[dict[str, Any], dict[str, Any],
     return hyperparams, env_kwargs, normalize_path if wants_normalize else None
 
 
+def parse_env_kwargs(pairs: list[str]) -> dict[str, Any]:
+    """``["name:value", ...]`` (rl_zoo3's ``--env-kwargs`` form) as a dict, values as Python literals."""
+    import ast
+
+    kwargs: dict[str, Any] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition(":")
+        if not sep or not name:
+            raise SystemExit(f"--env-kwargs takes NAME:VALUE pairs, got {pair!r}.")
+        try:
+            kwargs[name] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            kwargs[name] = value  # a plain string
+    return kwargs
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m sb3_anq.explain", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", required=True, help="environment id, e.g. Hopper-v4")
@@ -111,12 +128,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--vecnormalize", default=None, help="VecNormalize statistics (.pkl) for --model")
     parser.add_argument("-o", "--output", default=None, help="the HTML file (default: explain_{env}.html beside the model)")
     parser.add_argument("--json", default=None, help="also write every step's explanation as JSON here")
-    parser.add_argument("--n-samples", type=int, default=6, help="steps of the episode shown in detail")
+    parser.add_argument("--env-kwargs", nargs="+", default=[], metavar="NAME:VALUE",
+                        help="env keyword arguments (Python literals), e.g. terminate_when_unhealthy:False")
+    parser.add_argument("--interactive", action="store_true",
+                        help="write the interactive viewer (every step, neighbours' episodes, what-if-forgotten) instead of the static report")
+    parser.add_argument("--n-samples", type=int, default=6, help="static report: steps of the episode shown in detail")
     parser.add_argument("--top", type=int, default=3, help="retrieved states shown per step")
     parser.add_argument("--max-steps", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--width", type=int, default=240)
-    parser.add_argument("--height", type=int, default=240)
+    parser.add_argument("--width", type=int, default=None, help="frame width in px (default: 240 static, 128 interactive)")
+    parser.add_argument("--height", type=int, default=None, help="frame height in px (default: as --width)")
+    parser.add_argument("--context", type=int, default=10, help="interactive: rows of a neighbour's episode shown each side of it")
+    parser.add_argument("--forget-rows", type=int, default=1,
+                        help="interactive: rows per step whose forgetting is precomputed (the chosen one first; 0: none)")
+    parser.add_argument("--forget-steps", type=int, default=None,
+                        help="interactive: precompute it at this many evenly spaced steps (default: every step)")
     parser.add_argument("--no-render", action="store_true", help="show observation vectors instead of frames")
     parser.add_argument("--device", default="cpu")
     return parser.parse_args(argv)
@@ -133,6 +159,7 @@ def main(argv: list[str] | None = None) -> pathlib.Path:
 
     from sb3_anq import ANQ
     from sb3_anq.explain.report import write_report
+    from sb3_anq.explain.viewer import write_viewer
 
     hyperparams: dict[str, Any] = {}
     env_kwargs: dict[str, Any] = {}
@@ -152,6 +179,7 @@ def main(argv: list[str] | None = None) -> pathlib.Path:
         hyperparams, env_kwargs, normalize_path = saved_env_settings(os.path.join(log_path, args.env))
         if args.vecnormalize is not None:
             normalize_path = args.vecnormalize
+    env_kwargs.update(parse_env_kwargs(args.env_kwargs))
 
     env_wrapper = None
     if hyperparams.get("env_wrapper"):
@@ -171,22 +199,22 @@ def main(argv: list[str] | None = None) -> pathlib.Path:
         vec_normalize.norm_reward = False
 
     output = args.output or os.path.join(os.path.dirname(os.path.abspath(model_path)), f"explain_{args.env}.html")
-    summary = write_report(
-        model,
-        args.env,
-        output,
-        vec_normalize=vec_normalize,
-        n_samples=args.n_samples,
-        top=args.top,
-        max_steps=args.max_steps,
-        seed=args.seed,
-        width=args.width,
-        height=args.height,
-        render=not args.no_render,
-        env_kwargs=env_kwargs,
-        env_wrapper=env_wrapper,
-        json_path=args.json,
-    )
+    width = args.width or (128 if args.interactive else 240)
+    common = dict(vec_normalize=vec_normalize, top=args.top, max_steps=args.max_steps, seed=args.seed, width=width,
+                  height=args.height or width, render=not args.no_render, env_kwargs=env_kwargs, env_wrapper=env_wrapper,
+                  json_path=args.json)
+    if args.interactive:
+        viewer = write_viewer(model, args.env, output, context=args.context, forget_rows=args.forget_rows,
+                              forget_steps=args.forget_steps, **common)
+        rendered = f", {viewer.n_frames} frames at {viewer.render_ms_per_frame:.0f} ms each" if viewer.n_frames else ""
+        print(
+            f"Wrote {viewer.path} ({viewer.size_bytes / 1e6:.1f} MB): episode of {viewer.episode_length} steps, "
+            f"return {viewer.episode_return:.2f}, {viewer.n_rows} memory rows{rendered}; what if forgotten: "
+            f"{viewer.forget_rows} row(s) per step at {viewer.forget_steps} steps, {viewer.n_reindexes} forget calls "
+            f"in {viewer.forget_seconds:.1f} s; {viewer.seconds:.1f} s in all"
+        )
+        return viewer.path
+    summary = write_report(model, args.env, output, n_samples=args.n_samples, **common)
     rendered = f", {summary.n_frames} frames at {summary.render_ms_per_frame:.0f} ms each" if summary.n_frames else ""
     print(
         f"Wrote {summary.path}: episode of {summary.episode_length} steps, return {summary.episode_return:.2f}, "

@@ -73,10 +73,29 @@ def make_render_env(env_id: str, width: int = 240, height: int = 240, fast: bool
     return env
 
 
-class StateRenderer:
-    """Renders MuJoCo simulator states ``concat(qpos, qvel)`` into frames, in an env of its own."""
+def close_render_env(env: gym.Env) -> None:
+    """
+    Close an env made by :func:`make_render_env`, freeing MuJoCo's GL objects in their own context
+    first: left to the garbage collector they are freed in whatever context is current then, which
+    deletes the framebuffer of the next renderer made in the process (its frames come out black).
+    """
+    viewers = getattr(getattr(env.unwrapped, "mujoco_renderer", None), "_viewers", None) or {}
+    for viewer in viewers.values():
+        if hasattr(viewer, "con") and hasattr(viewer, "make_context_current"):
+            viewer.make_context_current()
+            viewer.con.free()
+    env.close()
 
-    def __init__(self, env_id: str, width: int, height: int, **env_kwargs: Any):
+
+class StateRenderer:
+    """
+    Renders MuJoCo simulator states ``concat(qpos, qvel)`` into frames, in an env of its own.
+
+    ``shadows=False`` also drops reflections: about 4x faster on a software renderer (15 against
+    58 ms a 128 px Hopper frame), the viewer's setting, where every step of an episode is rendered.
+    """
+
+    def __init__(self, env_id: str, width: int, height: int, shadows: bool = True, **env_kwargs: Any):
         self.env = make_render_env(env_id, width, height, **env_kwargs)
         self.unwrapped = self.env.unwrapped
         if not is_mujoco(self.unwrapped):
@@ -84,6 +103,12 @@ class StateRenderer:
             raise ValueError(f"{env_id} is not a MuJoCo env: its states cannot be rendered.")
         self.env.reset(seed=0)
         self.env.render()  # creates the GL context: not counted in the per-frame time
+        if not shadows:
+            import mujoco
+
+            for viewer in self.unwrapped.mujoco_renderer._viewers.values():
+                viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+                viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.nq, self.nv = int(self.unwrapped.model.nq), int(self.unwrapped.model.nv)
         self.seconds = 0.0
         self.n_frames = 0
@@ -100,14 +125,20 @@ class StateRenderer:
         return frame
 
     def close(self) -> None:
-        self.env.close()
+        close_render_env(self.env)
 
 
 # ---------------------------------------------------------------------- images
 def _png(image: np.ndarray) -> str:
+    return image_data_uri(image, "png")
+
+
+def image_data_uri(image: np.ndarray, image_format: str = "png", quality: int = 80) -> str:
+    """An RGB frame as a ``data:`` URI (``png``, or ``jpeg`` at ``quality``: a third of the bytes for frames)."""
     buffer = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buffer, format="png")
-    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode()
+    options = {"quality": quality} if image_format == "jpeg" else {}
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buffer, format=image_format, **options)
+    return f"data:image/{image_format};base64," + base64.b64encode(buffer.getvalue()).decode()
 
 
 def _figure_png(figure: Figure, tight: bool = True) -> str:
@@ -192,6 +223,77 @@ def _sim_state_of(env: gym.Env) -> np.ndarray | None:
     return np.concatenate((unwrapped.data.qpos, unwrapped.data.qvel))
 
 
+@dataclass(frozen=True)
+class Episode:
+    """One episode of the deterministic policy, acted from ``explain`` (its action is ``predict``'s)."""
+
+    env_id: str
+    explanations: list[Explanation]
+    observations: list[np.ndarray]  #: as the env returned them (before any VecNormalize)
+    sim_states: list[np.ndarray | None]  #: MuJoCo concat(qpos, qvel) before each step, None elsewhere
+    rewards: list[float]
+
+    @property
+    def episode_return(self) -> float:
+        return float(np.sum(self.rewards))
+
+
+def run_episode(
+    model: ANQ,
+    env: str | gym.Env,
+    vec_normalize: VecNormalize | None = None,
+    max_steps: int = 1_000,
+    seed: int | None = 0,
+    env_kwargs: dict[str, Any] | None = None,
+    env_wrapper: Callable[[gym.Env], gym.Env] | None = None,
+) -> Episode:
+    """Run one episode (at most ``max_steps``) of the deterministic policy; the arguments as :func:`write_report`'s."""
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be at least 1, got {max_steps}.")
+    if not model.memory.is_indexed:
+        raise ValueError("this model has no index yet (no learning phase has run): its actions are random and there is no evidence to show.")
+    env_id = env if isinstance(env, str) else (env.spec.id if env.spec is not None else type(env.unwrapped).__name__)
+    live_env = gym.make(env, **(env_kwargs or {})) if isinstance(env, str) else env
+    if env_wrapper is not None and isinstance(env, str):
+        live_env = env_wrapper(live_env)
+    if live_env.observation_space.shape != model.observation_space.shape:
+        raise ValueError(
+            f"the env's observations {live_env.observation_space.shape} do not fit the model's {model.observation_space.shape}: "
+            "make the env the way the model was trained (wrappers, env kwargs)."
+        )
+    obs, _ = live_env.reset(seed=seed)
+    explanations: list[Explanation] = []
+    observations, states, rewards = [], [], []
+    for _ in range(max_steps):
+        states.append(_sim_state_of(live_env))
+        observations.append(np.asarray(obs, dtype=np.float32))
+        policy_obs = vec_normalize.normalize_obs(obs) if vec_normalize is not None else obs
+        explanation = model.explain(policy_obs)
+        explanations.append(explanation)
+        obs, reward, terminated, truncated, _ = live_env.step(explanation.action)
+        rewards.append(float(reward))
+        if terminated or truncated:
+            break
+    if isinstance(env, str):
+        live_env.close()
+    return Episode(env_id, explanations, observations, states, rewards)
+
+
+def episode_facts(model: ANQ, episode: Episode, vec_normalize: VecNormalize | None) -> dict[str, Any]:
+    """The table at the top of a report: the env, the episode, the memory."""
+    return {
+        "env": episode.env_id,
+        "episode length": len(episode.explanations),
+        "episode return": f"{episode.episode_return:.2f}",
+        "random actions (no evidence)": sum(e.random for e in episode.explanations),
+        "memory rows": len(model.memory),
+        "neighbours per choice": model.n_neighbors,
+        "trained for": f"{model.num_timesteps} env steps",
+        "simulator states kept": "yes" if model.memory.sim_state_dim else "no",
+        "VecNormalize": "yes" if vec_normalize is not None else "no",
+    }
+
+
 def write_report(
     model: ANQ,
     env: str | gym.Env,
@@ -221,36 +323,11 @@ def write_report(
     :param json_path: also write every step's explanation (``Explanation.to_dict``) there
     """
     started = time.perf_counter()
-    if n_samples < 1 or top < 1 or max_steps < 1:
-        raise ValueError(f"n_samples, top and max_steps must be at least 1, got {n_samples}, {top}, {max_steps}.")
-    if not model.memory.is_indexed:
-        raise ValueError("this model has no index yet (no learning phase has run): its actions are random and there is no evidence to show.")
-    env_id = env if isinstance(env, str) else (env.spec.id if env.spec is not None else type(env.unwrapped).__name__)
-    live_env = gym.make(env, **(env_kwargs or {})) if isinstance(env, str) else env
-    if env_wrapper is not None and isinstance(env, str):
-        live_env = env_wrapper(live_env)
-    if live_env.observation_space.shape != model.observation_space.shape:
-        raise ValueError(
-            f"the env's observations {live_env.observation_space.shape} do not fit the model's {model.observation_space.shape}: "
-            "make the env the way the model was trained (wrappers, env kwargs)."
-        )
-
-    # 1. The episode, acting on explain(): its action is predict(deterministic=True).
-    obs, _ = live_env.reset(seed=seed)
-    explanations: list[Explanation] = []
-    observations, states, rewards = [], [], []
-    for _ in range(max_steps):
-        states.append(_sim_state_of(live_env))
-        observations.append(np.asarray(obs, dtype=np.float32))
-        policy_obs = vec_normalize.normalize_obs(obs) if vec_normalize is not None else obs
-        explanation = model.explain(policy_obs)
-        explanations.append(explanation)
-        obs, reward, terminated, truncated, _ = live_env.step(explanation.action)
-        rewards.append(float(reward))
-        if terminated or truncated:
-            break
-    if isinstance(env, str):
-        live_env.close()
+    if n_samples < 1 or top < 1:
+        raise ValueError(f"n_samples and top must be at least 1, got {n_samples}, {top}.")
+    episode = run_episode(model, env, vec_normalize, max_steps, seed, env_kwargs, env_wrapper)
+    env_id, explanations, observations, states, rewards = (
+        episode.env_id, episode.explanations, episode.observations, episode.sim_states, episode.rewards)
     length = len(explanations)
     sampled = tuple(sorted({int(round(x)) for x in np.linspace(0, length - 1, min(n_samples, length))}))
 
@@ -267,23 +344,13 @@ def write_report(
     chosen_similarity = np.array([e.chosen.similarity if e.chosen else np.nan for e in explanations])
     chosen_q = np.array([e.chosen.q if e.chosen else np.nan for e in explanations])
     summary_png = _summary_plot(np.arange(length), chosen_similarity, chosen_q, np.array(rewards), sampled)
-    episode_return = float(np.sum(rewards))
+    episode_return = episode.episode_return
     n_frames = renderer.n_frames if renderer is not None else 0
     render_ms = 1e3 * renderer.seconds / n_frames if renderer is not None and n_frames else float("nan")
 
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    facts = {
-        "env": env_id,
-        "episode length": length,
-        "episode return": f"{episode_return:.2f}",
-        "random actions (no evidence)": sum(e.random for e in explanations),
-        "memory rows": len(model.memory),
-        "neighbours per choice": model.n_neighbors,
-        "trained for": f"{model.num_timesteps} env steps",
-        "simulator states kept": "yes" if model.memory.sim_state_dim else "no",
-        "VecNormalize": "yes" if vec_normalize is not None else "no",
-    }
+    facts = episode_facts(model, episode, vec_normalize)
     path.write_text(_page(env_id, facts, summary_png, sections, width), encoding="utf-8")
     if json_path is not None:
         pathlib.Path(json_path).write_text(json.dumps([e.to_dict() for e in explanations]), encoding="utf-8")

@@ -1,0 +1,303 @@
+"""An interactive, self-contained HTML viewer of one episode: scrub the steps, open any neighbour's
+own stored episode, and see what forgetting a row would change (issue 20; paper Figures 4 and 5).
+
+The page is one file: the script, the data (JSON) and every frame (JPEG ``data:`` URIs) inline, so
+it opens from ``file://`` and can be mailed. Frames come from the static report's
+:class:`~sb3_anq.explain.report.StateRenderer`, rendered once per memory row and once per step;
+observation plots are drawn by the page itself from the embedded vectors.
+
+"What if this row were forgotten" is computed when the file is written, by the very code a user
+would run, ``memory.forget([key])`` then ``explain(observation)``, on a deep copy of the policy and
+its memory (the user's model is never touched). Each forget re-indexes the whole memory, so the
+cost is one index build per distinct row covered: ``forget_rows`` rows per step (the chosen row
+first, then the most similar others), at ``forget_steps`` evenly spaced steps (default: all).
+"""
+
+from __future__ import annotations
+
+import copy
+import html
+import json
+import pathlib
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_anq.explain.explanation import Explanation, explain
+from sb3_anq.explain.report import CHOSEN_COLOUR, OTHER_COLOUR, Episode, StateRenderer, episode_facts, image_data_uri, run_episode
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sb3_anq.anq.anq import ANQ
+    from sb3_anq.anq.policies import ANQPolicy
+
+#: Columns of a memory row the page shows (its frame aside).
+ROW_COLUMNS = ("observation", "action", "reward", "q", "episode_id", "episode_step", "timestep")
+
+
+@dataclass(frozen=True)
+class ViewerSummary:
+    path: pathlib.Path
+    episode_length: int
+    episode_return: float
+    n_rows: int  #: memory rows embedded (the neighbours, their episodes' context, the counterfactual choices)
+    n_frames: int  #: images rendered from simulator states
+    render_ms_per_frame: float  #: mean, nan when nothing was rendered
+    forget_steps: int  #: steps with a "what if forgotten" answer
+    forget_rows: int  #: rows covered per such step (at most)
+    n_reindexes: int  #: forget calls (one index build each) on the copy
+    forget_seconds: float
+    size_bytes: int
+    seconds: float
+
+
+def write_viewer(
+    model: ANQ,
+    env: str | gym.Env,
+    path: str | pathlib.Path,
+    vec_normalize: VecNormalize | None = None,
+    top: int = 3,
+    max_steps: int = 1_000,
+    seed: int | None = 0,
+    width: int = 128,
+    height: int = 128,
+    render: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+    env_wrapper: Callable[[gym.Env], gym.Env] | None = None,
+    json_path: str | pathlib.Path | None = None,
+    context: int = 10,
+    context_stride: int = 5,
+    forget_rows: int = 1,
+    forget_steps: int | None = None,
+    jpeg_quality: int = 75,
+    shadows: bool = False,
+) -> ViewerSummary:
+    """
+    Run one episode of the deterministic policy and write the interactive viewer of it to ``path``.
+
+    The arguments shared with :func:`~sb3_anq.explain.report.write_report` mean the same; and:
+
+    :param top: neighbours shown as cards per step (the most similar; the chosen row always)
+    :param context: rows of a neighbour's own episode shown each side of it when it is clicked
+    :param context_stride: in that context, frames for the rows at episode steps that are a multiple
+        of it (and for rows rendered anyway); the others are shown as observation plots
+    :param forget_rows: rows per step whose forgetting is precomputed (the chosen row first, then
+        the most similar others); 0 for none
+    :param forget_steps: precompute them at this many evenly spaced steps (None: every step)
+    :param jpeg_quality: of the frames (JPEG)
+    :param shadows: render MuJoCo's shadows and reflections (4x the render time: off by default)
+    """
+    started = time.perf_counter()
+    if top < 1 or context < 0 or context_stride < 1 or forget_rows < 0:
+        raise ValueError(f"top and context_stride must be at least 1, context and forget_rows at least 0; got {top}, "
+                         f"{context_stride}, {context}, {forget_rows}.")
+    episode = run_episode(model, env, vec_normalize, max_steps, seed, env_kwargs, env_wrapper)
+    explanations = episode.explanations
+    length = len(explanations)
+
+    # 1. What forgetting each covered row would change, on a copy.
+    tic = time.perf_counter()
+    covered_steps = _evenly_spaced(length, forget_steps)
+    forgotten, n_reindexes = forget_each(model.policy, explanations, covered_steps, forget_rows)
+    forget_seconds = time.perf_counter() - tic
+
+    # 2. The memory rows the page shows: cards, every neighbour's numbers, their episodes' context.
+    memory = model.memory
+    card_keys = {e.evidence[rank].key for e in explanations for rank in _card_ranks(e, top)}
+    evidence_keys = {row.key for e in explanations for row in e.evidence}
+    counterfactual_keys = {answer["chosen"] for answers in forgotten.values() for answer in answers.values() if answer["chosen"] >= 0}
+    contexts = _episode_context(memory, sorted(card_keys | counterfactual_keys), context)
+    row_keys = np.array(sorted(evidence_keys | counterfactual_keys | {k for keys in contexts.values() for k in keys}), dtype=np.int64)
+    fields = ROW_COLUMNS + (("sim_state",) if memory.sim_state_dim else ())
+    columns = memory.get(row_keys, fields=fields) if len(row_keys) else {}
+
+    # 3. Frames: every step's state, every card's row, every counterfactual choice, the context rows on the stride.
+    renderer = None
+    if render and episode.sim_states[0] is not None and memory.sim_state_dim:
+        renderer = StateRenderer(episode.env_id, width, height, shadows=shadows, **(env_kwargs or {}))
+    frames: list[str] = []
+    step_frames: list[int] = [-1] * length
+    row_frames: dict[int, int] = {}
+    if renderer is not None:
+        for step, state in enumerate(episode.sim_states):
+            step_frames[step] = _add_frame(frames, renderer, state, jpeg_quality)
+        position = {key: i for i, key in enumerate(row_keys.tolist())}
+        steps_of_rows = columns["episode_step"]
+        on_stride = {k for keys in contexts.values() for k in keys if steps_of_rows[position[k]] % context_stride == 0}
+        for key in sorted(card_keys | counterfactual_keys | on_stride):
+            row_frames[key] = _add_frame(frames, renderer, columns["sim_state"][position[key]], jpeg_quality)
+        renderer.close()
+
+    data = {
+        "env": episode.env_id,
+        "observationDim": int(np.prod(model.observation_space.shape)),
+        "actionDim": len(explanations[0].action),
+        "top": top,
+        "forgetRows": forget_rows,
+        "forgetSteps": len(covered_steps),
+        "colours": {"chosen": CHOSEN_COLOUR, "other": OTHER_COLOUR},
+        "steps": [_step_data(step, episode, step_frames[step], forgotten.get(step, {}), top) for step in range(length)],
+        "rows": _rows_data(row_keys, columns, row_frames, contexts),
+    }
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    facts = episode_facts(model, episode, vec_normalize)
+    facts["what if forgotten"] = (f"{forget_rows} row(s) per step at {len(covered_steps)} of {length} steps "
+                                  f"({n_reindexes} forget calls on a copy, {forget_seconds:.1f} s)") if forget_rows else "not computed"
+    page = _page(episode.env_id, facts, json.dumps(data, separators=(",", ":")), json.dumps(frames, separators=(",", ":")))
+    path.write_text(page, encoding="utf-8")
+    if json_path is not None:
+        pathlib.Path(json_path).write_text(json.dumps([e.to_dict() for e in explanations]), encoding="utf-8")
+    n_frames = renderer.n_frames if renderer is not None else 0
+    render_ms = 1e3 * renderer.seconds / n_frames if renderer is not None and n_frames else float("nan")
+    return ViewerSummary(path, length, episode.episode_return, len(row_keys), n_frames, render_ms, len(covered_steps) if forget_rows else 0,
+                         forget_rows, n_reindexes, forget_seconds, path.stat().st_size, time.perf_counter() - started)
+
+
+# ---------------------------------------------------------------------- what if a row were forgotten
+def forget_each(
+    policy: ANQPolicy, explanations: list[Explanation], steps: list[int], rows_per_step: int
+) -> tuple[dict[int, dict[int, dict[str, Any]]], int]:
+    """
+    For each of ``steps`` and each of its first ``rows_per_step`` rows (the chosen one, then the most
+    similar others): the explanation of that step's observation after ``forget([row])``.
+
+    Runs on a deep copy of ``policy`` and its memory: for each distinct row, ``memory.forget([row])``
+    (the code of ``ANQ.forget``: the row dropped, the index rebuilt) and ``explain`` (the code of
+    ``ANQ.explain``) for every step that covers it; then the row is made live again, and the next
+    forget rebuilds the index without the next row alone.
+
+    :return: ``({step: {row: answer}}, forget calls made)``; an answer holds the action, whether it
+        is the same as the step's, the chosen row's key (-1: random), its q and similarity, and the
+        retrieved keys
+    """
+    covers: dict[int, list[int]] = defaultdict(list)
+    for step in steps:
+        explanation = explanations[step]
+        if explanation.random or rows_per_step == 0:
+            continue
+        ranks = [explanation.chosen_rank] + [r for r in range(len(explanation.evidence)) if r != explanation.chosen_rank]
+        for rank in ranks[:rows_per_step]:
+            covers[explanation.evidence[rank].key].append(step)
+    answers: dict[int, dict[int, dict[str, Any]]] = defaultdict(dict)
+    if not covers:
+        return answers, 0
+    shadow = copy.deepcopy(policy)  # the policy and, through policy.memory, the memory and its index
+    memory = shadow.memory
+    alive, n_live = memory.alive.copy(), memory.n_live
+    for key in sorted(covers):
+        memory.forget([key])
+        for step in covers[key]:
+            without = explain(shadow, explanations[step].observation)
+            chosen = without.chosen
+            answers[step][key] = {
+                "action": without.action.tolist(),
+                "same": bool(np.array_equal(without.action, explanations[step].action)),
+                "chosen": -1 if chosen is None else chosen.key,
+                "q": None if chosen is None else chosen.q,
+                "similarity": None if chosen is None else chosen.similarity,
+                "evidence": [row.key for row in without.evidence],
+            }
+        memory.alive[:] = alive  # the row is live again; the next forget re-indexes without its own row only
+        memory.n_live = n_live
+    return answers, len(covers)
+
+
+def _evenly_spaced(length: int, count: int | None) -> list[int]:
+    if count is None or count >= length:
+        return list(range(length))
+    return sorted({int(round(x)) for x in np.linspace(0, length - 1, max(count, 0))})
+
+
+# ---------------------------------------------------------------------- rows, frames, data
+def _card_ranks(explanation: Explanation, top: int) -> list[int]:
+    """The chosen row first, then the ``top`` most similar others (the static report's order)."""
+    if explanation.random:
+        return []
+    return [explanation.chosen_rank] + [r for r in range(min(top, len(explanation.evidence))) if r != explanation.chosen_rank]  # type: ignore[list-item]
+
+
+def _episode_context(memory: Any, keys: list[int], context: int) -> dict[int, list[int]]:
+    """For each of ``keys``: the live rows of its episode within ``context`` steps of it, in step order."""
+    if not keys:
+        return {}
+    live = memory.live_keys()
+    stored = memory.get(live, fields=("episode_id", "episode_step"))
+    span = int(stored["episode_step"].max()) + context + 2
+    codes = stored["episode_id"] * span + stored["episode_step"]  # one sortable code per (episode, step)
+    order = np.argsort(codes, kind="stable")
+    codes, live = codes[order], live[order]
+    asked = memory.get(np.asarray(keys, dtype=np.int64), fields=("episode_id", "episode_step"))
+    centre = asked["episode_id"] * span + asked["episode_step"]
+    low = np.searchsorted(codes, centre - np.minimum(asked["episode_step"], context), side="left")
+    high = np.searchsorted(codes, centre + context, side="right")
+    return {key: live[lo:hi].tolist() for key, lo, hi in zip(keys, low.tolist(), high.tolist())}
+
+
+def _add_frame(frames: list[str], renderer: StateRenderer, state: np.ndarray | None, quality: int) -> int:
+    if state is None or not np.isfinite(state).all() or state.size != renderer.nq + renderer.nv:
+        return -1
+    frames.append(image_data_uri(renderer.render(state), "jpeg", quality))
+    return len(frames) - 1
+
+
+def _rounded(values: Any, digits: int = 5) -> Any:
+    """Floats with ``digits`` significant digits (the page's numbers; the tests compare at that precision)."""
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim == 0:
+        return float(f"{float(array):.{digits}g}")
+    return [float(f"{v:.{digits}g}") for v in array.reshape(-1).tolist()]
+
+
+def _step_data(step: int, episode: Episode, frame: int, forgotten: dict[int, dict[str, Any]], top: int) -> dict[str, Any]:
+    explanation = episode.explanations[step]
+    return {
+        "reward": _rounded(episode.rewards[step]),
+        "action": _rounded(explanation.action),
+        "observation": _rounded(episode.observations[step]),
+        "frame": frame,
+        "random": explanation.random,
+        "chosenRank": explanation.chosen_rank,
+        "cards": _card_ranks(explanation, top),
+        "keys": [row.key for row in explanation.evidence],
+        "similarity": [_rounded(row.similarity, 6) for row in explanation.evidence],
+        "forget": {str(key): {**answer, "action": _rounded(answer["action"]),
+                              "q": None if answer["q"] is None else _rounded(answer["q"]),
+                              "similarity": None if answer["similarity"] is None else _rounded(answer["similarity"], 6)}
+                   for key, answer in forgotten.items()},
+    }
+
+
+def _rows_data(keys: np.ndarray, columns: dict[str, np.ndarray], frames: dict[int, int], contexts: dict[int, list[int]]) -> dict[str, Any]:
+    rows = {}
+    for i, key in enumerate(keys.tolist()):
+        rows[str(key)] = {
+            "observation": _rounded(columns["observation"][i]),
+            "action": _rounded(columns["action"][i]),
+            "reward": _rounded(columns["reward"][i]),
+            "q": _rounded(columns["q"][i]),
+            "episode": int(columns["episode_id"][i]),
+            "step": int(columns["episode_step"][i]),
+            "timestep": int(columns["timestep"][i]),
+            "frame": frames.get(key, -1),
+        }
+        if key in contexts:
+            rows[str(key)]["context"] = contexts[key]
+    return rows
+
+
+# ---------------------------------------------------------------------- the page
+def _page(env_id: str, facts: dict[str, Any], data_json: str, frames_json: str) -> str:
+    table = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in facts.items())
+    safe = lambda text: text.replace("</", "<\\/")  # noqa: E731 - nothing in the JSON may close the script element
+    template = pathlib.Path(__file__).with_name("viewer.html").read_text(encoding="utf-8")
+    return (template.replace("__TITLE__", html.escape(env_id)).replace("__FACTS__", table)
+            .replace("__DATA__", safe(data_json)).replace("__FRAMES__", safe(frames_json))
+            .replace("__CHOSEN__", CHOSEN_COLOUR).replace("__OTHER__", OTHER_COLOUR))
+
