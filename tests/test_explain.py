@@ -294,3 +294,49 @@ def test_report_chart_legends_cover_no_bar(saved_agent, tmp_path, monkeypatch):
             assert not covered, f"a legend at {box} covers {len(covered)} bars"
             assert saved.x0 <= box.x0 and box.x1 <= saved.x1 and saved.y0 <= box.y0 and box.y1 <= saved.y1
     assert legends >= 3  # one per step at least: the actions chart
+
+
+def _page_data(text):
+    """The data the interactive viewer embeds (its numbers rounded to 7 significant digits)."""
+    return json.loads(re.search(r'<script id="anq-data" type="application/json">(.*?)</script>', text, flags=re.S).group(1))
+
+
+def test_viewer_forget_is_model_forget_then_explain(saved_agent, tmp_path):
+    """
+    The viewer's "what if this row were forgotten" is what ``model.forget([key])`` then
+    ``model.explain(obs)`` give on a fresh copy of the model, bit for bit; the model itself is untouched.
+    """
+    from conftest import assert_same_model
+
+    from sb3_anq.explain.report import run_episode
+    from sb3_anq.explain.viewer import forget_each
+
+    model, path = saved_agent
+    out = main(["--model", str(path), "--env", ENV_ID, "--interactive", "--no-render", "--max-steps", "30",
+                "--forget-rows", "2", "-o", str(tmp_path / "why.html")])
+    data = _page_data(out.read_text())
+    episode = run_episode(model, ENV_ID, max_steps=30, seed=0)
+    length = len(episode.explanations)
+    assert len(data["steps"]) == length and data["forgetRows"] == 2 and data["forgetSteps"] == length
+    steps = sorted({0, length // 2, length - 1})
+    answers, n_forgets = forget_each(model.policy, episode.explanations, steps, 2)
+    assert_same_model(model, ANQ.load(path))  # the viewer and forget_each worked on copies
+    assert n_forgets >= 2 and sum(len(a) for a in answers.values()) == 2 * len(steps)
+    changed = 0
+    for step in steps:
+        explanation = episode.explanations[step]
+        # the chosen row, and the most similar other one
+        most_similar = next(row.key for row in explanation.evidence if row.rank != explanation.chosen_rank)
+        assert set(answers[step]) == {explanation.chosen.key, most_similar}
+        for key, answer in answers[step].items():
+            fresh = ANQ.load(path)
+            fresh.forget([key])
+            why = fresh.explain(explanation.observation)
+            assert answer["chosen"] == why.chosen.key and answer["evidence"] == [row.key for row in why.evidence]
+            np.testing.assert_array_equal(answer["action"], why.action)
+            assert answer["q"] == why.chosen.q and answer["same"] == np.array_equal(why.action, explanation.action)
+            shown = data["steps"][step]["forget"][str(key)]  # the page says the same
+            assert shown["chosen"] == answer["chosen"] and shown["same"] == answer["same"]
+            np.testing.assert_allclose(shown["action"], answer["action"], rtol=1e-4, atol=1e-6)
+            changed += not answer["same"]
+    assert changed >= 1  # forgetting the chosen row hands the choice to another row

@@ -10,6 +10,7 @@ where a skip would hide a gap. Screenshots land in the test's tmp_path, or in
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 import shutil
@@ -86,17 +87,33 @@ def _need_offscreen_rendering() -> None:
 
 
 @pytest.fixture(scope="module")
-def reports(tmp_path_factory):
-    """Reports of tiny agents, made once per env: Pendulum-v1 (no simulator state to render), InvertedPendulum-v4 (rendered)."""
+def models(tmp_path_factory):
+    """Tiny agents, trained once per env and saved: Pendulum-v1 (no simulator state to render), InvertedPendulum-v4 (rendered)."""
+    folder = tmp_path_factory.mktemp("models")
+    trained: dict[str, tuple[ANQ, pathlib.Path]] = {}
+
+    def model(env_id: str) -> tuple[ANQ, pathlib.Path]:
+        if env_id not in trained:
+            if env_id == "InvertedPendulum-v4":
+                _need_offscreen_rendering()
+            agent = ANQ("MlpPolicy", env_id, seed=0, **SMALL)
+            agent.learn(1_500)
+            agent.save(folder / f"{env_id}.zip")
+            trained[env_id] = agent, folder / f"{env_id}.zip"
+        return trained[env_id]
+
+    return model
+
+
+@pytest.fixture(scope="module")
+def reports(models, tmp_path_factory):
+    """Static reports of the tiny agents, made once per env."""
     folder = tmp_path_factory.mktemp("reports")
     paths: dict[str, pathlib.Path] = {}
 
     def report(env_id: str) -> pathlib.Path:
         if env_id not in paths:
-            if env_id == "InvertedPendulum-v4":
-                _need_offscreen_rendering()
-            model = ANQ("MlpPolicy", env_id, seed=0, **SMALL)
-            model.learn(1_500)
+            model, _ = models(env_id)
             # top=4: with the current state and a chosen row outside the top 4, six cards per step
             paths[env_id] = write_report(model, env_id, folder / f"{env_id}.html", n_samples=3, top=4, max_steps=200).path
         return paths[env_id]
@@ -170,3 +187,143 @@ def test_report_layout_in_chromium(browser, reports, env_id, tmp_path):
                 assert card["img"]["box"]["right"] <= card["box"]["right"] + 1, f"{name}: picture wider than its card"
             assert section["empty"] == 0, f"{name}: an empty 'no frame' box"
             assert "now (step" in cards[0]["caption"] and "chosen" in cards[1]["caption"]
+
+
+# ---------------------------------------------------------------------- the interactive viewer (issue 20)
+#: What the viewer shows: the step under the cursor, its cards, the neighbour table, "what if", the context.
+VIEWER_JS = """
+const card = f => ({kind: f.classList.contains('now') ? 'now' : f.classList.contains('chosen') ? 'chosen' : 'other',
+                    key: f.dataset.key === undefined ? null : Number(f.dataset.key), caption: f.querySelector('figcaption').innerText,
+                    picture: f.querySelector('.picture').tagName.toLowerCase(), forget: !!f.querySelector('input.forget-toggle'),
+                    forgotten: f.classList.contains('forgotten')});
+const whatif = document.getElementById('whatif'), context = document.getElementById('context');
+return {
+  viewport: window.innerWidth, pageWidth: document.documentElement.scrollWidth,
+  label: document.getElementById('step-label').textContent, slider: document.getElementById('slider').value,
+  cards: [...document.querySelectorAll('#cards > figure')].map(card),
+  cardTops: [...document.querySelectorAll('#cards > figure')].map(f => Math.round(f.getBoundingClientRect().top)),
+  table: [...document.querySelectorAll('#neighbours tr.neighbour')].map(r => Number(r.dataset.key)),
+  whatif: {cls: whatif.className, key: whatif.dataset.key, chosen: whatif.dataset.chosen, action: whatif.dataset.action, text: whatif.innerText},
+  context: {hidden: context.hidden, key: context.dataset.key, cards: [...document.querySelectorAll('#context-cards > figure')].map(card)},
+};
+"""
+
+
+def _number(caption: str, label: str) -> float:
+    import re
+
+    match = re.search(rf"{label} (-?\d+\.\d+)", caption)
+    assert match, f"no {label!r} in {caption!r}"
+    return float(match.group(1))
+
+
+def _not_blank(element, what: str, colours: int) -> None:
+    """A screenshot of the element: more than ``colours`` colours and contrast (a rendered frame: many; a plot: a few)."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    pixels = np.asarray(Image.open(io.BytesIO(element.screenshot_as_png)).convert("RGB"), dtype=np.float32)
+    assert pixels.size and pixels.std() > 10 and len(np.unique(pixels.reshape(-1, 3), axis=0)) > colours, f"{what} looks blank"
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "InvertedPendulum-v4"])
+def test_viewer_in_chromium(browser, models, env_id, tmp_path):
+    """
+    The interactive viewer, used as a person would: the slider dragged and moved with the arrow keys,
+    a neighbour clicked, "what if forgotten" ticked. What it shows is checked against
+    ``model.explain`` and against ``model.forget([key])`` + ``explain`` on a fresh copy of the model;
+    its pictures are not blank; its console has no errors.
+    """
+    import numpy as np
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    from sb3_anq.explain.report import run_episode
+    from sb3_anq.explain.viewer import write_viewer
+
+    model, saved = models(env_id)
+    context = 4
+    summary = write_viewer(model, env_id, tmp_path / "why.html", max_steps=40, top=3, forget_rows=2, context=context)
+    episode = run_episode(model, env_id, max_steps=40, seed=0)
+    length = len(episode.explanations)
+    assert summary.episode_length == length >= 4 and summary.forget_steps == length
+    assert (summary.n_frames > 0) == (env_id == "InvertedPendulum-v4")
+    shots = pathlib.Path(os.environ.get("SB3_ANQ_SCREENSHOTS") or tmp_path)
+    shots.mkdir(parents=True, exist_ok=True)
+    browser.set_window_size(1280, 1400)
+    browser.get(summary.path.as_uri())
+    view = lambda: browser.execute_script(VIEWER_JS)  # noqa: E731
+
+    # 1. Drag the slider to a step (its value, then the input event a drag fires), then the arrow keys:
+    # on the focused slider (the browser moves it), and on the page (the viewer's own keys).
+    step = length // 2
+    slider = browser.find_element(By.ID, "slider")
+    browser.execute_script("arguments[0].value = arguments[1]; arguments[0].dispatchEvent(new Event('input'));", slider, step - 2)
+    slider.send_keys(Keys.ARROW_RIGHT)
+    assert view()["label"] == f"step {step - 1} of {length - 1}"
+    browser.find_element(By.TAG_NAME, "h1").click()  # the focus off the slider
+    ActionChains(browser).send_keys(Keys.ARROW_RIGHT).perform()
+    shown = view()
+    assert shown["label"] == f"step {step} of {length - 1}" and shown["slider"] == str(step)
+
+    # 2. The cards and the table against the model's own explanation of that step's observation.
+    observation = episode.explanations[step].observation
+    why = model.explain(observation)
+    ranks = [why.chosen_rank] + [rank for rank in range(3) if rank != why.chosen_rank]
+    assert [c["kind"] for c in shown["cards"]] == ["now", "chosen"] + ["other"] * (len(ranks) - 1)
+    assert [c["key"] for c in shown["cards"][1:]] == [why.evidence[rank].key for rank in ranks]
+    assert shown["table"] == [row.key for row in why.evidence]
+    assert len(set(shown["cardTops"])) == 1 and shown["pageWidth"] <= shown["viewport"], "cards wrap or the page scrolls sideways"
+    now = shown["cards"][0]["caption"]
+    np.testing.assert_allclose([float(x) for x in now.split("action [")[1].split("]")[0].split(",")], why.action, atol=0.006)
+    for card, rank in zip(shown["cards"][1:], ranks):
+        row = why.evidence[rank]
+        assert abs(_number(card["caption"], "q") - row.q) < 1.5e-3 and abs(_number(card["caption"], "similarity") - row.similarity) < 1.5e-4
+        assert f"episode {row.episode_id}, step {row.episode_step}" in card["caption"] and f"key {row.key}" in card["caption"]
+    picture = "img" if env_id == "InvertedPendulum-v4" else "canvas"  # frames, or observation plots where nothing renders
+    colours = 64 if picture == "img" else 3
+    assert all(c["picture"] == picture for c in shown["cards"]), [c["picture"] for c in shown["cards"]]
+    for selector in ("#cards figure.now .picture", "#cards figure.chosen .picture"):
+        _not_blank(browser.find_element(By.CSS_SELECTOR, selector), f"{env_id}: {selector}", colours)
+
+    # 3. Click the chosen neighbour: its own stored episode around it, as the memory holds it.
+    chosen = why.chosen
+    browser.find_element(By.CSS_SELECTOR, "#cards figure.chosen figcaption").click()
+    shown = view()
+    rows = model.memory.get(model.memory.live_keys())
+    near = (rows["episode_id"] == chosen.episode_id) & (np.abs(rows["episode_step"] - chosen.episode_step) <= context)
+    order = np.argsort(rows["episode_step"][near], kind="stable")
+    assert not shown["context"]["hidden"] and shown["context"]["key"] == str(chosen.key)
+    assert [c["key"] for c in shown["context"]["cards"]] == rows["key"][near][order].tolist()
+    for card, q in zip(shown["context"]["cards"], rows["q"][near][order]):
+        assert abs(_number(card["caption"], "q") - q) < 1.5e-3
+    _not_blank(browser.find_element(By.CSS_SELECTOR, "#context-cards figure.centre .picture"), f"{env_id}: the clicked row in its episode", colours)
+
+    # 4. Tick "what if forgotten" on each covered card: the answer of forget + explain on a fresh copy.
+    toggles = browser.find_elements(By.CSS_SELECTOR, "#cards input.forget-toggle")
+    assert len(toggles) == 2  # the chosen row and the most similar other one
+    for toggle in toggles:
+        key = int(toggle.get_attribute("data-key"))
+        toggle.click()
+        shown = view()
+        fresh = ANQ.load(saved)
+        fresh.forget([key])
+        without = fresh.explain(observation)
+        assert shown["whatif"]["key"] == str(key) and shown["whatif"]["chosen"] == str(without.chosen.key)
+        np.testing.assert_allclose(json.loads(shown["whatif"]["action"]), without.action, rtol=1e-4, atol=1e-6)
+        same = bool(np.array_equal(without.action, why.action))
+        assert shown["whatif"]["cls"] == ("same" if same else "changed") and f"Without row {key}" in shown["whatif"]["text"]
+        assert [c["key"] for c in shown["cards"] if c["forgotten"]] == [key]
+        if key == chosen.key:
+            assert not same, "forgetting the chosen row leaves the action as it was"
+            assert "difference" in shown["whatif"]["text"]
+            browser.save_screenshot(str(shots / f"viewer_{env_id}_forget.png"))
+        toggle.click()  # untick: nothing forgotten
+        assert view()["whatif"]["key"] is None and not any(c["forgotten"] for c in view()["cards"])
+    assert ANQ.load(saved).explain(observation).chosen.key == model.explain(observation).chosen.key == chosen.key  # the model untouched
+
+    console = [entry for entry in browser.get_log("browser") if entry["level"] in ("SEVERE", "WARNING")]
+    assert console == [], f"{env_id}: browser console: {console}"

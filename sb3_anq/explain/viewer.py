@@ -247,8 +247,8 @@ def _add_frame(frames: list[str], renderer: StateRenderer, state: np.ndarray | N
     return len(frames) - 1
 
 
-def _rounded(values: Any, digits: int = 5) -> Any:
-    """Floats with ``digits`` significant digits (the page's numbers; the tests compare at that precision)."""
+def _rounded(values: Any, digits: int = 7) -> Any:
+    """Floats with ``digits`` significant digits: 7, float32's precision; 5 for the observation plots."""
     array = np.asarray(values, dtype=np.float64)
     if array.ndim == 0:
         return float(f"{float(array):.{digits}g}")
@@ -260,16 +260,16 @@ def _step_data(step: int, episode: Episode, frame: int, forgotten: dict[int, dic
     return {
         "reward": _rounded(episode.rewards[step]),
         "action": _rounded(explanation.action),
-        "observation": _rounded(episode.observations[step]),
+        "observation": _rounded(episode.observations[step], 5),
         "frame": frame,
         "random": explanation.random,
         "chosenRank": explanation.chosen_rank,
         "cards": _card_ranks(explanation, top),
         "keys": [row.key for row in explanation.evidence],
-        "similarity": [_rounded(row.similarity, 6) for row in explanation.evidence],
+        "similarity": [_rounded(row.similarity) for row in explanation.evidence],
         "forget": {str(key): {**answer, "action": _rounded(answer["action"]),
                               "q": None if answer["q"] is None else _rounded(answer["q"]),
-                              "similarity": None if answer["similarity"] is None else _rounded(answer["similarity"], 6)}
+                              "similarity": None if answer["similarity"] is None else _rounded(answer["similarity"])}
                    for key, answer in forgotten.items()},
     }
 
@@ -278,7 +278,7 @@ def _rows_data(keys: np.ndarray, columns: dict[str, np.ndarray], frames: dict[in
     rows = {}
     for i, key in enumerate(keys.tolist()):
         rows[str(key)] = {
-            "observation": _rounded(columns["observation"][i]),
+            "observation": _rounded(columns["observation"][i], 5),
             "action": _rounded(columns["action"][i]),
             "reward": _rounded(columns["reward"][i]),
             "q": _rounded(columns["q"][i]),
