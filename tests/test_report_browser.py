@@ -203,7 +203,8 @@ return {
   cards: [...document.querySelectorAll('#cards > figure')].map(card),
   cardTops: [...document.querySelectorAll('#cards > figure')].map(f => Math.round(f.getBoundingClientRect().top)),
   table: [...document.querySelectorAll('#neighbours tr.neighbour')].map(r => Number(r.dataset.key)),
-  whatif: {cls: whatif.className, key: whatif.dataset.key, chosen: whatif.dataset.chosen, action: whatif.dataset.action, text: whatif.innerText},
+  whatif: {cls: whatif.className, key: whatif.dataset.key, chosen: whatif.dataset.chosen, action: whatif.dataset.action, text: whatif.innerText,
+           card: whatif.querySelector('figure') ? whatif.querySelector('figure').innerText : null},
   context: {hidden: context.hidden, key: context.dataset.key, cards: [...document.querySelectorAll('#context-cards > figure')].map(card)},
 };
 """
@@ -277,10 +278,12 @@ def test_viewer_in_chromium(browser, models, env_id, tmp_path):
     assert [c["key"] for c in shown["cards"][1:]] == [why.evidence[rank].key for rank in ranks]
     assert shown["table"] == [row.key for row in why.evidence]
     assert len(set(shown["cardTops"])) == 1 and shown["pageWidth"] <= shown["viewport"], "cards wrap or the page scrolls sideways"
-    now = shown["cards"][0]["caption"]
-    np.testing.assert_allclose([float(x) for x in now.split("action [")[1].split("]")[0].split(",")], why.action, atol=0.006)
+    action_of = lambda caption: [float(x) for x in caption.split("action [")[1].split("]")[0].split(",")]  # noqa: E731
+    np.testing.assert_allclose(action_of(shown["cards"][0]["caption"]), why.action, atol=0.006)
+    np.testing.assert_allclose(action_of(shown["cards"][1]["caption"]), why.action, atol=0.006)  # the chosen row's action
     for card, rank in zip(shown["cards"][1:], ranks):
         row = why.evidence[rank]
+        np.testing.assert_allclose(action_of(card["caption"]), row.action, atol=0.006)
         assert abs(_number(card["caption"], "q") - row.q) < 1.5e-3 and abs(_number(card["caption"], "similarity") - row.similarity) < 1.5e-4
         assert f"episode {row.episode_id}, step {row.episode_step}" in card["caption"] and f"key {row.key}" in card["caption"]
     picture = "img" if env_id == "InvertedPendulum-v4" else "canvas"  # frames, or observation plots where nothing renders
@@ -317,6 +320,8 @@ def test_viewer_in_chromium(browser, models, env_id, tmp_path):
         same = bool(np.array_equal(without.action, why.action))
         assert shown["whatif"]["cls"] == ("same" if same else "changed") and f"Without row {key}" in shown["whatif"]["text"]
         assert [c["key"] for c in shown["cards"] if c["forgotten"]] == [key]
+        assert f"key {without.chosen.key}" in shown["whatif"]["card"]  # the row that would decide, its action the answer's
+        np.testing.assert_allclose(action_of(shown["whatif"]["card"]), without.action, atol=0.006)
         if key == chosen.key:
             assert not same, "forgetting the chosen row leaves the action as it was"
             assert "difference" in shown["whatif"]["text"]

@@ -116,6 +116,8 @@ def write_viewer(
     row_keys = np.array(sorted(evidence_keys | counterfactual_keys | {k for keys in contexts.values() for k in keys}), dtype=np.int64)
     fields = ROW_COLUMNS + (("sim_state",) if memory.sim_state_dim else ())
     columns = memory.get(row_keys, fields=fields) if len(row_keys) else {}
+    if len(row_keys):  # in the env's bounds, as explanations give them (the memory keeps them scaled to [-1, 1])
+        columns["action"] = model.policy.unscale_action(columns["action"])
 
     # 3. Frames: every step's state, every card's row, every counterfactual choice, the context rows on the stride.
     renderer = None
