@@ -304,6 +304,11 @@ def test_viewer_in_chromium(browser, models, env_id, tmp_path):
     for card, q in zip(shown["context"]["cards"], rows["q"][near][order]):
         assert abs(_number(card["caption"], "q") - q) < 1.5e-3
     _not_blank(browser.find_element(By.CSS_SELECTOR, "#context-cards figure.centre .picture"), f"{env_id}: the clicked row in its episode", colours)
+    # a row of the table (no card): its episode too
+    other = next(row for row in why.evidence if row.key not in {c["key"] for c in shown["cards"]})
+    browser.find_element(By.CSS_SELECTOR, f'#neighbours tr[data-key="{other.key}"]').click()
+    near = (rows["episode_id"] == other.episode_id) & (np.abs(rows["episode_step"] - other.episode_step) <= context)
+    assert [c["key"] for c in view()["context"]["cards"]] == rows["key"][near][np.argsort(rows["episode_step"][near], kind="stable")].tolist()
 
     # 4. Tick "what if forgotten" on each covered card: the answer of forget + explain on a fresh copy.
     toggles = browser.find_elements(By.CSS_SELECTOR, "#cards input.forget-toggle")

@@ -112,14 +112,15 @@ def write_viewer(
     card_keys = {e.evidence[rank].key for e in explanations for rank in _card_ranks(e, top)}
     evidence_keys = {row.key for e in explanations for row in e.evidence}
     counterfactual_keys = {answer["chosen"] for answers in forgotten.values() for answer in answers.values() if answer["chosen"] >= 0}
-    contexts = _episode_context(memory, sorted(card_keys | counterfactual_keys), context)
+    contexts = _episode_context(memory, sorted(evidence_keys | counterfactual_keys), context)
     row_keys = np.array(sorted(evidence_keys | counterfactual_keys | {k for keys in contexts.values() for k in keys}), dtype=np.int64)
     fields = ROW_COLUMNS + (("sim_state",) if memory.sim_state_dim else ())
     columns = memory.get(row_keys, fields=fields) if len(row_keys) else {}
     if len(row_keys):  # in the env's bounds, as explanations give them (the memory keeps them scaled to [-1, 1])
         columns["action"] = model.policy.unscale_action(columns["action"])
 
-    # 3. Frames: every step's state, every card's row, every counterfactual choice, the context rows on the stride.
+    # 3. Frames: every step's state, every card's row, every counterfactual choice, and in the
+    # episodes around those (not around every neighbour of the table: plots there) the rows on the stride.
     renderer = None
     if render and episode.sim_states[0] is not None and memory.sim_state_dim:
         renderer = StateRenderer(episode.env_id, width, height, shadows=shadows, **(env_kwargs or {}))
@@ -131,8 +132,9 @@ def write_viewer(
             step_frames[step] = _add_frame(frames, renderer, state, jpeg_quality)
         position = {key: i for i, key in enumerate(row_keys.tolist())}
         steps_of_rows = columns["episode_step"]
-        on_stride = {k for keys in contexts.values() for k in keys if steps_of_rows[position[k]] % context_stride == 0}
-        for key in sorted(card_keys | counterfactual_keys | on_stride):
+        framed = card_keys | counterfactual_keys
+        on_stride = {k for key in framed for k in contexts[key] if steps_of_rows[position[k]] % context_stride == 0}
+        for key in sorted(framed | on_stride):
             row_frames[key] = _add_frame(frames, renderer, columns["sim_state"][position[key]], jpeg_quality)
         renderer.close()
 
@@ -142,7 +144,7 @@ def write_viewer(
         "actionDim": len(explanations[0].action),
         "top": top,
         "forgetRows": forget_rows,
-        "forgetSteps": len(covered_steps),
+        "forgetSteps": len(covered_steps) if forget_rows else 0,
         "colours": {"chosen": CHOSEN_COLOUR, "other": OTHER_COLOUR},
         "steps": [_step_data(step, episode, step_frames[step], forgotten.get(step, {}), top) for step in range(length)],
         "rows": _rows_data(row_keys, columns, row_frames, contexts),
