@@ -314,7 +314,9 @@ def test_viewer_forget_is_model_forget_then_explain(saved_agent, tmp_path):
     model, path = saved_agent
     out = main(["--model", str(path), "--env", ENV_ID, "--interactive", "--no-render", "--max-steps", "30",
                 "--forget-rows", "2", "-o", str(tmp_path / "why.html")])
-    data = _page_data(out.read_text())
+    text = out.read_text()
+    assert "http" not in text and "<link" not in text  # one file: nothing fetched
+    data = _page_data(text)
     episode = run_episode(model, ENV_ID, max_steps=30, seed=0)
     length = len(episode.explanations)
     assert len(data["steps"]) == length and data["forgetRows"] == 2 and data["forgetSteps"] == length
@@ -340,3 +342,8 @@ def test_viewer_forget_is_model_forget_then_explain(saved_agent, tmp_path):
             np.testing.assert_allclose(shown["action"], answer["action"], rtol=1e-4, atol=1e-6)
             changed += not answer["same"]
     assert changed >= 1  # forgetting the chosen row hands the choice to another row
+    sparse = _page_data(main(["--model", str(path), "--env", ENV_ID, "--interactive", "--no-render", "--max-steps", "30",
+                               "--forget-steps", "4", "-o", str(tmp_path / "sparse.html")]).read_text())
+    covered = [i for i, step in enumerate(sparse["steps"]) if step["forget"]]
+    assert sparse["forgetSteps"] == len(covered) == 4 and covered[0] == 0 and covered[-1] == length - 1
+    assert all(len(step["forget"]) == 1 for step in sparse["steps"] if step["forget"])
