@@ -172,10 +172,9 @@ def forget_each(
     For each of ``steps`` and each of its first ``rows_per_step`` rows (the chosen one, then the most
     similar others): the explanation of that step's observation after ``forget([row])``.
 
-    Runs on a deep copy of ``policy`` and its memory: for each distinct row, ``memory.forget([row])``
-    (the code of ``ANQ.forget``: the row dropped, the index rebuilt) and ``explain`` (the code of
-    ``ANQ.explain``) for every step that covers it; then the row is made live again, and the next
-    forget rebuilds the index without the next row alone.
+    Runs on a deep copy of ``policy``: for each distinct row, on a fresh copy of its memory,
+    ``memory.forget([row])`` (the code of ``ANQ.forget``: the row dropped, the index rebuilt) and
+    ``explain`` (the code of ``ANQ.explain``) for every step that covers it.
 
     :return: ``({step: {row: answer}}, forget calls made)``; an answer holds the action, whether it
         is the same as the step's, the chosen row's key (-1: random), its q and similarity, and the
@@ -192,11 +191,12 @@ def forget_each(
     answers: dict[int, dict[int, dict[str, Any]]] = defaultdict(dict)
     if not covers:
         return answers, 0
-    shadow = copy.deepcopy(policy)  # the policy and, through policy.memory, the memory and its index
-    memory = shadow.memory
-    alive, n_live = memory.alive.copy(), memory.n_live
+    shadow = copy.deepcopy(policy)  # the Sim-Encoder and the choice, and (policy.memory) a copy of the memory
+    pristine = shadow.memory
     for key in sorted(covers):
-        memory.forget([key])
+        # a fresh copy per row: a few percent of the forget's own cost, which rebuilds the index
+        shadow.memory = copy.deepcopy(pristine)
+        shadow.memory.forget([key])
         for step in covers[key]:
             without = explain(shadow, explanations[step].observation)
             chosen = without.chosen
@@ -208,8 +208,6 @@ def forget_each(
                 "similarity": None if chosen is None else chosen.similarity,
                 "evidence": [row.key for row in without.evidence],
             }
-        memory.alive[:] = alive  # the row is live again; the next forget re-indexes without its own row only
-        memory.n_live = n_live
     return answers, len(covers)
 
 
