@@ -347,3 +347,16 @@ def test_viewer_forget_is_model_forget_then_explain(saved_agent, tmp_path):
     covered = [i for i, step in enumerate(sparse["steps"]) if step["forget"]]
     assert sparse["forgetSteps"] == len(covered) == 4 and covered[0] == 0 and covered[-1] == length - 1
     assert all(len(step["forget"]) == 1 for step in sparse["steps"] if step["forget"])
+
+
+def test_renderers_one_after_another_render_frames():
+    """Each renderer frees its GL objects in its own context: the next one in the process still draws (it drew black)."""
+    _need_offscreen_rendering()
+    from sb3_anq.explain.report import StateRenderer
+
+    for shadows in (True, False, True):
+        renderer = StateRenderer(ENV_ID, 48, 48, shadows=shadows)
+        state = np.concatenate((renderer.unwrapped.data.qpos, renderer.unwrapped.data.qvel))
+        frames = [renderer.render(state) for _ in range(2)]
+        renderer.close()
+        assert all(frame.std() > 5 for frame in frames), f"a black frame (shadows={shadows})"

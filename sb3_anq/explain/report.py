@@ -73,14 +73,18 @@ def make_render_env(env_id: str, width: int = 240, height: int = 240, fast: bool
     return env
 
 
+def _viewers_of(env: gym.Env) -> list[Any]:
+    """The offscreen viewers gymnasium's MuJoCo renderer made for ``env`` (none before the first render)."""
+    return list((getattr(getattr(env.unwrapped, "mujoco_renderer", None), "_viewers", None) or {}).values())
+
+
 def close_render_env(env: gym.Env) -> None:
     """
     Close an env made by :func:`make_render_env`, freeing MuJoCo's GL objects in their own context
     first: left to the garbage collector they are freed in whatever context is current then, which
     deletes the framebuffer of the next renderer made in the process (its frames come out black).
     """
-    viewers = getattr(getattr(env.unwrapped, "mujoco_renderer", None), "_viewers", None) or {}
-    for viewer in viewers.values():
+    for viewer in _viewers_of(env):
         if hasattr(viewer, "con") and hasattr(viewer, "make_context_current"):
             viewer.make_context_current()
             viewer.con.free()
@@ -106,7 +110,7 @@ class StateRenderer:
         if not shadows:
             import mujoco
 
-            for viewer in self.unwrapped.mujoco_renderer._viewers.values():
+            for viewer in _viewers_of(self.env):
                 viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
                 viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.nq, self.nv = int(self.unwrapped.model.nq), int(self.unwrapped.model.nv)
