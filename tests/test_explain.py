@@ -200,13 +200,13 @@ def _images(html_text):
 
 def _need_offscreen_rendering():
     """Skip where MuJoCo cannot render offscreen (no EGL); in CI (SB3_ANQ_CI=1) fail instead."""
-    from sb3_anq.explain.report import make_render_env
+    from sb3_anq.explain.report import close_render_env, make_render_env
 
     try:
         env = make_render_env(ENV_ID, 32, 32)
         env.reset(seed=0)
         env.render()
-        env.close()
+        close_render_env(env)  # a GL context left to the garbage collector blanks the next one
     except Exception as error:  # noqa: BLE001 - whatever the GL stack raises
         message = f"offscreen MuJoCo rendering (MUJOCO_GL={os.environ.get('MUJOCO_GL')}) fails: {error}. Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
         if os.environ.get("SB3_ANQ_CI"):
@@ -294,3 +294,69 @@ def test_report_chart_legends_cover_no_bar(saved_agent, tmp_path, monkeypatch):
             assert not covered, f"a legend at {box} covers {len(covered)} bars"
             assert saved.x0 <= box.x0 and box.x1 <= saved.x1 and saved.y0 <= box.y0 and box.y1 <= saved.y1
     assert legends >= 3  # one per step at least: the actions chart
+
+
+def _page_data(text):
+    """The data the interactive viewer embeds (its numbers rounded to 7 significant digits)."""
+    return json.loads(re.search(r'<script id="anq-data" type="application/json">(.*?)</script>', text, flags=re.S).group(1))
+
+
+def test_viewer_forget_is_model_forget_then_explain(saved_agent, tmp_path):
+    """
+    The viewer's "what if this row were forgotten" is what ``model.forget([key])`` then
+    ``model.explain(obs)`` give on a fresh copy of the model, bit for bit; the model itself is untouched.
+    """
+    from conftest import assert_same_model
+
+    from sb3_anq.explain.report import run_episode
+    from sb3_anq.explain.viewer import forget_each
+
+    model, path = saved_agent
+    out = main(["--model", str(path), "--env", ENV_ID, "--interactive", "--no-render", "--max-steps", "30",
+                "--forget-rows", "2", "-o", str(tmp_path / "why.html")])
+    text = out.read_text()
+    assert "http" not in text and "<link" not in text  # one file: nothing fetched
+    data = _page_data(text)
+    episode = run_episode(model, ENV_ID, max_steps=30, seed=0)
+    length = len(episode.explanations)
+    assert len(data["steps"]) == length and data["forgetRows"] == 2 and data["forgetSteps"] == length
+    steps = sorted({0, length // 2, length - 1})
+    answers, n_forgets = forget_each(model.policy, episode.explanations, steps, 2)
+    assert_same_model(model, ANQ.load(path))  # the viewer and forget_each worked on copies
+    assert n_forgets >= 2 and sum(len(a) for a in answers.values()) == 2 * len(steps)
+    changed = 0
+    for step in steps:
+        explanation = episode.explanations[step]
+        # the chosen row, and the most similar other one
+        most_similar = next(row.key for row in explanation.evidence if row.rank != explanation.chosen_rank)
+        assert set(answers[step]) == {explanation.chosen.key, most_similar}
+        for key, answer in answers[step].items():
+            fresh = ANQ.load(path)
+            fresh.forget([key])
+            why = fresh.explain(explanation.observation)
+            assert answer["chosen"] == why.chosen.key and answer["evidence"] == [row.key for row in why.evidence]
+            np.testing.assert_array_equal(answer["action"], why.action)
+            assert answer["q"] == why.chosen.q and answer["same"] == np.array_equal(why.action, explanation.action)
+            shown = data["steps"][step]["forget"][str(key)]  # the page says the same
+            assert shown["chosen"] == answer["chosen"] and shown["same"] == answer["same"]
+            np.testing.assert_allclose(shown["action"], answer["action"], rtol=1e-4, atol=1e-6)
+            changed += not answer["same"]
+    assert changed >= 1  # forgetting the chosen row hands the choice to another row
+    sparse = _page_data(main(["--model", str(path), "--env", ENV_ID, "--interactive", "--no-render", "--max-steps", "30",
+                               "--forget-steps", "4", "-o", str(tmp_path / "sparse.html")]).read_text())
+    covered = [i for i, step in enumerate(sparse["steps"]) if step["forget"]]
+    assert sparse["forgetSteps"] == len(covered) == 4 and covered[0] == 0 and covered[-1] == length - 1
+    assert all(len(step["forget"]) == 1 for step in sparse["steps"] if step["forget"])
+
+
+def test_renderers_one_after_another_render_frames():
+    """Each renderer frees its GL objects in its own context: the next one in the process still draws (it drew black)."""
+    _need_offscreen_rendering()
+    from sb3_anq.explain.report import StateRenderer
+
+    for shadows in (True, False, True):
+        renderer = StateRenderer(ENV_ID, 48, 48, shadows=shadows)
+        state = np.concatenate((renderer.unwrapped.data.qpos, renderer.unwrapped.data.qvel))
+        frames = [renderer.render(state) for _ in range(2)]
+        renderer.close()
+        assert all(frame.std() > 5 for frame in frames), f"a black frame (shadows={shadows})"
