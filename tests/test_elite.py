@@ -67,7 +67,7 @@ def test_forgetting_an_elite_row_removes_it_from_the_elite(tmp_path):
 
 def test_elite_settings_are_checked():
     env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
-    for name, value in [("elite_episodes", -1), ("elite_fraction", 1.5), ("elite_neighbors", 0)]:
+    for name, value in [("elite_episodes", -1), ("elite_neighbors", 0)]:
         with pytest.raises(ValueError, match=name):
             ANQ("MlpPolicy", env, **{**TINY, name: value})
 
@@ -95,6 +95,6 @@ def test_the_regression_over_elite_rows_is_an_exact_combination_of_stored_action
 
 def test_two_envs_learn_with_an_elite_regression():
     model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), seed=0, elite_episodes=2,
-                elite_neighbors=8, elite_fraction=0.5, **{**TINY, "train_freq": 100})
+                elite_neighbors=8, **{**TINY, "train_freq": 100})
     model.learn(800)
     assert model.elite is not None and model.policy.elite_neighbors == 8

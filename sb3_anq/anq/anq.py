@@ -28,6 +28,10 @@ from sb3_anq.common.utils import release_free_heap
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
 
+#: With an elite, the share of exploring episodes that follow it (the rest take the paper's choice,
+#: which keeps other behaviour coming into the memory): issue 17's probe value, not tuned.
+ELITE_FRACTION = 0.8
+
 class ANQ(OffPolicyAlgorithm):
     """
     Approximate Nearest-Neighbor Q Learning (ANQ), a white-box, memory-based algorithm for
@@ -36,12 +40,13 @@ class ANQ(OffPolicyAlgorithm):
 
     - acting (``collect_rollouts``): embed s_t with the Sim-Encoder, SEARCH the ``n_neighbors``
       nearest stored rows, take the stored action of the one with the highest q, add Gaussian
-      noise (eq. 8-10), APPEND the transition;
+      noise (eq. 8-10), APPEND the transition; with ``elite_episodes`` (not in the paper) the
+      action comes from the best stored episodes instead (``ANQPolicy.choose``);
     - every ``train_freq`` steps, a learning phase (``train``): 1. update the Sim-Encoder by
       contrastive learning on (s_t, s_t+1) pairs (eq. 4); 2. re-embed every row and INDEX;
       3. SEARCH the neighbours of every row's s_t+1 once; 4. iterate ``q = r + gamma *
       mean(q[neighbours])`` over all rows until the largest change is below ``q_tolerance``
-      (eq. 6-7), then UPDATE the q column.
+      (eq. 6-7), then UPDATE the q column; 5. with ``elite_episodes``, choose the elite.
 
     New rows start their first policy evaluation from the discounted return of their episode: any
     start converges to the same fixed point (a gamma-contraction), a close one in fewer sweeps.
@@ -73,10 +78,9 @@ class ANQ(OffPolicyAlgorithm):
         ``q = max(r + gamma v, G)``, G the discounted return along the row's own stored trajectory
         (GEM/MFEC-style; not in the paper)
     :param elite_episodes: 0 (paper) or how many of the best finished episodes stored the policy
-        replays: the deterministic policy takes the stored action of the nearest elite row
-        (standardised observation distance), and so do ``elite_fraction`` of the exploring episodes
-        (the others take the paper's choice); not in the paper (docs/research/learning-redesign.md)
-    :param elite_fraction: the probability that an exploring episode follows the elite
+        replays: the deterministic policy acts from the elite rows nearest to the state (standardised
+        observation distance), and so do 80% of the exploring episodes (``ELITE_FRACTION``; the
+        others take the paper's choice); not in the paper (docs/research/learning-redesign.md)
     :param elite_neighbors: 1: act with the nearest elite row's action; k > 1: with a locally
         weighted linear regression of the action over the k nearest elite rows (a feedback
         controller; its weights on the stored actions are exact)
@@ -125,7 +129,6 @@ class ANQ(OffPolicyAlgorithm):
         max_q_iterations: int = 1000,
         q_lower_bound: str = "none",
         elite_episodes: int = 0,
-        elite_fraction: float = 0.8,
         elite_neighbors: int = 1,
         hnsw_m: int = 16,
         ef_search: int = 10,
@@ -159,7 +162,6 @@ class ANQ(OffPolicyAlgorithm):
         self.max_q_iterations = max_q_iterations
         self.q_lower_bound = q_lower_bound
         self.elite_episodes = elite_episodes
-        self.elite_fraction = elite_fraction
         self.elite_neighbors = elite_neighbors
         self.elite: EliteEpisodes | None = None
         self._following_elite = np.zeros(0, dtype=bool)  # per env: does its current episode follow the elite?
@@ -203,7 +205,6 @@ class ANQ(OffPolicyAlgorithm):
             (self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}."),
             (int(self.elite_episodes) >= 0, f"elite_episodes must be >= 0 (0: no elite), got {self.elite_episodes}."),
             (int(self.elite_neighbors) >= 1, f"elite_neighbors must be at least 1, got {self.elite_neighbors}."),
-            (0.0 <= float(self.elite_fraction) <= 1.0, f"elite_fraction must lie in [0, 1], got {self.elite_fraction}."),
             (int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}."),
             (int(freq) >= 1, f"train_freq must be at least 1, got {freq}."),
         ] + [(int(getattr(self, name)) >= 1, f"{name} must be at least 1, got {getattr(self, name)}.")
@@ -279,7 +280,7 @@ class ANQ(OffPolicyAlgorithm):
             self._following_elite = np.zeros(n_envs, dtype=bool)
         starts = self.replay_buffer.steps_into_episode() == 0
         if starts.any():
-            self._following_elite[starts] = self._elite_rng.random(int(starts.sum())) < self.elite_fraction
+            self._following_elite[starts] = self._elite_rng.random(int(starts.sum())) < ELITE_FRACTION
         return self._following_elite
 
     def _store_transition(
