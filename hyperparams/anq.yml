@@ -29,7 +29,7 @@
 # env_wrapper: FastOffscreenRendering only lowers MuJoCo's offscreen render quality (shadow map,
 # multisampling) for `rl_zoo3.record_video`, about 4x faster without a GPU; training is untouched.
 
-Hopper-v4: &tuned
+Tuned: &tuned  # not a task: the settings the entries below build on
   n_timesteps: !!float 1e6
   policy: 'MlpPolicy'
   learning_rate: !!float 3e-4
@@ -45,7 +45,16 @@ Hopper-v4: &tuned
   q_lower_bound: 'trajectory'
   gamma: 0.99
   env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
-Hopper-v5: *tuned
+# Hopper: the tuned settings plus the elite (issue 17; docs/research/learning-redesign.md): the policy
+# acts from a locally weighted regression over the 16 nearest rows of the 10 best stored episodes.
+# Hopper-v4 at 300k: 972 +- 44 [928, 1015] (seeds 0, 1; 10 eval episodes, benchmarks.compare) against
+# 287 +- 21 without the elite and 509 +- 56 with the nearest elite row's action (elite_neighbors 1).
+# It stands (about 1 reward per step for 1000 steps); it does not hop forward yet.
+Hopper-v4: &tuned-elite
+  <<: *tuned
+  elite_episodes: 10
+  elite_neighbors: 16
+Hopper-v5: *tuned-elite
 HalfCheetah-v4: &tuned-norm
   <<: *tuned
   normalize_observations: True
