@@ -98,3 +98,12 @@ def test_two_envs_learn_with_an_elite_regression():
                 elite_neighbors=8, **{**TINY, "train_freq": 100})
     model.learn(800)
     assert model.elite is not None and model.policy.elite_neighbors == 8
+
+
+def test_the_report_says_how_actions_are_chosen(elite_model, tmp_path):
+    from sb3_anq.explain.report import write_report
+
+    write_report(elite_model, "Pendulum-v1", tmp_path / "report.html", n_samples=2, top=2, max_steps=20)
+    page = (tmp_path / "report.html").read_text()
+    assert "repeats the action taken in the most similar state of its 2 best stored episodes" in page
+    assert elite_model.elite.n_episodes == 2

@@ -462,8 +462,8 @@ class ANQ(OffPolicyAlgorithm):
         if not len(positions):
             return
         inputs = self._encoder_inputs(rows["observation"])
-        self.elite = EliteEpisodes(keys[positions], inputs[positions], self.replay_buffer.action_of(keys[positions]),
-                                   returns, inputs.mean(axis=0), inputs.std(axis=0))
+        self.elite = EliteEpisodes(keys[positions], inputs[positions], self.replay_buffer.action_of(keys[positions]), returns,
+                                   rows["episode_id"][positions], inputs.mean(axis=0), inputs.std(axis=0))
         self.policy.elite = self.elite
         self.logger.record("train/elite_rows", len(self.elite))
         self.logger.record("train/elite_return_min", float(returns.min()))

@@ -263,16 +263,18 @@ class EliteEpisodes:
     :param observations: their observations (as the policy sees them), ``(m, obs_dim)``
     :param actions: their stored (scaled) actions
     :param returns: the return of each row's episode
+    :param episode_ids: each row's episode
     :param mean: per-dimension mean of the memory's observations at the phase
     :param std: their standard deviation
     """
 
     def __init__(self, keys: np.ndarray, observations: np.ndarray, actions: np.ndarray, returns: np.ndarray,
-                 mean: np.ndarray, std: np.ndarray):
+                 episode_ids: np.ndarray, mean: np.ndarray, std: np.ndarray):
         self.keys = np.asarray(keys, dtype=np.int64)
         self.observations = np.asarray(observations, dtype=np.float32).reshape(len(self.keys), -1)
         self.actions = np.asarray(actions, dtype=np.float32)
         self.returns = np.asarray(returns, dtype=np.float64)
+        self.episode_ids = np.asarray(episode_ids, dtype=np.int64)
         self.mean = np.asarray(mean, dtype=np.float64).reshape(-1)
         self.std = np.maximum(np.asarray(std, dtype=np.float64).reshape(-1), 1e-6)
         self._points = ((self.observations - self.mean) / self.std).astype(np.float32)
@@ -280,6 +282,11 @@ class EliteEpisodes:
 
     def __len__(self) -> int:
         return len(self.keys)
+
+    @property
+    def n_episodes(self) -> int:
+        """How many episodes the elite rows come from."""
+        return len(np.unique(self.episode_ids))
 
     def nearest(self, observations: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The ``k`` nearest elite rows of each observation: ``(keys (n, k), distances (n, k))``, nearest first."""
@@ -315,7 +322,8 @@ class EliteEpisodes:
         kept = ~np.isin(self.keys, keys)
         if not kept.any():
             return None
-        return EliteEpisodes(self.keys[kept], self.observations[kept], self.actions[kept], self.returns[kept], self.mean, self.std)
+        return EliteEpisodes(self.keys[kept], self.observations[kept], self.actions[kept], self.returns[kept],
+                             self.episode_ids[kept], self.mean, self.std)
 
 
 class ANQPolicy(BasePolicy):

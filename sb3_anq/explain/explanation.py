@@ -173,6 +173,19 @@ class Explanation:
         return json.dumps(self.to_dict(), **kwargs)
 
 
+def choice_rule(policy: ANQPolicy) -> str:
+    """In words, how the deterministic policy forms its action (the report and the viewer say it)."""
+    if policy.elite is None:
+        return ("in each state it retrieves the most similar past states and repeats the action taken in the one "
+                "worth the most (the highest q)")
+    if policy.elite_neighbors > 1:
+        return (f"in each state it combines the actions taken in the {policy.elite_neighbors} most similar states of its "
+                f"{policy.elite.n_episodes} best stored episodes (a locally weighted regression on the state; the "
+                "weights are shown)")
+    return (f"in each state it repeats the action taken in the most similar state of its {policy.elite.n_episodes} "
+            "best stored episodes")
+
+
 def _vector(values: np.ndarray) -> str:
     return "[" + ", ".join(f"{v:.3f}" for v in np.asarray(values).reshape(-1)) + "]"
 

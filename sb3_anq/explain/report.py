@@ -32,7 +32,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from sb3_anq.explain.explanation import Explanation  # noqa: E402
+from sb3_anq.explain.explanation import Explanation, choice_rule  # noqa: E402
 from sb3_anq.common.sim_state import is_mujoco  # noqa: E402
 
 if TYPE_CHECKING:
@@ -292,6 +292,7 @@ def episode_facts(model: ANQ, episode: Episode, vec_normalize: VecNormalize | No
         "random actions (no evidence)": sum(e.random for e in episode.explanations),
         "memory rows": len(model.memory),
         "neighbours per choice": model.n_neighbors,
+        "how actions are chosen": choice_rule(model.policy),
         "trained for": f"{model.num_timesteps} env steps",
         "simulator states kept": "yes" if model.memory.sim_state_dim else "no",
         "VecNormalize": "yes" if vec_normalize is not None else "no",
@@ -442,8 +443,7 @@ pre {{ font-size: 11px; background: #f6f6f6; padding: 6px; overflow-x: auto; }}
 section {{ margin-top: 1.5em; border-top: 1px solid #aaa; }}
 </style></head><body>
 <h1>Why did the agent act as it did? ANQ on {html.escape(env_id)}</h1>
-<p>ANQ's policy is its memory: in each state it retrieves the most similar past states and repeats
-the action taken in the one worth the most (the highest q). Below, for a few steps of one episode of
+<p>ANQ's policy is its memory: {html.escape(facts["how actions are chosen"])}. Below, for a few steps of one episode of
 the deterministic policy: the current state (black), the one retrieved state whose action was repeated
 (red) and the other most similar retrieved states (blue), with their actions and q values.</p>
 <table>{rows}</table>

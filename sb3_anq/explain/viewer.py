@@ -300,6 +300,7 @@ def _page(env_id: str, facts: dict[str, Any], data_json: str, frames_json: str) 
     safe = lambda text: text.replace("</", "<\\/")  # noqa: E731 - nothing in the JSON may close the script element
     template = pathlib.Path(__file__).with_name("viewer.html").read_text(encoding="utf-8")
     return (template.replace("__TITLE__", html.escape(env_id)).replace("__FACTS__", table)
+            .replace("__RULE__", html.escape(str(facts["how actions are chosen"])))
             .replace("__DATA__", safe(data_json)).replace("__FRAMES__", safe(frames_json))
             .replace("__CHOSEN__", CHOSEN_COLOUR).replace("__OTHER__", OTHER_COLOUR))
 

@@ -15,13 +15,13 @@ variants = [v.split(",") for v in sys.argv[2:]]  # "N,k,ridge"
 model = ANQ.load(path, device="cpu")
 mem = model.memory
 keys = mem.live_keys()
-rows = mem.get(keys, fields=("observation",))
+rows = mem.get(keys, fields=("observation", "episode_id"))
 obs_all = rows["observation"]
 env = gym.make("Hopper-v4")
 for n, k, ridge in variants:
     n, k, ridge = int(n), int(k), float(ridge)
     pos, ret = mem.best_episodes(keys, n)
-    elite = EliteEpisodes(keys[pos], obs_all[pos], mem.action_of(keys[pos]), ret, obs_all.mean(0), obs_all.std(0))
+    elite = EliteEpisodes(keys[pos], obs_all[pos], mem.action_of(keys[pos]), ret, rows["episode_id"][pos], obs_all.mean(0), obs_all.std(0))
     model.policy.elite = elite
     model.policy.elite_neighbors = k
     if k > 1:
