@@ -512,13 +512,14 @@ class ANQ(OffPolicyAlgorithm):
 
     def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Any = None, include: Any = None) -> None:
         """
-        Save the model and its memory (rows, q values, FAISS index) in one zip file
-        (``sb3_anq.common.save_util``). The write is atomic: a crash or a kill during save leaves
+        Save the model and its memory in one zip file (``sb3_anq.common.save_util``): each value once,
+        the embeddings and the HNSW index left to be computed again at load where that gives them bit
+        for bit (``KeyValueMemory.state_dict``). The write is atomic: a crash or a kill during save leaves
         any previous file intact (a killed save may leave a ``.<name>.tmp-<pid>`` file beside it).
         """
         buffer = io.BytesIO()
         super().save(buffer, exclude=exclude, include=include)
-        save_util.write_atomically(path, save_util.add_anq_members(buffer, self.replay_buffer, self.action_space))
+        save_util.write_atomically(path, save_util.add_anq_members(buffer, self.replay_buffer, self.action_space, self.policy.embed))
 
     @classmethod
     def load(  # type: ignore[override]
@@ -551,7 +552,7 @@ class ANQ(OffPolicyAlgorithm):
             raise ValueError(f"cannot load {path}: {error}") from error
         save_util.refuse_removed_settings(model.__dict__, path)
         try:
-            save_util.memory_from_bytes(model.replay_buffer, memory_bytes)
+            save_util.memory_from_bytes(model.replay_buffer, memory_bytes, model.policy.embed)
         except (KeyError, ValueError, OSError) as error:
             raise ValueError(f"cannot load {path}: its memory does not fit this model: {error}") from error
         model._attach_memory()

@@ -94,6 +94,16 @@ class HNSWIndex:
             self.ef_search = ef_search
             self.faiss_index.hnsw.efSearch = ef_search
 
+    def vectors(self) -> np.ndarray:
+        """The ``(ntotal, d)`` vectors the graph was built over, in id order (a copy)."""
+        storage = faiss.downcast_index(self.faiss_index.storage)
+        return faiss.vector_to_array(storage.codes).view(np.float32).reshape(self.ntotal, self.faiss_index.d)
+
+    def build_settings(self) -> tuple[int, int]:
+        """``(m, ef_construction)`` the graph was built with: a build with them over ``vectors()`` gives it again."""
+        hnsw = self.faiss_index.hnsw
+        return int(hnsw.nb_neighbors(1)), int(hnsw.efConstruction)
+
     def serialize(self) -> np.ndarray:
         return faiss.serialize_index(self.faiss_index)
 

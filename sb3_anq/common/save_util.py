@@ -2,7 +2,8 @@
 
 The file is SB3's save file (``data``, ``policy.pth``, ...) with three more members:
 
-- ``anq_memory.npz``: the memory's ``state_dict`` (rows, q values, serialised HNSW index);
+- ``anq_memory.npz``: the memory's ``state_dict`` (rows, q values, what the embeddings and the HNSW
+  index are derived from at load), each array deflated;
 - ``anq_memory.sha256``: its SHA-256, checked at load;
 - ``anq_state.json``: the file format version and the action space's RNG state.
 
@@ -18,6 +19,7 @@ import os
 import pathlib
 import struct
 import zipfile
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -28,7 +30,12 @@ from sb3_anq.common.memory import KeyValueMemory
 MEMORY_MEMBER = "anq_memory.npz"
 CHECKSUM_MEMBER = "anq_memory.sha256"
 STATE_MEMBER = "anq_state.json"
-FILE_FORMAT_VERSION = 1
+#: 2: the memory stores each value once (``KeyValueMemory.state_dict``), deflated. 1 (sb3-anq 0.1 and 0.2):
+#: every column, the embeddings and the serialised index, uncompressed. Both load.
+FILE_FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
+#: zlib level of the memory's arrays: 1 compresses float columns about as well as 6, several times faster.
+COMPRESS_LEVEL = 1
 
 #: Settings of sb3-anq 0.1 (ANQ arguments) that measured no gain and were removed in 0.2 (docs/results.md, "Removed
 #: levers"), with the value that means "off". A model saved with one of them on cannot be loaded.
@@ -42,26 +49,34 @@ REMOVED_SETTINGS = {
     "search_from_successor": True,
 }
 
+#: The Sim-Encoder as the memory sees it: observations in, embeddings out.
+Embed = Callable[[np.ndarray], np.ndarray]
+
 _DAMAGED = "(truncated or corrupted?); it cannot be loaded: use an earlier copy of the model."
 
 
-def memory_to_bytes(memory: KeyValueMemory | None) -> bytes:
-    """The memory's state dict as an uncompressed ``.npz`` file image (empty for no memory)."""
+def memory_to_bytes(memory: KeyValueMemory | None, embed: Embed | None = None) -> bytes:
+    """The memory's state dict as a deflated ``.npz`` file image (empty for no memory)."""
     if memory is None:
         return b""
     buffer = io.BytesIO()
-    np.savez(buffer, **memory.state_dict())
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=COMPRESS_LEVEL) as npz:
+        for name, array in memory.state_dict(embed).items():
+            with npz.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
     return buffer.getvalue()
 
 
-def memory_from_bytes(memory: KeyValueMemory, data: bytes) -> None:
+def memory_from_bytes(memory: KeyValueMemory, data: bytes, embed: Embed | None = None) -> None:
     with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-        memory.load_state_dict({name: npz[name] for name in npz.files})
+        memory.load_state_dict({name: npz[name] for name in npz.files}, embed)
 
 
-def add_anq_members(sb3_zip: io.BytesIO, memory: KeyValueMemory | None, action_space: spaces.Space) -> bytes:
+def add_anq_members(
+    sb3_zip: io.BytesIO, memory: KeyValueMemory | None, action_space: spaces.Space, embed: Embed | None = None
+) -> bytes:
     """Append ANQ's members (the memory, its checksum, ANQ's state) to the zip SB3 wrote; returns the whole file."""
-    memory_bytes = memory_to_bytes(memory)
+    memory_bytes = memory_to_bytes(memory, embed)
     state = {"format_version": FILE_FORMAT_VERSION, **rng_state(action_space)}
     with zipfile.ZipFile(sb3_zip, mode="a") as archive:
         archive.writestr(MEMORY_MEMBER, memory_bytes)
@@ -139,10 +154,10 @@ def read_anq_members(raw: bytes, path: Any) -> tuple[bytes, dict[str, Any]]:
     if not isinstance(state, dict):
         raise ValueError(f"{path} is corrupted: {STATE_MEMBER} does not hold a JSON object {_DAMAGED}")
     version = state.get("format_version")
-    if version != FILE_FORMAT_VERSION:
+    if version not in READABLE_FORMAT_VERSIONS:
         raise ValueError(
-            f"{path} was written in ANQ file format {version!r}; this sb3-anq reads format {FILE_FORMAT_VERSION} "
-            "only. Load it with the sb3-anq version that saved it."
+            f"{path} was written in ANQ file format {version!r}; this sb3-anq reads formats "
+            f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))}. Load it with the sb3-anq version that saved it."
         )
     if hashlib.sha256(memory_bytes).hexdigest() != checksum:
         raise ValueError(f"{path} is corrupted: the memory does not match its SHA-256 checksum {_DAMAGED}")

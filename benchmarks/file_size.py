@@ -1,0 +1,183 @@
+"""Model files: size, save and load time, peak memory during load, file format 1 against format 2.
+
+    python -m benchmarks.file_size                        # Hopper-v4, memories of 100k and 500k rows, 2 threads
+    python -m benchmarks.file_size --sizes 100000
+
+For each size, one model: its memory filled with random-action transitions of the env (with their
+MuJoCo states, as ``store_sim_state`` keeps them), one learning phase (so the rows have embeddings and
+the index exists), then 5% more rows appended, as at a checkpoint between two phases (the ring wraps:
+the index holds rows no longer stored, and the newest rows have no embedding yet). It is saved in
+file format 1 (sb3-anq 0.2: every column, the embeddings, the serialised index, uncompressed; written
+here as that version wrote it) and in format 2 (``ANQ.save``). Each file is loaded in a fresh process
+(``ANQ.load``, FAISS and torch at ``--threads``), which reports its load time, its peak resident memory
+(``getrusage``) and the deterministic actions on 5,000 observations, compared with the saved model's.
+
+A second table splits what format 2 derives at load: re-embedding the rows, rebuilding the HNSW graph
+(against deserialising the saved one, what format 1 reads instead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+import zipfile
+
+import faiss
+import gymnasium as gym
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from benchmarks.speed import _quiet_logger
+from sb3_anq import ANQ
+from sb3_anq.common import save_util
+from sb3_anq.common.hnsw import HNSWIndex
+
+LOAD = """
+import json, resource, sys, time, warnings
+import faiss, numpy as np, torch
+threads = int(sys.argv[2])
+faiss.omp_set_num_threads(threads)
+torch.set_num_threads(threads)
+from sb3_anq import ANQ
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    tic = time.perf_counter()
+    model = ANQ.load(sys.argv[1])
+    seconds = time.perf_counter() - tic
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+np.save(sys.argv[4], model.predict(np.load(sys.argv[3]), deterministic=True)[0])
+print(json.dumps(dict(load_s=seconds, peak_mib=peak / 1024, imports_mib=before / 1024,
+                      warnings=[str(w.message) for w in caught if "differ" in str(w.message)])))
+"""
+
+
+def filled_model(env_id: str, n_rows: int, seed: int = 0) -> ANQ:
+    """A model whose memory holds ``n_rows`` random-action transitions, one learning phase, then 5% more rows."""
+    model = ANQ("MlpPolicy", env_id, buffer_size=n_rows, train_freq=10**9, seed=seed, store_sim_state=True)
+    model.set_logger(_quiet_logger())
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    data = env.unwrapped.data
+    append = model.memory.append
+
+    def collect(n: int) -> None:
+        nonlocal obs
+        for _ in range(n):
+            sim_state = np.concatenate([data.qpos, data.qvel])[None]
+            action = env.action_space.sample()
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            append(obs[None], next_obs[None], model.policy.scale_action(action)[None], [reward], [terminated], [truncated],
+                   sim_states=sim_state)
+            obs = next_obs
+            if terminated or truncated:
+                obs, _ = env.reset()
+
+    collect(n_rows)
+    model.train(gradient_steps=model.gradient_steps, batch_size=model.batch_size)
+    collect(n_rows // 20)
+    return model
+
+
+def format1_memory(memory) -> dict[str, np.ndarray]:
+    """The memory as file format 1 held it (memory format 1: every column, sim states as float64)."""
+    state = memory.state_dict()  # format 2, without embed: the embeddings stored, the rows reused below
+    keys = state["keys"]
+    slots = keys % memory.capacity
+    old = {name: state[name] for name in state if not name.startswith(("index_", "next_observation", "embedding"))}
+    old.update(format_version=np.array(1), next_observations=memory.next_observations[slots],
+               embeddings=memory.embeddings[slots], faiss_index=memory._index.serialize(), index_keys=memory.index_keys)
+    if "sim_states" in old:
+        old["sim_states"] = old["sim_states"].astype(np.float64)
+    return old
+
+
+def save_format1(model: ANQ, path: pathlib.Path) -> None:
+    """``ANQ.save`` of sb3-anq 0.2: SB3's zip, the uncompressed ``.npz`` of memory format 1, checksum, state."""
+    buffer = io.BytesIO()
+    BaseAlgorithm.save(model, buffer)
+    npz = io.BytesIO()
+    np.savez(npz, **format1_memory(model.memory))
+    memory_bytes = npz.getvalue()
+    with zipfile.ZipFile(buffer, mode="a") as archive:
+        archive.writestr(save_util.MEMORY_MEMBER, memory_bytes)
+        archive.writestr(save_util.CHECKSUM_MEMBER, hashlib.sha256(memory_bytes).hexdigest())
+        archive.writestr(save_util.STATE_MEMBER, json.dumps({"format_version": 1, **save_util.rng_state(model.action_space)}))
+    save_util.write_atomically(path, buffer.getvalue())
+
+
+def load_in_subprocess(path: pathlib.Path, threads: int, observations: pathlib.Path) -> tuple[dict, np.ndarray]:
+    actions = path.with_suffix(".actions.npy")
+    out = subprocess.run([sys.executable, "-c", LOAD, str(path), str(threads), str(observations), str(actions)],
+                         capture_output=True, text=True, check=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+    return json.loads(out.stdout.strip().splitlines()[-1]), np.load(actions)
+
+
+def timed(fn) -> tuple[float, object]:
+    tic = time.perf_counter()
+    result = fn()
+    return time.perf_counter() - tic, result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v4")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 500_000])
+    parser.add_argument("--threads", type=int, default=2, help="FAISS and torch threads, here and in the loading process")
+    args = parser.parse_args()
+    faiss.omp_set_num_threads(args.threads)
+    th.set_num_threads(args.threads)
+    print(f"{args.env}, FAISS and torch threads {args.threads}")
+    table = ["| rows | format | file MB | save s | load s | peak RSS during load MiB (after imports) | actions on 5,000 obs |",
+             "|---:|---|---:|---:|---:|---:|---|"]
+    parts = ["| rows | embed the rows s | build the HNSW graph s | deserialise the saved graph s | graph build byte-identical |",
+             "|---:|---:|---:|---:|---|"]
+    with tempfile.TemporaryDirectory() as folder:
+        folder = pathlib.Path(folder)
+        for size in args.sizes:
+            model = filled_model(args.env, size)
+            observations = folder / "observations.npy"
+            rng = np.random.default_rng(0)
+            rows = model.memory.get(rng.choice(model.memory.live_keys(), 5_000, replace=False), fields=("observation",))
+            obs = rows["observation"] + rng.normal(scale=0.05, size=rows["observation"].shape).astype(np.float32)
+            np.save(observations, obs)
+            expected = model.predict(obs, deterministic=True)[0]
+            for label, save in (("1 (0.2)", lambda p: save_format1(model, p)), ("2", model.save)):
+                path = folder / f"format{label[0]}-{size}.zip"
+                save_s, _ = timed(lambda: save(path))
+                loaded, actions = load_in_subprocess(path, args.threads, observations)
+                same = "equal bit for bit" if np.array_equal(actions, expected) else "DIFFER"
+                if loaded["warnings"]:
+                    same += f" (warned: {loaded['warnings']})"
+                table.append(f"| {size} | {label} | {path.stat().st_size / 1e6:.1f} | {save_s:.2f} | {loaded['load_s']:.2f} | "
+                             f"{loaded['peak_mib']:.0f} ({loaded['imports_mib']:.0f}) | {same} |")
+                print(table[-1], flush=True)
+            memory = model.memory
+            index = memory._index
+            serialized = index.serialize()
+            embed_s, _ = timed(lambda: model.policy.embed(memory.get(memory.index_keys[memory.contains(memory.index_keys)],
+                                                                      fields=("observation",))["observation"]))
+            vectors = index.vectors()
+            m, ef_construction = index.build_settings()
+            rebuilt = HNSWIndex(vectors.shape[1], m, memory.ef_search, ef_construction)
+            build_s, _ = timed(lambda: rebuilt.add(vectors))
+            read_s, _ = timed(lambda: HNSWIndex.deserialize(serialized, memory.ef_search))
+            identical = np.array_equal(rebuilt.serialize(), serialized)
+            parts.append(f"| {size} | {embed_s:.2f} | {build_s:.2f} | {read_s:.2f} | {'yes' if identical else 'NO'} |")
+            del model, memory, index, serialized, vectors, rebuilt
+    print("\n## Model files\n" + "\n".join(table))
+    print("\n## What format 2 derives at load, timed apart\n" + "\n".join(parts))
+
+
+if __name__ == "__main__":
+    main()
