@@ -155,6 +155,46 @@ def test_state_dict_and_pickle_round_trip():
         assert new[0] == keys[-1] + 1
 
 
+def test_state_dict_stores_each_value_once_and_derives_the_rest():
+    """s_t+1 where it is not the next row's s_t; the embeddings where ``embed`` does not give them again; the
+    index's vectors of rows no longer stored. The graph is built again, the same bytes."""
+    memory = make_memory(capacity=8)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(12, 3)).astype(np.float32)
+    for i in range(8):  # one episode, ended at row 3: its s_t+1 is not row 4's s_t
+        memory.append(obs[i], obs[i + 1] if i != 3 else obs[i] + 1, np.zeros(2), [0.0], [i == 3])
+    weights = rng.normal(size=(3, 4)).astype(np.float32)
+
+    def embed(observations):
+        return observations @ weights
+
+    memory.set_embeddings(memory.live_keys(), embed(memory.get(memory.live_keys())["observation"]))
+    memory.index()
+    for i in range(8, 10):  # overwrite the two oldest rows: the index still holds them
+        memory.append(obs[i], obs[i + 1], np.zeros(2), [0.0], [False])
+    state = memory.state_dict(embed)
+    assert state["next_observation_derived"].tolist() == [True, False, True, True, True, True, True, False]
+    assert len(state["next_observations"]) == 2  # the episode end and the last row
+    assert "embeddings" not in state and "faiss_index" not in state
+    assert len(state["index_vectors"]) == 2 and state["index_vector_from_row"].tolist() == [False] * 2 + [True] * 6
+    restored = make_memory(capacity=8)
+    restored.load_state_dict(state, embed)
+    live = memory.live_keys()
+    for field, value in memory.get(live).items():
+        np.testing.assert_array_equal(restored.get(live)[field], value, err_msg=field)
+    assert restored._index.serialize().tobytes() == memory._index.serialize().tobytes()
+    with pytest.raises(ValueError, match="left to the Sim-Encoder"):
+        make_memory(capacity=8).load_state_dict(state)
+
+    stored = memory.state_dict(lambda observations: embed(observations) + 1e-3)  # not the stored embeddings
+    assert "embeddings" in stored and "embeddings_sha256" not in stored
+    restored.load_state_dict(stored)
+    np.testing.assert_array_equal(restored.get(live)["embedding"], memory.get(live)["embedding"])
+
+    with pytest.warns(UserWarning, match="the HNSW graph built here differs"):
+        make_memory(capacity=8).load_state_dict({**state, "index_sha256": np.array("0" * 64)}, embed)
+
+
 def test_sb3_add_and_sample_api():
     import torch as th
 

@@ -23,6 +23,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_anq import ANQ
 from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER
@@ -37,8 +38,10 @@ def test_save_load_round_trip(tmp_path):
     model.learn(1_000)
     model.save(tmp_path / "anq")
     loaded = ANQ.load(tmp_path / "anq", env=make_vec_env("Pendulum-v1", n_envs=1))
-    obs = np.random.default_rng(0).normal(size=(500, 3)).astype(np.float32)
+    obs = np.random.default_rng(0).normal(size=(5_000, 3)).astype(np.float32)
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    assert [e.chosen.key for e in loaded.explain(obs[:500])] == [e.chosen.key for e in model.explain(obs[:500])]
+    assert_same_model(model, loaded)
     assert len(loaded.memory) == len(model.memory)
     np.testing.assert_array_equal(loaded.memory.get(model.memory.live_keys())["q"],
                                   model.memory.get(model.memory.live_keys())["q"])
@@ -83,6 +86,50 @@ def test_a_file_of_sb3_anq_0_1_loads_and_acts_the_same():
     loaded.set_env(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
     loaded.learn(100, reset_num_timesteps=False)
     assert loaded._n_learning_phases == 3
+
+
+def test_a_file_of_format_1_loads_and_acts_the_same(tmp_path):
+    """Written in file format 1 by sb3-anq 0.2 (Hopper, sim states as float64, the ring wrapped since the last
+    phase), with its recorded actions; saved again it is format 2, less than half the size, and the same model."""
+    loaded = ANQ.load(DATA / "anq-format1.zip")
+    obs = np.random.default_rng(0).normal(size=(50, 11)).astype(np.float32)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], np.load(DATA / "anq-format1-actions.npy"))
+    with zipfile.ZipFile(DATA / "anq-format1.zip") as archive:
+        saved = np.load(io.BytesIO(archive.read(MEMORY_MEMBER)))
+        np.testing.assert_array_equal(loaded.memory.get(saved["keys"])["sim_state"], saved["sim_states"].astype(np.float32))
+    loaded.save(tmp_path / "format2.zip")
+    again = ANQ.load(tmp_path / "format2.zip")
+    with zipfile.ZipFile(tmp_path / "format2.zip") as archive:
+        assert json.loads(archive.read(STATE_MEMBER))["format_version"] == 2
+        memory = np.load(io.BytesIO(archive.read(MEMORY_MEMBER)))
+        assert "embeddings_sha256" in memory and "faiss_index" not in memory and len(memory["index_vectors"]) == 100
+    assert (tmp_path / "format2.zip").stat().st_size < (DATA / "anq-format1.zip").stat().st_size / 2
+    assert_same_model(loaded, again)
+    more = np.random.default_rng(1).normal(size=(3_000, 11)).astype(np.float32)
+    np.testing.assert_array_equal(again.predict(more, deterministic=True)[0], loaded.predict(more, deterministic=True)[0])
+
+
+def test_embeddings_the_encoder_does_not_give_again_are_stored(tmp_path):
+    """With VecNormalize the encoder saw normalised inputs, whose statistics have moved since: the file keeps them."""
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
+    model = ANQ("MlpPolicy", env, seed=0, **TINY).learn(300)
+    model.save(tmp_path / "normalized.zip")
+    with zipfile.ZipFile(tmp_path / "normalized.zip") as archive:
+        assert "embeddings" in np.load(io.BytesIO(archive.read(MEMORY_MEMBER)))
+    assert_same_model(model, ANQ.load(tmp_path / "normalized.zip"))
+
+
+def test_a_rebuilt_index_that_differs_is_said(saved, tmp_path):
+    """Another CPU or FAISS version may build another graph from the same vectors: load says so, and goes on."""
+    _, path = saved
+    with zipfile.ZipFile(path) as archive:
+        memory = dict(np.load(io.BytesIO(archive.read(MEMORY_MEMBER))))
+    buffer = io.BytesIO()
+    np.savez(buffer, **{**memory, "index_sha256": np.array("0" * 64)})
+    data = buffer.getvalue()
+    _rewrite(path, tmp_path / "other.zip", **{MEMORY_MEMBER: data, CHECKSUM_MEMBER: hashlib.sha256(data).hexdigest()})
+    with pytest.warns(UserWarning, match="the HNSW graph built here differs from what was saved"):
+        assert ANQ.load(tmp_path / "other.zip").memory.is_indexed
 
 
 def test_a_file_that_used_a_removed_setting_is_refused_by_name():
@@ -256,9 +303,9 @@ def test_load_rejects_other_format_versions(saved, tmp_path):
     with zipfile.ZipFile(path) as archive:
         state = json.loads(archive.read(STATE_MEMBER))
         memory = dict(np.load(io.BytesIO(archive.read(MEMORY_MEMBER))))
-    _rewrite(path, tmp_path / "v2.zip", **{STATE_MEMBER: json.dumps({**state, "format_version": 2})})
-    with pytest.raises(ValueError, match="written in ANQ file format 2; this sb3-anq reads format 1 only"):
-        ANQ.load(tmp_path / "v2.zip")
+    _rewrite(path, tmp_path / "v3.zip", **{STATE_MEMBER: json.dumps({**state, "format_version": 3})})
+    with pytest.raises(ValueError, match="written in ANQ file format 3; this sb3-anq reads formats 1, 2"):
+        ANQ.load(tmp_path / "v3.zip")
     buffer = io.BytesIO()
     np.savez(buffer, **{**memory, "format_version": np.array(7)})
     data = buffer.getvalue()
@@ -283,11 +330,13 @@ def test_load_rejects_an_env_whose_spaces_differ(saved):
 
 
 # ---------------------------------------------------------------------------------------- resumption
-@pytest.mark.parametrize("n_envs, extra", [(1, {}), (2, {}), (2, {"elite_episodes": 2})], ids=["1env", "2envs", "elite"])
-def test_resumed_training_is_bit_exact(tmp_path, n_envs, extra):
-    """learn(N); save; load; learn(M) == learn(N + M): memory, index, q, Sim-Encoder, Adam, actions."""
+@pytest.mark.parametrize("n_envs, n_steps, extra", [(1, 400, {}), (2, 400, {}), (1, 700, {}), (2, 400, {"elite_episodes": 2})],
+                         ids=["1env", "2envs", "wrapped-before-save", "elite"])
+def test_resumed_training_is_bit_exact(tmp_path, n_envs, n_steps, extra):
+    """learn(N); save; load; learn(M) == learn(N + M): memory, index, q, Sim-Encoder, Adam, actions. 800 rows
+    in a 600-row memory: the ring wraps after the resumption, or (N = 700) between the last phase and the save."""
     kwargs = {**TINY, "train_freq": 200 // n_envs, "learning_starts": 50, **extra}
-    n_steps, m_steps = 400, 400  # 800 rows in a 600-row memory: the ring wraps after the resumption
+    m_steps = 800 - n_steps
 
     obs = np.random.default_rng(0).normal(size=(200, 3)).astype(np.float32)
     whole = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), seed=0, **kwargs)
@@ -300,7 +349,7 @@ def test_resumed_training_is_bit_exact(tmp_path, n_envs, extra):
     resumed.learn(m_steps, reset_num_timesteps=False)
     resumed_noisy = resumed.predict(obs, deterministic=False)[0]
 
-    assert whole.num_timesteps == resumed.num_timesteps == n_steps + m_steps
+    assert whole.num_timesteps == resumed.num_timesteps == 800
     assert whole._n_learning_phases == resumed._n_learning_phases == 4
     assert_same_model(whole, resumed)
     for a, b in zip(whole.policy.optimizer.state_dict()["state"].values(),

@@ -101,9 +101,9 @@ def _sha256(array: np.ndarray) -> str:
 def _warn_unless(same: bool, what: str) -> None:
     if not same:
         warnings.warn(
-            f"{what} at load differ from the saved ones in some bits (float rounding of another CPU, thread count or "
-            "library version): the memory holds those computed here, so the policy may differ from the saved one "
-            "in rare choices, and resumed training is not bit-exact.",
+            f"{what} from what was saved, in some bits (float rounding of another CPU, thread count or library "
+            "version): the memory holds those computed here, so the policy may differ from the saved one in rare "
+            "choices, and resumed training is not bit-exact.",
             stacklevel=4,
         )
 
@@ -730,7 +730,7 @@ class KeyValueMemory:
                 self.embeddings[with_embedding] = state["embeddings"]
             else:
                 embeddings = _unit_norm(embed(self.observations[with_embedding]))  # type: ignore[misc]
-                _warn_unless(_sha256(embeddings) == str(state["embeddings_sha256"]), "the embeddings the Sim-Encoder computes")
+                _warn_unless(_sha256(embeddings) == str(state["embeddings_sha256"]), "the embeddings the Sim-Encoder computes here differ")
                 self.embeddings[with_embedding] = embeddings
         self.next_key = next_key
         self.n_live = len(keys)
@@ -773,7 +773,7 @@ class KeyValueMemory:
         m, ef_construction = (int(x) for x in state["index_build"])
         index = HNSWIndex(dim, m, self.ef_search, ef_construction)
         index.add(vectors)
-        _warn_unless(_sha256(index.serialize()) == str(state["index_sha256"]), "the HNSW graph built again from the saved vectors")
+        _warn_unless(_sha256(index.serialize()) == str(state["index_sha256"]), "the HNSW graph built here differs")
         return index
 
     def __getstate__(self) -> dict[str, Any]:
