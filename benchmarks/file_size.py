@@ -9,8 +9,8 @@ the index exists), then 5% more rows appended, as at a checkpoint between two ph
 the index holds rows no longer stored, and the newest rows have no embedding yet). It is saved in
 file format 1 (sb3-anq 0.2: every column, the embeddings, the serialised index, uncompressed; written
 here as that version wrote it) and in format 2 (``ANQ.save``). Each file is loaded in a fresh process
-(``ANQ.load``, FAISS and torch at ``--threads``), which reports its load time, its peak resident memory
-(``getrusage``) and the deterministic actions on 5,000 observations, compared with the saved model's.
+(``ANQ.load``, FAISS and torch at ``--threads``, after the imports), which reports its load time, its peak resident memory
+(the kernel's high-water mark, ``VmHWM``) and the deterministic actions on 5,000 observations, compared with the saved model's.
 
 A second table splits what format 2 derives at load: re-embedding the rows, rebuilding the HNSW graph
 (against deserialising the saved one, what format 1 reads instead).
@@ -42,21 +42,24 @@ from sb3_anq.common import save_util
 from sb3_anq.common.hnsw import HNSWIndex
 
 LOAD = """
-import json, resource, sys, time, warnings
+import json, sys, time, warnings
 import faiss, numpy as np, torch
 threads = int(sys.argv[2])
 faiss.omp_set_num_threads(threads)
 torch.set_num_threads(threads)
+import torch._dynamo  # imported by the first torch optimizer (SB3 builds one in load): import time, seconds
 from sb3_anq import ANQ
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+def peak_mib():  # VmHWM: ru_maxrss would count the parent's pages, copied at fork, before exec
+    return int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1]) / 1024
+before = peak_mib()
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     tic = time.perf_counter()
     model = ANQ.load(sys.argv[1])
     seconds = time.perf_counter() - tic
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+peak = peak_mib()
 np.save(sys.argv[4], model.predict(np.load(sys.argv[3]), deterministic=True)[0])
-print(json.dumps(dict(load_s=seconds, peak_mib=peak / 1024, imports_mib=before / 1024,
+print(json.dumps(dict(load_s=seconds, peak_mib=peak, imports_mib=before,
                       warnings=[str(w.message) for w in caught if "differ" in str(w.message)])))
 """
 
@@ -94,11 +97,11 @@ def format1_memory(memory) -> dict[str, np.ndarray]:
     state = memory.state_dict()  # format 2, without embed: the embeddings stored, the rows reused below
     keys = state["keys"]
     slots = keys % memory.capacity
-    old = {name: state[name] for name in state if not name.startswith(("index_", "next_observation", "embedding"))}
+    old = {name: state[name] for name in state if not name.startswith(("index_", "next_observation", "embedding", "sim_state"))}
     old.update(format_version=np.array(1), next_observations=memory.next_observations[slots],
                embeddings=memory.embeddings[slots], faiss_index=memory._index.serialize(), index_keys=memory.index_keys)
-    if "sim_states" in old:
-        old["sim_states"] = old["sim_states"].astype(np.float64)
+    if memory.sim_states is not None:
+        old["sim_states"] = memory.sim_states[slots].astype(np.float64)
     return old
 
 

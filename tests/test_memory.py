@@ -182,7 +182,7 @@ def test_state_dict_stores_each_value_once_and_derives_the_rest():
     live = memory.live_keys()
     for field, value in memory.get(live).items():
         np.testing.assert_array_equal(restored.get(live)[field], value, err_msg=field)
-    assert restored._index.serialize().tobytes() == memory._index.serialize().tobytes()
+    assert restored._index.serialize().tobytes() == memory._index.serialize().tobytes()  # the graph and its vectors
     with pytest.raises(ValueError, match="left to the Sim-Encoder"):
         make_memory(capacity=8).load_state_dict(state)
 
@@ -192,7 +192,7 @@ def test_state_dict_stores_each_value_once_and_derives_the_rest():
     np.testing.assert_array_equal(restored.get(live)["embedding"], memory.get(live)["embedding"])
 
     with pytest.warns(UserWarning, match="the HNSW graph built here differs"):
-        make_memory(capacity=8).load_state_dict({**state, "index_sha256": np.array("0" * 64)}, embed)
+        make_memory(capacity=8).load_state_dict({**state, "index_graph_sha256": np.array("0" * 64)}, embed)
 
 
 def test_sb3_add_and_sample_api():

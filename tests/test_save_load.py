@@ -125,7 +125,7 @@ def test_a_rebuilt_index_that_differs_is_said(saved, tmp_path):
     with zipfile.ZipFile(path) as archive:
         memory = dict(np.load(io.BytesIO(archive.read(MEMORY_MEMBER))))
     buffer = io.BytesIO()
-    np.savez(buffer, **{**memory, "index_sha256": np.array("0" * 64)})
+    np.savez(buffer, **{**memory, "index_graph_sha256": np.array("0" * 64)})
     data = buffer.getvalue()
     _rewrite(path, tmp_path / "other.zip", **{MEMORY_MEMBER: data, CHECKSUM_MEMBER: hashlib.sha256(data).hexdigest()})
     with pytest.warns(UserWarning, match="the HNSW graph built here differs from what was saved"):

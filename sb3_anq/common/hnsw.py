@@ -9,6 +9,7 @@ which memory row an id is, is the memory's business.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 from collections.abc import Iterator
 
 import faiss
@@ -103,6 +104,14 @@ class HNSWIndex:
         """``(m, ef_construction)`` the graph was built with: a build with them over ``vectors()`` gives it again."""
         hnsw = self.faiss_index.hnsw
         return int(hnsw.nb_neighbors(1)), int(hnsw.efConstruction)
+
+    def graph_sha256(self) -> str:
+        """SHA-256 of the graph (every node's level and neighbours, the entry point): with ``vectors()``, the whole index."""
+        hnsw = self.faiss_index.hnsw
+        digest = hashlib.sha256(np.array([hnsw.entry_point, hnsw.max_level], dtype=np.int64).data)
+        for array in (hnsw.levels, hnsw.offsets, hnsw.neighbors):
+            digest.update(faiss.vector_to_array(array).data)
+        return digest.hexdigest()
 
     def serialize(self) -> np.ndarray:
         return faiss.serialize_index(self.faiss_index)

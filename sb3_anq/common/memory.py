@@ -94,6 +94,27 @@ def _unit_norm(embeddings: np.ndarray) -> np.ndarray:
     return embeddings
 
 
+def _repeated_columns(sim_states: np.ndarray, observations: np.ndarray) -> np.ndarray:
+    """For each simulator-state column, the observation column it equals in most rows (of the first 1,000), or -1."""
+    sims, obs = sim_states[:1000], observations[:1000]
+    if len(sims) == 0:
+        return np.full(sim_states.shape[1], -1, dtype=np.int64)
+    equal = (sims[:, :, None] == obs[:, None, :]).mean(axis=0)
+    best = equal.argmax(axis=1)
+    return np.where(equal[np.arange(len(best)), best] > 0.5, best, -1)
+
+
+def _xor_columns(sim_states: np.ndarray, observations: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """
+    The bits of ``sim_states``, XOR those of observation column ``columns[j]`` where that is >= 0: zeros
+    where the state repeats the observation, which deflate stores in next to nothing. Its own inverse.
+    """
+    bits = np.array(sim_states, dtype=np.float32).view(np.uint32)
+    mapped = np.flatnonzero(columns >= 0)
+    bits[:, mapped] ^= np.ascontiguousarray(observations, dtype=np.float32).view(np.uint32)[:, columns[mapped]]
+    return bits
+
+
 def _sha256(array: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(array).data).hexdigest()
 
@@ -636,8 +657,10 @@ class KeyValueMemory:
         - s_t+1 only where it is not s_t of the next row of its episode (``next_observation_derived``);
         - the embeddings of the rows that have one, or, where ``embed`` (observations -> embeddings,
           the Sim-Encoder) gives exactly them again, only their SHA-256 (``embeddings_sha256``);
-        - of the HNSW index, its keys, build settings and SHA-256, and the vectors that are not the
-          embedding of a stored row (rows trimmed since it was built): the graph is rebuilt at load.
+        - of the HNSW index, its keys, build settings and the SHA-256 of its graph, and the vectors that
+          are not the embedding of a stored row (rows trimmed since it was built): the graph is rebuilt
+          at load (FAISS's build is deterministic);
+        - the simulator states (float32) XOR the observation columns they repeat.
         """
         keys = self.live_keys()
         slots = keys % self.capacity
@@ -662,14 +685,17 @@ class KeyValueMemory:
             "index_keys": self.index_keys,
             "hnsw": np.array([self.hnsw_m, self.ef_search, self.ef_construction], dtype=np.int64),
         }
-        if self.sim_states is not None:
-            state["sim_states"] = self.sim_states[slots]
+        if self.sim_states is not None:  # mostly the observation again (MuJoCo's qpos, qvel): XORed with it
+            observations = state["observations"].reshape(len(keys), -1)
+            columns = _repeated_columns(self.sim_states[slots], observations)
+            state["sim_state_observation_column"] = columns
+            state["sim_states_xor_observation"] = _xor_columns(self.sim_states[slots], observations, columns)
         if self.embeddings is not None:
             with_embedding = slots[self.has_embedding[slots]]
             embeddings = self.embeddings[with_embedding]
             state["embedding_dim"] = np.array(self.embeddings.shape[1])
             if embed is not None and np.array_equal(_unit_norm(embed(self.observations[with_embedding])), embeddings):
-                state["embeddings_sha256"] = _sha256(embeddings)
+                state["embeddings_sha256"] = np.array(_sha256(embeddings))
             else:
                 state["embeddings"] = embeddings
         if self._index is not None:
@@ -680,7 +706,7 @@ class KeyValueMemory:
             state["index_vector_from_row"] = from_rows
             state["index_vectors"] = vectors[~from_rows]
             state["index_build"] = np.array(self._index.build_settings(), dtype=np.int64)
-            state["index_sha256"] = _sha256(self._index.serialize())
+            state["index_graph_sha256"] = np.array(self._index.graph_sha256())
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray], embed: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
@@ -723,6 +749,10 @@ class KeyValueMemory:
             self.next_observations[slots[derived]] = self.observations[slots[self.successor_positions(keys)[derived]]]
         if self.sim_states is not None and "sim_states" in state:
             self.sim_states[slots] = state["sim_states"]
+        elif self.sim_states is not None and "sim_states_xor_observation" in state:
+            bits = np.asarray(state["sim_states_xor_observation"], dtype=np.uint32).view(np.float32)
+            observations = self.observations[slots].reshape(len(keys), -1)
+            self.sim_states[slots] = _xor_columns(bits, observations, np.asarray(state["sim_state_observation_column"])).view(np.float32)
         if "embeddings" in state or "embeddings_sha256" in state:
             with_embedding = slots if version == 1 else slots[self.has_embedding[slots]]
             self.embeddings = np.zeros((self.capacity, int(state.get("embedding_dim", state.get("embeddings", np.zeros((0, 0))).shape[-1]))), dtype=np.float32)
@@ -751,7 +781,7 @@ class KeyValueMemory:
         index = None
         if "faiss_index" in state:
             index = HNSWIndex.deserialize(state["faiss_index"], self.ef_search)
-        elif "index_sha256" in state:
+        elif "index_graph_sha256" in state:
             index = self._rebuild_index(index_keys, state)
         if index is not None and index.ntotal != len(index_keys):
             raise ValueError(f"saved memory is inconsistent: its index holds {index.ntotal} rows but {len(index_keys)} index keys.")
@@ -773,7 +803,7 @@ class KeyValueMemory:
         m, ef_construction = (int(x) for x in state["index_build"])
         index = HNSWIndex(dim, m, self.ef_search, ef_construction)
         index.add(vectors)
-        _warn_unless(_sha256(index.serialize()) == str(state["index_sha256"]), "the HNSW graph built here differs")
+        _warn_unless(index.graph_sha256() == str(state["index_graph_sha256"]), "the HNSW graph built here differs")
         return index
 
     def __getstate__(self) -> dict[str, Any]:
