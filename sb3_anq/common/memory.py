@@ -143,8 +143,8 @@ class KeyValueMemory:
     :param ef_search: HNSW ``efSearch``, candidates kept during a search (paper "ef": 10)
     :param ef_construction: HNSW ``efConstruction`` used when the index is built (FAISS's default
         is 40; 16 builds about twice as fast at the same recall on learned embeddings)
-    :param sim_state_dim: width of an optional per-row simulator state (e.g. MuJoCo qpos, qvel),
-        0 to keep none
+    :param sim_state_dim: width of an optional per-row simulator state (e.g. MuJoCo qpos, qvel, kept
+        as float32: enough to render the state), 0 to keep none
     """
 
     def __init__(
@@ -755,7 +755,8 @@ class KeyValueMemory:
             self.sim_states[slots] = _xor_columns(bits, observations, np.asarray(state["sim_state_observation_column"])).view(np.float32)
         if "embeddings" in state or "embeddings_sha256" in state:
             with_embedding = slots if version == 1 else slots[self.has_embedding[slots]]
-            self.embeddings = np.zeros((self.capacity, int(state.get("embedding_dim", state.get("embeddings", np.zeros((0, 0))).shape[-1]))), dtype=np.float32)
+            dim = int(state["embedding_dim"]) if "embedding_dim" in state else state["embeddings"].shape[1]
+            self.embeddings = np.zeros((self.capacity, dim), dtype=np.float32)
             if "embeddings" in state:
                 self.embeddings[with_embedding] = state["embeddings"]
             else:

@@ -3,7 +3,7 @@
 The file is SB3's save file (``data``, ``policy.pth``, ...) with three more members:
 
 - ``anq_memory.npz``: the memory's ``state_dict`` (rows, q values, what the embeddings and the HNSW
-  index are derived from at load), each array deflated;
+  index are derived from at load), its integer and boolean arrays deflated;
 - ``anq_memory.sha256``: its SHA-256, checked at load;
 - ``anq_state.json``: the file format version and the action space's RNG state.
 
@@ -30,11 +30,11 @@ from sb3_anq.common.memory import KeyValueMemory
 MEMORY_MEMBER = "anq_memory.npz"
 CHECKSUM_MEMBER = "anq_memory.sha256"
 STATE_MEMBER = "anq_state.json"
-#: 2: the memory stores each value once (``KeyValueMemory.state_dict``), deflated. 1 (sb3-anq 0.1 and 0.2):
+#: 2: the memory stores each value once (``KeyValueMemory.state_dict``), partly deflated. 1 (sb3-anq 0.1, 0.2):
 #: every column, the embeddings and the serialised index, uncompressed. Both load.
 FILE_FORMAT_VERSION = 2
 READABLE_FORMAT_VERSIONS = (1, 2)
-#: zlib level of the memory's arrays: 1 compresses float columns about as well as 6, several times faster.
+#: zlib level of the memory's deflated arrays: their size is about the same at any level, 1 is the fastest.
 COMPRESS_LEVEL = 1
 
 #: Settings of sb3-anq 0.1 (ANQ arguments) that measured no gain and were removed in 0.2 (docs/results.md, "Removed
@@ -56,14 +56,18 @@ _DAMAGED = "(truncated or corrupted?); it cannot be loaded: use an earlier copy 
 
 
 def memory_to_bytes(memory: KeyValueMemory | None, embed: Embed | None = None) -> bytes:
-    """The memory's state dict as a deflated ``.npz`` file image (empty for no memory)."""
+    """The memory's state dict as an ``.npz`` file image (empty for no memory)."""
     if memory is None:
         return b""
     buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=COMPRESS_LEVEL) as npz:
+    with zipfile.ZipFile(buffer, "w") as npz:
         for name, array in memory.state_dict(embed).items():
-            with npz.open(f"{name}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            # Float columns deflate by about 5%: stored as they are. The others (keys, steps, flags, the
+            # XORed simulator states) deflate to a fraction.
+            compress = zipfile.ZIP_STORED if array.dtype.kind == "f" else zipfile.ZIP_DEFLATED
+            npz.writestr(f"{name}.npy", member.getvalue(), compress_type=compress, compresslevel=COMPRESS_LEVEL)
     return buffer.getvalue()
 
 
