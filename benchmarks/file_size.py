@@ -119,6 +119,18 @@ def save_format1(model: ANQ, path: pathlib.Path) -> None:
     save_util.write_atomically(path, buffer.getvalue())
 
 
+def format2_members(path: pathlib.Path, size: int, n: int = 8) -> list[str]:
+    """Table rows: the ``n`` largest members of the memory's ``.npz`` in a format-2 file, and SB3's part."""
+    with zipfile.ZipFile(path) as archive:
+        sb3 = sum(info.compress_size for info in archive.infolist() if not info.filename.startswith("anq_"))
+        with zipfile.ZipFile(io.BytesIO(archive.read(save_util.MEMORY_MEMBER))) as npz:
+            infos = sorted(npz.infolist(), key=lambda info: -info.compress_size)
+    rows = [f"| {size} | {info.filename} | {info.compress_size / 1e6:.2f} | {info.file_size / 1e6:.2f} |" for info in infos[:n]]
+    rest = infos[n:]
+    rows.append(f"| {size} | {len(rest)} others | {sum(i.compress_size for i in rest) / 1e6:.2f} | {sum(i.file_size for i in rest) / 1e6:.2f} |")
+    return rows + [f"| {size} | SB3's members (policy, optimizer, data) | {sb3 / 1e6:.2f} | |"]
+
+
 def load_in_subprocess(path: pathlib.Path, threads: int, observations: pathlib.Path) -> tuple[dict, np.ndarray]:
     actions = path.with_suffix(".actions.npy")
     out = subprocess.run([sys.executable, "-c", LOAD, str(path), str(threads), str(observations), str(actions)],
@@ -143,6 +155,7 @@ def main() -> None:
     print(f"{args.env}, FAISS and torch threads {args.threads}")
     table = ["| rows | format | file MB | save s | load s | peak RSS during load MiB (after imports) | actions on 5,000 obs |",
              "|---:|---|---:|---:|---:|---:|---|"]
+    members = ["| rows | member of anq_memory.npz (format 2) | MB in the file | MB as arrays |", "|---:|---|---:|---:|"]
     parts = ["| rows | embed the rows s | build the HNSW graph s | deserialise the saved graph s | graph build byte-identical |",
              "|---:|---:|---:|---:|---|"]
     with tempfile.TemporaryDirectory() as folder:
@@ -162,6 +175,8 @@ def main() -> None:
                 same = "equal bit for bit" if np.array_equal(actions, expected) else "DIFFER"
                 if loaded["warnings"]:
                     same += f" (warned: {loaded['warnings']})"
+                if label == "2":
+                    members.extend(format2_members(path, size))
                 table.append(f"| {size} | {label} | {path.stat().st_size / 1e6:.1f} | {save_s:.2f} | {loaded['load_s']:.2f} | "
                              f"{loaded['peak_mib']:.0f} ({loaded['imports_mib']:.0f}) | {same} |")
                 print(table[-1], flush=True)
@@ -180,6 +195,7 @@ def main() -> None:
             del model, memory, index, serialized, vectors, rebuilt
     print("\n## Model files\n" + "\n".join(table))
     print("\n## What format 2 derives at load, timed apart\n" + "\n".join(parts))
+    print("\n## The largest parts of a format-2 file\n" + "\n".join(members))
 
 
 if __name__ == "__main__":
