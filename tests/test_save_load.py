@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import warnings
 import zipfile
 
 import faiss
@@ -37,7 +38,9 @@ def test_save_load_round_trip(tmp_path):
     model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
     model.learn(1_000)
     model.save(tmp_path / "anq")
-    loaded = ANQ.load(tmp_path / "anq", env=make_vec_env("Pendulum-v1", n_envs=1))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*differ")
+        loaded = ANQ.load(tmp_path / "anq", env=make_vec_env("Pendulum-v1", n_envs=1))
     obs = np.random.default_rng(0).normal(size=(5_000, 3)).astype(np.float32)
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     assert [e.chosen.key for e in loaded.explain(obs[:500])] == [e.chosen.key for e in model.explain(obs[:500])]
@@ -98,7 +101,9 @@ def test_a_file_of_format_1_loads_and_acts_the_same(tmp_path):
         saved = np.load(io.BytesIO(archive.read(MEMORY_MEMBER)))
         np.testing.assert_array_equal(loaded.memory.get(saved["keys"])["sim_state"], saved["sim_states"].astype(np.float32))
     loaded.save(tmp_path / "format2.zip")
-    again = ANQ.load(tmp_path / "format2.zip")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*differ")  # the embeddings and the graph, computed again: the same
+        again = ANQ.load(tmp_path / "format2.zip")
     with zipfile.ZipFile(tmp_path / "format2.zip") as archive:
         assert json.loads(archive.read(STATE_MEMBER))["format_version"] == 2
         memory = np.load(io.BytesIO(archive.read(MEMORY_MEMBER)))
