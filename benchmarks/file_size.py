@@ -138,10 +138,10 @@ def load_in_subprocess(path: pathlib.Path, threads: int, observations: pathlib.P
     return json.loads(out.stdout.strip().splitlines()[-1]), np.load(actions)
 
 
-def timed(fn) -> tuple[float, object]:
+def timed(fn, *args) -> float:
     tic = time.perf_counter()
-    result = fn()
-    return time.perf_counter() - tic, result
+    fn(*args)
+    return time.perf_counter() - tic
 
 
 def main() -> None:
@@ -168,9 +168,9 @@ def main() -> None:
             obs = rows["observation"] + rng.normal(scale=0.05, size=rows["observation"].shape).astype(np.float32)
             np.save(observations, obs)
             expected = model.predict(obs, deterministic=True)[0]
-            for label, save in (("1 (0.2)", lambda p: save_format1(model, p)), ("2", model.save)):
+            for label, save in (("1 (0.2)", save_format1), ("2", ANQ.save)):
                 path = folder / f"format{label[0]}-{size}.zip"
-                save_s, _ = timed(lambda: save(path))
+                save_s = timed(save, model, path)
                 loaded, actions = load_in_subprocess(path, args.threads, observations)
                 same = "equal bit for bit" if np.array_equal(actions, expected) else "DIFFER"
                 if loaded["warnings"]:
@@ -183,13 +183,13 @@ def main() -> None:
             memory = model.memory
             index = memory._index
             serialized = index.serialize()
-            embed_s, _ = timed(lambda: model.policy.embed(memory.get(memory.index_keys[memory.contains(memory.index_keys)],
-                                                                      fields=("observation",))["observation"]))
+            live_index_keys = memory.index_keys[memory.contains(memory.index_keys)]
+            embed_s = timed(model.policy.embed, memory.get(live_index_keys, fields=("observation",))["observation"])
             vectors = index.vectors()
             m, ef_construction = index.build_settings()
             rebuilt = HNSWIndex(vectors.shape[1], m, memory.ef_search, ef_construction)
-            build_s, _ = timed(lambda: rebuilt.add(vectors))
-            read_s, _ = timed(lambda: HNSWIndex.deserialize(serialized, memory.ef_search))
+            build_s = timed(rebuilt.add, vectors)
+            read_s = timed(HNSWIndex.deserialize, serialized, memory.ef_search)
             identical = np.array_equal(rebuilt.serialize(), serialized)
             parts.append(f"| {size} | {embed_s:.2f} | {build_s:.2f} | {read_s:.2f} | {'yes' if identical else 'NO'} |")
             del model, memory, index, serialized, vectors, rebuilt
