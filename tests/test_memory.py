@@ -5,7 +5,15 @@ import pytest
 from gymnasium import spaces
 
 from sb3_anq.common.buffers import ANQMemory
-from sb3_anq.common.save_util import memory_from_bytes, memory_to_bytes
+from sb3_anq.common.hnsw import HNSWIndex
+from sb3_anq.common.save_util import (
+    _decode_neighbors,
+    _encode_neighbors,
+    decode_memory,
+    encode_memory,
+    memory_from_bytes,
+    memory_to_bytes,
+)
 
 OBS = spaces.Box(-np.inf, np.inf, (3,), np.float32)
 ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -155,9 +163,9 @@ def test_state_dict_and_pickle_round_trip():
         assert new[0] == keys[-1] + 1
 
 
-def test_state_dict_stores_each_value_once_and_derives_the_rest():
+def test_file_format_2_stores_each_value_once_and_derives_the_rest():
     """s_t+1 where it is not the next row's s_t; the embeddings where ``embed`` does not give them again; the
-    index's vectors of rows no longer stored. The graph is built again, the same bytes."""
+    index's vectors of rows no longer stored; the graph delta-coded. Decoded: the same memory, every byte."""
     memory = make_memory(capacity=8)
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(12, 3)).astype(np.float32)
@@ -172,27 +180,42 @@ def test_state_dict_stores_each_value_once_and_derives_the_rest():
     memory.index()
     for i in range(8, 10):  # overwrite the two oldest rows: the index still holds them
         memory.append(obs[i], obs[i + 1], np.zeros(2), [0.0], [False])
-    state = memory.state_dict(embed)
-    assert state["next_observation_derived"].tolist() == [True, False, True, True, True, True, True, False]
-    assert len(state["next_observations"]) == 2  # the episode end and the last row
-    assert "embeddings" not in state and "faiss_index" not in state
-    assert len(state["index_vectors"]) == 2 and state["index_vector_from_row"].tolist() == [False] * 2 + [True] * 6
+    arrays = dict(encode_memory(memory, embed))
+    assert arrays["next_observation_derived"].tolist() == [True, False, True, True, True, True, True, False]
+    assert arrays["next_observations"].shape == (4, 3, 2)  # byte planes of the episode end and the last row
+    assert "embeddings" not in arrays and "embeddings_sha256" in arrays and "faiss_index" not in arrays
+    assert arrays["index_vectors"].shape == (4, 4, 2) and arrays["index_vector_from_row"].tolist() == [False] * 2 + [True] * 6
     restored = make_memory(capacity=8)
-    restored.load_state_dict(state, embed)
-    live = memory.live_keys()
-    for field, value in memory.get(live).items():
-        np.testing.assert_array_equal(restored.get(live)[field], value, err_msg=field)
-    assert restored._index.serialize().tobytes() == memory._index.serialize().tobytes()  # the graph and its vectors
+    restored.load_state_dict(*decode_memory(arrays, embed))
+    before, after = memory.state_dict(), restored.state_dict()
+    assert before.keys() == after.keys()
+    for name in before:
+        assert before[name].tobytes() == after[name].tobytes(), name  # the serialised index too: graph and vectors
     with pytest.raises(ValueError, match="left to the Sim-Encoder"):
-        make_memory(capacity=8).load_state_dict(state)
+        decode_memory(arrays)
 
-    stored = memory.state_dict(lambda observations: embed(observations) + 1e-3)  # not the stored embeddings
+    stored = dict(encode_memory(memory, lambda observations: embed(observations) + 1e-3))  # not the stored embeddings
     assert "embeddings" in stored and "embeddings_sha256" not in stored
-    restored.load_state_dict(stored)
-    np.testing.assert_array_equal(restored.get(live)["embedding"], memory.get(live)["embedding"])
+    restored.load_state_dict(*decode_memory(stored))
+    np.testing.assert_array_equal(restored.get(memory.live_keys())["embedding"], memory.get(memory.live_keys())["embedding"])
 
-    with pytest.warns(UserWarning, match="the HNSW graph built here differs"):
-        make_memory(capacity=8).load_state_dict({**state, "index_graph_sha256": np.array("0" * 64)}, embed)
+    with pytest.warns(UserWarning, match="the embeddings the Sim-Encoder computes here differ from those saved"):
+        state, _ = decode_memory(arrays, lambda observations: embed(observations) + 1e-3)
+    assert state["observations"].tobytes() == before["observations"].tobytes()  # the rows themselves are as saved
+
+
+@pytest.mark.parametrize("n_rows", [0, 1, 300, 3_000])
+def test_the_graph_codec_is_exact(n_rows):
+    """Neighbour lists delta-coded and back, the same ids in the same order (-1 padding included)."""
+    x = np.random.default_rng(n_rows).normal(size=(n_rows, 8)).astype(np.float32)
+    index = HNSWIndex(8, 16, 10, 16)
+    if n_rows:
+        index.add(x / np.linalg.norm(x, axis=1, keepdims=True))
+    graph = index.graph()
+    planes = _encode_neighbors(graph["neighbors"], graph["offsets"])
+    assert np.array_equal(_decode_neighbors(planes, graph["offsets"]), graph["neighbors"])
+    again = HNSWIndex.from_graph(index.vectors(), graph, 10)
+    assert again.serialize().tobytes() == index.serialize().tobytes()
 
 
 def test_sb3_add_and_sample_api():

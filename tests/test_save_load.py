@@ -27,7 +27,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_anq import ANQ
-from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER
+from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, read_memory_arrays
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DATA = pathlib.Path(__file__).parent / "data"
@@ -98,7 +98,7 @@ def test_a_file_of_format_1_loads_and_acts_the_same(tmp_path):
     obs = np.random.default_rng(0).normal(size=(50, 11)).astype(np.float32)
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], np.load(DATA / "anq-format1-actions.npy"))
     with zipfile.ZipFile(DATA / "anq-format1.zip") as archive:
-        saved = np.load(io.BytesIO(archive.read(MEMORY_MEMBER)))
+        saved = read_memory_arrays(archive.read(MEMORY_MEMBER))
         np.testing.assert_array_equal(loaded.memory.get(saved["keys"])["sim_state"], saved["sim_states"].astype(np.float32))
     loaded.save(tmp_path / "format2.zip")
     with warnings.catch_warnings():
@@ -106,8 +106,8 @@ def test_a_file_of_format_1_loads_and_acts_the_same(tmp_path):
         again = ANQ.load(tmp_path / "format2.zip")
     with zipfile.ZipFile(tmp_path / "format2.zip") as archive:
         assert json.loads(archive.read(STATE_MEMBER))["format_version"] == 2
-        memory = np.load(io.BytesIO(archive.read(MEMORY_MEMBER)))
-        assert "embeddings_sha256" in memory and "faiss_index" not in memory and len(memory["index_vectors"]) == 100
+        memory = read_memory_arrays(archive.read(MEMORY_MEMBER))
+        assert "embeddings_sha256" in memory and "faiss_index" not in memory and memory["index_vectors"].shape[2] == 100
     assert (tmp_path / "format2.zip").stat().st_size < (DATA / "anq-format1.zip").stat().st_size / 2
     assert_same_model(loaded, again)
     more = np.random.default_rng(1).normal(size=(3_000, 11)).astype(np.float32)
@@ -120,21 +120,27 @@ def test_embeddings_the_encoder_does_not_give_again_are_stored(tmp_path):
     model = ANQ("MlpPolicy", env, seed=0, **TINY).learn(300)
     model.save(tmp_path / "normalized.zip")
     with zipfile.ZipFile(tmp_path / "normalized.zip") as archive:
-        assert "embeddings" in np.load(io.BytesIO(archive.read(MEMORY_MEMBER)))
+        assert "embeddings" in read_memory_arrays(archive.read(MEMORY_MEMBER))
     assert_same_model(model, ANQ.load(tmp_path / "normalized.zip"))
 
 
-def test_a_rebuilt_index_that_differs_is_said(saved, tmp_path):
-    """Another CPU or FAISS version may build another graph from the same vectors: load says so, and goes on."""
-    _, path = saved
+def test_embeddings_that_differ_at_load_are_said(saved, tmp_path):
+    """Another CPU or torch version may round the Sim-Encoder's output otherwise than the saving one did:
+    load says so and goes on with the embeddings computed here; every stored value loads as saved."""
+    model, path = saved
     with zipfile.ZipFile(path) as archive:
-        memory = dict(np.load(io.BytesIO(archive.read(MEMORY_MEMBER))))
+        memory = dict(read_memory_arrays(archive.read(MEMORY_MEMBER)))
+    assert "embeddings_sha256" in memory and "embeddings" not in memory
     buffer = io.BytesIO()
-    np.savez(buffer, **{**memory, "index_graph_sha256": np.array("0" * 64)})
+    np.savez(buffer, **{**memory, "embeddings_sha256": np.array("0" * 64)})
     data = buffer.getvalue()
     _rewrite(path, tmp_path / "other.zip", **{MEMORY_MEMBER: data, CHECKSUM_MEMBER: hashlib.sha256(data).hexdigest()})
-    with pytest.warns(UserWarning, match="the HNSW graph built here differs from what was saved"):
-        assert ANQ.load(tmp_path / "other.zip").memory.is_indexed
+    with pytest.warns(UserWarning, match="the embeddings the Sim-Encoder computes here differ from those saved"):
+        loaded = ANQ.load(tmp_path / "other.zip")
+    assert loaded.memory.is_indexed
+    keys = model.memory.live_keys()
+    for field, value in model.memory.get(keys).items():
+        np.testing.assert_array_equal(loaded.memory.get(keys)[field], value, err_msg=field)
 
 
 def test_a_file_that_used_a_removed_setting_is_refused_by_name():
@@ -307,7 +313,7 @@ def test_load_rejects_other_format_versions(saved, tmp_path):
     _, path = saved
     with zipfile.ZipFile(path) as archive:
         state = json.loads(archive.read(STATE_MEMBER))
-        memory = dict(np.load(io.BytesIO(archive.read(MEMORY_MEMBER))))
+        memory = dict(read_memory_arrays(archive.read(MEMORY_MEMBER)))
     _rewrite(path, tmp_path / "v3.zip", **{STATE_MEMBER: json.dumps({**state, "format_version": 3})})
     with pytest.raises(ValueError, match="written in ANQ file format 3; this sb3-anq reads formats 1, 2"):
         ANQ.load(tmp_path / "v3.zip")

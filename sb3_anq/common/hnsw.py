@@ -9,7 +9,6 @@ which memory row an id is, is the memory's business.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 from collections.abc import Iterator
 
 import faiss
@@ -100,18 +99,33 @@ class HNSWIndex:
         storage = faiss.downcast_index(self.faiss_index.storage)
         return faiss.vector_to_array(storage.codes).view(np.float32).reshape(self.ntotal, self.faiss_index.d)
 
-    def build_settings(self) -> tuple[int, int]:
-        """``(m, ef_construction)`` the graph was built with: a build with them over ``vectors()`` gives it again."""
+    def graph(self) -> dict[str, np.ndarray]:
+        """
+        The graph as arrays: each node's top level + 1 (``levels``), its neighbour lists level by
+        level, ``-1``-padded (``neighbors``, ``offsets[i]:offsets[i+1]`` for node i), the entry point
+        and the build's settings. ``from_graph`` with ``vectors()`` gives the index again, every byte.
+        """
         hnsw = self.faiss_index.hnsw
-        return int(hnsw.nb_neighbors(1)), int(hnsw.efConstruction)
+        return {
+            "levels": faiss.vector_to_array(hnsw.levels),
+            "offsets": faiss.vector_to_array(hnsw.offsets),
+            "neighbors": faiss.vector_to_array(hnsw.neighbors),
+            "entry": np.array([hnsw.entry_point, hnsw.max_level], dtype=np.int64),
+            "build": np.array([hnsw.nb_neighbors(1), hnsw.efConstruction], dtype=np.int64),
+        }
 
-    def graph_sha256(self) -> str:
-        """SHA-256 of the graph (every node's level and neighbours, the entry point): with ``vectors()``, the whole index."""
-        hnsw = self.faiss_index.hnsw
-        digest = hashlib.sha256(np.array([hnsw.entry_point, hnsw.max_level], dtype=np.int64).data)
-        for array in (hnsw.levels, hnsw.offsets, hnsw.neighbors):
-            digest.update(faiss.vector_to_array(array).data)
-        return digest.hexdigest()
+    @classmethod
+    def from_graph(cls, vectors: np.ndarray, graph: dict[str, np.ndarray], ef_search: int) -> HNSWIndex:
+        """The index ``graph()`` describes, over ``vectors`` (``(n, d)``, in id order), without a build."""
+        m, ef_construction = (int(x) for x in graph["build"])
+        index = cls(vectors.shape[1], m, ef_search, ef_construction)
+        hnsw = index.faiss_index.hnsw
+        for name in ("levels", "offsets", "neighbors"):
+            faiss.copy_array_to_vector(np.ascontiguousarray(graph[name]), getattr(hnsw, name))
+        hnsw.entry_point, hnsw.max_level = (int(x) for x in graph["entry"])
+        index.faiss_index.storage.add(np.ascontiguousarray(vectors, dtype=np.float32))
+        index.faiss_index.ntotal = len(vectors)
+        return index
 
     def serialize(self) -> np.ndarray:
         return faiss.serialize_index(self.faiss_index)

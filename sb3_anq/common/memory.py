@@ -14,10 +14,7 @@ adapter on top (``sb3_anq.common.buffers.ANQMemory``).
 
 from __future__ import annotations
 
-import hashlib
 import math
-import warnings
-from collections.abc import Callable
 from typing import Any
 
 import faiss
@@ -58,7 +55,7 @@ _COLUMNS = {
 }
 
 #: Version of the layout written by :meth:`KeyValueMemory.state_dict`.
-MEMORY_FORMAT_VERSION = 2
+MEMORY_FORMAT_VERSION = 1
 
 
 class NonFiniteError(ValueError):
@@ -82,51 +79,14 @@ def sorted_positions(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return np.searchsorted(sorted_keys, keys)
 
 
-#: Columns saved as they are, one value per live row.
-_ROW_COLUMNS = ("actions", "rewards", "terminated", "truncated", "q_values", "episode_ids", "episode_steps",
-                "env_indices", "timesteps", "has_embedding")
-
-
-def _unit_norm(embeddings: np.ndarray) -> np.ndarray:
-    """L2-normalised as ``set_embeddings`` stores them (FAISS's normalisation, the same rounding)."""
-    embeddings = np.ascontiguousarray(embeddings, dtype=np.float32)
-    faiss.normalize_L2(embeddings)
-    return embeddings
-
-
-def _repeated_columns(sim_states: np.ndarray, observations: np.ndarray) -> np.ndarray:
-    """For each simulator-state column, the observation column it equals in most rows (of the first 1,000), or -1."""
-    sims, obs = sim_states[:1000], observations[:1000]
-    if len(sims) == 0:
-        return np.full(sim_states.shape[1], -1, dtype=np.int64)
-    equal = (sims[:, :, None] == obs[:, None, :]).mean(axis=0)
-    best = equal.argmax(axis=1)
-    return np.where(equal[np.arange(len(best)), best] > 0.5, best, -1)
-
-
-def _xor_columns(sim_states: np.ndarray, observations: np.ndarray, columns: np.ndarray) -> np.ndarray:
-    """
-    The bits of ``sim_states``, XOR those of observation column ``columns[j]`` where that is >= 0: zeros
-    where the state repeats the observation, which deflate stores in next to nothing. Its own inverse.
-    """
-    bits = np.array(sim_states, dtype=np.float32).view(np.uint32)
-    mapped = np.flatnonzero(columns >= 0)
-    bits[:, mapped] ^= np.ascontiguousarray(observations, dtype=np.float32).view(np.uint32)[:, columns[mapped]]
-    return bits
-
-
-def _sha256(array: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(array).data).hexdigest()
-
-
-def _warn_unless(same: bool, what: str) -> None:
-    if not same:
-        warnings.warn(
-            f"{what} from what was saved, in some bits (float rounding of another CPU, thread count or library "
-            "version): the memory holds those computed here, so the policy may differ from the saved one in rare "
-            "choices, and resumed training is not bit-exact.",
-            stacklevel=4,
-        )
+def episode_successors(episode_ids: np.ndarray, episode_steps: np.ndarray) -> np.ndarray:
+    """For each row, the position of the row with the same episode id and the next step, or -1."""
+    order = np.lexsort((episode_steps, episode_ids))
+    episodes, steps = episode_ids[order], episode_steps[order]
+    follows = (episodes[1:] == episodes[:-1]) & (steps[1:] == steps[:-1] + 1)
+    successors = np.full(len(episode_ids), -1, dtype=np.int64)
+    successors[order[:-1][follows]] = order[1:][follows]
+    return successors
 
 
 class KeyValueMemory:
@@ -210,6 +170,11 @@ class KeyValueMemory:
 
     def size(self) -> int:
         return self.n_live
+
+    @property
+    def hnsw_index(self) -> HNSWIndex | None:
+        """The search index built by the last ``index()`` (over the rows ``index_keys``), or None."""
+        return self._index
 
     @property
     def is_indexed(self) -> bool:
@@ -296,14 +261,8 @@ class KeyValueMemory:
         For each of ``keys`` (live, sorted), the position in ``keys`` of the row that follows it in
         its episode (same episode, next step), or -1 (episode end, or the next row not stored).
         """
-        keys = np.asarray(keys, dtype=np.int64)
-        slots = keys % self.capacity
-        episodes, steps = self.episode_ids[slots], self.episode_steps[slots]
-        order = np.lexsort((steps, episodes))
-        follows = (episodes[order][1:] == episodes[order][:-1]) & (steps[order][1:] == steps[order][:-1] + 1)
-        successors = np.full(len(keys), -1, dtype=np.int64)
-        successors[order[:-1][follows]] = order[1:][follows]
-        return successors
+        slots = np.asarray(keys, dtype=np.int64) % self.capacity
+        return episode_successors(self.episode_ids[slots], self.episode_steps[slots])
 
     def best_episodes(self, keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -649,23 +608,14 @@ class KeyValueMemory:
         return sims, ids
 
     # ------------------------------------------------------------------ persistence
-    def state_dict(self, embed: Callable[[np.ndarray], np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    def state_dict(self, serialize_index: bool = True) -> dict[str, np.ndarray]:
         """
-        The live rows (oldest first), the bookkeeping and the index, as numpy arrays, each value
-        once (layout ``MEMORY_FORMAT_VERSION`` 2):
-
-        - s_t+1 only where it is not s_t of the next row of its episode (``next_observation_derived``);
-        - the embeddings of the rows that have one, or, where ``embed`` (observations -> embeddings,
-          the Sim-Encoder) gives exactly them again, only their SHA-256 (``embeddings_sha256``);
-        - of the HNSW index, its keys, build settings and the SHA-256 of its graph, and the vectors that
-          are not the embedding of a stored row (rows trimmed since it was built): the graph is rebuilt
-          at load (FAISS's build is deterministic);
-        - the simulator states (float32) XOR the observation columns they repeat.
+        The live rows (oldest first), the bookkeeping and the serialised index, as numpy arrays: every
+        column whole (the model file stores less: ``save_util``). ``serialize_index=False`` leaves the
+        index out (``hnsw_index`` holds it).
         """
         keys = self.live_keys()
         slots = keys % self.capacity
-        next_rows = self.next_state_positions(keys)
-        derived = next_rows >= 0
         state: dict[str, np.ndarray] = {
             "format_version": np.array(MEMORY_FORMAT_VERSION),
             "capacity": np.array(self.capacity),
@@ -675,9 +625,17 @@ class KeyValueMemory:
             "next_key": np.array(self.next_key),
             "keys": keys,
             "observations": self.observations[slots],
-            "next_observation_derived": derived,
-            "next_observations": self.next_observations[slots[~derived]],
-            **{name: getattr(self, name)[slots] for name in _ROW_COLUMNS},
+            "next_observations": self.next_observations[slots],
+            "actions": self.actions[slots],
+            "rewards": self.rewards[slots],
+            "terminated": self.terminated[slots],
+            "truncated": self.truncated[slots],
+            "q_values": self.q_values[slots],
+            "episode_ids": self.episode_ids[slots],
+            "episode_steps": self.episode_steps[slots],
+            "env_indices": self.env_indices[slots],
+            "timesteps": self.timesteps[slots],
+            "has_embedding": self.has_embedding[slots],
             "env_episode_ids": self._env_episode_ids,
             "env_episode_steps": self._env_episode_steps,
             "next_episode_id": np.array(self._next_episode_id),
@@ -685,40 +643,22 @@ class KeyValueMemory:
             "index_keys": self.index_keys,
             "hnsw": np.array([self.hnsw_m, self.ef_search, self.ef_construction], dtype=np.int64),
         }
-        if self.sim_states is not None:  # mostly the observation again (MuJoCo's qpos, qvel): XORed with it
-            observations = state["observations"].reshape(len(keys), -1)
-            columns = _repeated_columns(self.sim_states[slots], observations)
-            state["sim_state_observation_column"] = columns
-            state["sim_states_xor_observation"] = _xor_columns(self.sim_states[slots], observations, columns)
         if self.embeddings is not None:
-            with_embedding = slots[self.has_embedding[slots]]
-            embeddings = self.embeddings[with_embedding]
-            state["embedding_dim"] = np.array(self.embeddings.shape[1])
-            if embed is not None and np.array_equal(_unit_norm(embed(self.observations[with_embedding])), embeddings):
-                state["embeddings_sha256"] = np.array(_sha256(embeddings))
-            else:
-                state["embeddings"] = embeddings
-        if self._index is not None:
-            vectors = self._index.vectors()
-            from_rows = self.contains(self.index_keys)
-            row_slots = self.index_keys[from_rows] % self.capacity
-            from_rows[from_rows] = self.has_embedding[row_slots] & (self.embeddings[row_slots] == vectors[from_rows]).all(axis=1)
-            state["index_vector_from_row"] = from_rows
-            state["index_vectors"] = vectors[~from_rows]
-            state["index_build"] = np.array(self._index.build_settings(), dtype=np.int64)
-            state["index_graph_sha256"] = np.array(self._index.graph_sha256())
+            state["embeddings"] = self.embeddings[slots]
+        if self.sim_states is not None:
+            state["sim_states"] = self.sim_states[slots]
+        if self._index is not None and serialize_index:
+            state["faiss_index"] = self._index.serialize()
         return state
 
-    def load_state_dict(self, state: dict[str, np.ndarray], embed: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+    def load_state_dict(self, state: dict[str, np.ndarray], index: HNSWIndex | None = None) -> None:
         """
-        Restore what :meth:`state_dict` wrote (either layout), with ``embed`` where the embeddings
-        were left to it. Raises ``ValueError`` if it does not fit this memory; warns where the
-        embeddings or the index rebuilt here differ from the saved ones (another CPU or library
-        version rounds differently), and then keeps those computed here.
+        Restore what :meth:`state_dict` wrote, with ``index`` as the index where the state holds none.
+        Raises ``ValueError`` if it does not fit this memory.
         """
         version = int(state["format_version"])
-        if version not in (1, MEMORY_FORMAT_VERSION):
-            raise ValueError(f"memory format version {version} is not supported (this sb3-anq reads 1 and {MEMORY_FORMAT_VERSION}).")
+        if version != MEMORY_FORMAT_VERSION:
+            raise ValueError(f"memory format version {version} is not supported (this sb3-anq reads {MEMORY_FORMAT_VERSION}).")
         if tuple(int(x) for x in state["obs_shape"]) != tuple(self.obs_shape) or int(state["action_dim"]) != self.action_dim:
             raise ValueError(
                 f"saved memory holds observations {tuple(state['obs_shape'])} and {int(state['action_dim'])}-d actions, "
@@ -731,38 +671,20 @@ class KeyValueMemory:
                 f"saved memory spans {keys[-1] - keys[0] + 1} keys, more than this memory's capacity {self.capacity}: "
                 "load it with a buffer_size at least as large as when it was saved."
             )
-        if "embeddings_sha256" in state and embed is None:
-            raise ValueError("the saved memory's embeddings are left to the Sim-Encoder: load it with ANQ.load.")
         n_envs_saved = int(state["n_envs"])
         self.reset()
         slots = keys % self.capacity
         self.keys[slots] = keys
         self.alive[slots] = True
-        self.observations[slots] = state["observations"]
-        for name in _ROW_COLUMNS:
+        for name in ("observations", "next_observations", "actions", "rewards", "terminated", "truncated",
+                     "q_values", "episode_ids", "episode_steps", "env_indices", "timesteps", "has_embedding"):
             getattr(self, name)[slots] = state[name]
-        if version == 1:
-            self.next_observations[slots] = state["next_observations"]
-        else:  # s_t+1 is s_t of the next row of the episode, except where it is stored
-            derived = np.asarray(state["next_observation_derived"], dtype=bool)
-            self.next_observations[slots[~derived]] = state["next_observations"]
-            self.next_observations[slots[derived]] = self.observations[slots[self.successor_positions(keys)[derived]]]
+        if "embeddings" in state:
+            self.embeddings = np.zeros((self.capacity, state["embeddings"].shape[1]), dtype=np.float32)
+            self.embeddings[slots] = state["embeddings"]
+            self.embeddings[slots[~self.has_embedding[slots]]] = 0.0  # files of 0.2 kept overwritten rows' ones
         if self.sim_states is not None and "sim_states" in state:
             self.sim_states[slots] = state["sim_states"]
-        elif self.sim_states is not None and "sim_states_xor_observation" in state:
-            bits = np.asarray(state["sim_states_xor_observation"], dtype=np.uint32).view(np.float32)
-            observations = self.observations[slots].reshape(len(keys), -1)
-            self.sim_states[slots] = _xor_columns(bits, observations, np.asarray(state["sim_state_observation_column"])).view(np.float32)
-        if "embeddings" in state or "embeddings_sha256" in state:
-            with_embedding = slots if version == 1 else slots[self.has_embedding[slots]]
-            dim = int(state["embedding_dim"]) if "embedding_dim" in state else state["embeddings"].shape[1]
-            self.embeddings = np.zeros((self.capacity, dim), dtype=np.float32)
-            if "embeddings" in state:
-                self.embeddings[with_embedding] = state["embeddings"]
-            else:
-                embeddings = _unit_norm(embed(self.observations[with_embedding]))  # type: ignore[misc]
-                _warn_unless(_sha256(embeddings) == str(state["embeddings_sha256"]), "the embeddings the Sim-Encoder computes here differ")
-                self.embeddings[with_embedding] = embeddings
         self.next_key = next_key
         self.n_live = len(keys)
         if n_envs_saved == self.n_envs:
@@ -779,33 +701,11 @@ class KeyValueMemory:
         index_keys = np.asarray(state["index_keys"], dtype=np.int64)
         # Only live rows were saved: the index may hold rows trimmed or forgotten since it was built.
         self._rows_dropped_since_index = not self.contains(index_keys).all()
-        index = None
         if "faiss_index" in state:
             index = HNSWIndex.deserialize(state["faiss_index"], self.ef_search)
-        elif "index_graph_sha256" in state:
-            index = self._rebuild_index(index_keys, state)
         if index is not None and index.ntotal != len(index_keys):
             raise ValueError(f"saved memory is inconsistent: its index holds {index.ntotal} rows but {len(index_keys)} index keys.")
         self._set_index(index, index_keys)
-
-    def _rebuild_index(self, index_keys: np.ndarray, state: dict[str, np.ndarray]) -> HNSWIndex:
-        """The saved HNSW graph, built again over its vectors (FAISS's build is deterministic), checked against its SHA-256."""
-        from_rows = np.asarray(state["index_vector_from_row"], dtype=bool)
-        stored = np.asarray(state["index_vectors"], dtype=np.float32)
-        if len(from_rows) != len(index_keys) or len(stored) != np.count_nonzero(~from_rows):
-            raise ValueError(f"saved memory is inconsistent: {len(index_keys)} index keys, {len(from_rows)} index rows.")
-        if from_rows.any() and self.embeddings is None:
-            raise ValueError("saved memory is inconsistent: its index refers to embeddings it does not hold.")
-        dim = stored.shape[1] if len(stored) else self.embeddings.shape[1]  # type: ignore[union-attr]
-        vectors = np.empty((len(index_keys), dim), dtype=np.float32)
-        vectors[~from_rows] = stored
-        if from_rows.any():
-            vectors[from_rows] = self.embeddings[index_keys[from_rows] % self.capacity]  # type: ignore[index]
-        m, ef_construction = (int(x) for x in state["index_build"])
-        index = HNSWIndex(dim, m, self.ef_search, ef_construction)
-        index.add(vectors)
-        _warn_unless(index.graph_sha256() == str(state["index_graph_sha256"]), "the HNSW graph built here differs")
-        return index
 
     def __getstate__(self) -> dict[str, Any]:
         # The FAISS index is a SWIG object: pickle (SB3's save_replay_buffer) carries it serialised.
