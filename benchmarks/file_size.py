@@ -12,8 +12,10 @@ here as that version wrote it) and in format 2 (``ANQ.save``). Each file is load
 (``ANQ.load``, FAISS and torch at ``--threads``, after the imports), which reports its load time, its peak resident memory
 (the kernel's high-water mark, ``VmHWM``) and the deterministic actions on 5,000 observations, compared with the saved model's.
 
-A second table splits what format 2 derives at load: re-embedding the rows, rebuilding the HNSW graph
-(against deserialising the saved one, what format 1 reads instead).
+A second table times apart what format 2 computes at load: re-embedding the rows, decoding the stored
+HNSW graph, and, for comparison, rebuilding the graph from the vectors instead (what format 2 did first:
+deterministic, but slower than the 15 s target on two contended cores); each says whether it gives the
+saved index byte for byte. A third lists the largest arrays of a format-2 file.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import sys
 import tempfile
 import time
 import zipfile
+import zlib
 
 import faiss
 import gymnasium as gym
@@ -93,16 +96,11 @@ def filled_model(env_id: str, n_rows: int, seed: int = 0) -> ANQ:
 
 
 def format1_memory(memory) -> dict[str, np.ndarray]:
-    """The memory as file format 1 held it (memory format 1: every column, sim states as float64)."""
-    state = memory.state_dict()  # format 2, without embed: the embeddings stored, the rows reused below
-    keys = state["keys"]
-    slots = keys % memory.capacity
-    old = {name: state[name] for name in state if not name.startswith(("index_", "next_observation", "embedding", "sim_state"))}
-    old.update(format_version=np.array(1), next_observations=memory.next_observations[slots],
-               embeddings=memory.embeddings[slots], faiss_index=memory._index.serialize(), index_keys=memory.index_keys)
-    if memory.sim_states is not None:
-        old["sim_states"] = memory.sim_states[slots].astype(np.float64)
-    return old
+    """The memory as file format 1 held it: its ``state_dict`` whole, simulator states as float64."""
+    state = memory.state_dict()
+    if "sim_states" in state:
+        state["sim_states"] = state["sim_states"].astype(np.float64)
+    return state
 
 
 def save_format1(model: ANQ, path: pathlib.Path) -> None:
@@ -120,14 +118,16 @@ def save_format1(model: ANQ, path: pathlib.Path) -> None:
 
 
 def format2_members(path: pathlib.Path, size: int, n: int = 8) -> list[str]:
-    """Table rows: the ``n`` largest members of the memory's ``.npz`` in a format-2 file, and SB3's part."""
+    """Table rows: the ``n`` largest arrays of the memory in a format-2 file (deflated, and as arrays), and SB3's part."""
     with zipfile.ZipFile(path) as archive:
         sb3 = sum(info.compress_size for info in archive.infolist() if not info.filename.startswith("anq_"))
         with zipfile.ZipFile(io.BytesIO(archive.read(save_util.MEMORY_MEMBER))) as npz:
-            infos = sorted(npz.infolist(), key=lambda info: -info.compress_size)
-    rows = [f"| {size} | {info.filename} | {info.compress_size / 1e6:.2f} | {info.file_size / 1e6:.2f} |" for info in infos[:n]]
-    rest = infos[n:]
-    rows.append(f"| {size} | {len(rest)} others | {sum(i.compress_size for i in rest) / 1e6:.2f} | {sum(i.file_size for i in rest) / 1e6:.2f} |")
+            sizes = {info.filename.removesuffix(".npy.zlib"): (info.file_size, len(zlib.decompress(npz.read(info))))
+                     for info in npz.infolist()}
+    ranked = sorted(sizes.items(), key=lambda item: -item[1][0])
+    rows = [f"| {size} | {name} | {stored / 1e6:.2f} | {raw / 1e6:.2f} |" for name, (stored, raw) in ranked[:n]]
+    rest = [sizes for _, sizes in ranked[n:]]
+    rows.append(f"| {size} | {len(rest)} others | {sum(s for s, _ in rest) / 1e6:.2f} | {sum(r for _, r in rest) / 1e6:.2f} |")
     return rows + [f"| {size} | SB3's members (policy, optimizer, data) | {sb3 / 1e6:.2f} | |"]
 
 
@@ -156,8 +156,8 @@ def main() -> None:
     table = ["| rows | format | file MB | save s | load s | peak RSS during load MiB (after imports) | actions on 5,000 obs |",
              "|---:|---|---:|---:|---:|---:|---|"]
     members = ["| rows | member of anq_memory.npz (format 2) | MB in the file | MB as arrays |", "|---:|---|---:|---:|"]
-    parts = ["| rows | embed the rows s | build the HNSW graph s | deserialise the saved graph s | graph build byte-identical |",
-             "|---:|---:|---:|---:|---|"]
+    parts = ["| rows | embed the rows s | decode the stored graph s | the index, byte for byte | rebuild the graph instead s | the index, byte for byte |",
+             "|---:|---:|---:|---|---:|---|"]
     with tempfile.TemporaryDirectory() as folder:
         folder = pathlib.Path(folder)
         for size in args.sizes:
@@ -181,20 +181,24 @@ def main() -> None:
                              f"{loaded['peak_mib']:.0f} ({loaded['imports_mib']:.0f}) | {same} |")
                 print(table[-1], flush=True)
             memory = model.memory
-            index = memory._index
-            serialized = index.serialize()
+            index = memory.hnsw_index
+            serialized = index.serialize().tobytes()
             live_index_keys = memory.index_keys[memory.contains(memory.index_keys)]
             embed_s = timed(model.policy.embed, memory.get(live_index_keys, fields=("observation",))["observation"])
-            vectors = index.vectors()
-            m, ef_construction = index.build_settings()
-            rebuilt = HNSWIndex(vectors.shape[1], m, memory.ef_search, ef_construction)
-            build_s = timed(rebuilt.add, vectors)
-            read_s = timed(HNSWIndex.deserialize, serialized, memory.ef_search)
-            identical = np.array_equal(rebuilt.serialize(), serialized)
-            parts.append(f"| {size} | {embed_s:.2f} | {build_s:.2f} | {read_s:.2f} | {'yes' if identical else 'NO'} |")
-            del model, memory, index, serialized, vectors, rebuilt
+            vectors, graph = index.vectors(), index.graph()
+            planes = save_util._encode_neighbors(graph["neighbors"], graph["offsets"])
+            tic = time.perf_counter()
+            decoded = HNSWIndex.from_graph(vectors, {**graph, "neighbors": save_util._decode_neighbors(planes, graph["offsets"])}, memory.ef_search)
+            decode_s = time.perf_counter() - tic
+            tic = time.perf_counter()
+            rebuilt = HNSWIndex(vectors.shape[1], int(graph["build"][0]), memory.ef_search, int(graph["build"][1]))
+            rebuilt.add(vectors)
+            build_s = time.perf_counter() - tic
+            same = ["yes" if other.serialize().tobytes() == serialized else "NO" for other in (decoded, rebuilt)]
+            parts.append(f"| {size} | {embed_s:.2f} | {decode_s:.2f} | {same[0]} | {build_s:.2f} | {same[1]} |")
+            del model, memory, index, serialized, vectors, graph, planes, decoded, rebuilt
     print("\n## Model files\n" + "\n".join(table))
-    print("\n## What format 2 derives at load, timed apart\n" + "\n".join(parts))
+    print(f"\n## What format 2 computes at load, timed apart ({args.threads} threads)\n" + "\n".join(parts))
     print("\n## The largest parts of a format-2 file\n" + "\n".join(members))
 
 
