@@ -124,6 +124,16 @@ def test_embeddings_the_encoder_does_not_give_again_are_stored(tmp_path):
     assert_same_model(model, ANQ.load(tmp_path / "normalized.zip"))
 
 
+def test_store_embeddings_keeps_them_in_the_file(saved, tmp_path):
+    """For a model to be moved to another device: the embeddings stored, not computed again at load."""
+    model, _ = saved
+    model.save(tmp_path / "full.zip", store_embeddings=True)
+    with zipfile.ZipFile(tmp_path / "full.zip") as archive:
+        memory = read_memory_arrays(archive.read(MEMORY_MEMBER))
+    assert "embeddings" in memory and "embeddings_sha256" not in memory
+    assert_same_model(model, ANQ.load(tmp_path / "full.zip"))
+
+
 def test_embeddings_that_differ_at_load_are_said(saved, tmp_path):
     """Another CPU or torch version may round the Sim-Encoder's output otherwise than the saving one did:
     load says so and goes on with the embeddings computed here; every stored value loads as saved."""

@@ -510,16 +510,22 @@ class ANQ(OffPolicyAlgorithm):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
 
-    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Any = None, include: Any = None) -> None:
+    def save(
+        self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Any = None, include: Any = None, store_embeddings: bool = False
+    ) -> None:
         """
-        Save the model and its memory in one zip file (``sb3_anq.common.save_util``): each value once,
-        the embeddings and the HNSW index left to be computed again at load where that gives them bit
-        for bit (``KeyValueMemory.state_dict``). The write is atomic: a crash or a kill during save leaves
-        any previous file intact (a killed save may leave a ``.<name>.tmp-<pid>`` file beside it).
+        Save the model and its memory in one zip file, each value once (file format 2,
+        ``sb3_anq.common.save_util``, docs/file-format.md). The write is atomic: a crash or a kill during
+        save leaves any previous file intact (a killed save may leave a ``.<name>.tmp-<pid>`` file beside it).
+
+        :param store_embeddings: keep the memory's embeddings in the file (about 100 MB more at 500k rows) instead
+            of computing them again at load, where the Sim-Encoder gives them bit for bit only on the
+            same kind of device and torch build: for a model to be loaded on another device (CPU, GPU)
         """
         buffer = io.BytesIO()
         super().save(buffer, exclude=exclude, include=include)
-        save_util.write_atomically(path, save_util.add_anq_members(buffer, self.replay_buffer, self.action_space, self.policy.embed))
+        embed = None if store_embeddings else self.policy.embed
+        save_util.write_atomically(path, save_util.add_anq_members(buffer, self.replay_buffer, self.action_space, embed))
 
     @classmethod
     def load(  # type: ignore[override]

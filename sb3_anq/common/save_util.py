@@ -383,7 +383,8 @@ def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> 
             "the embeddings the Sim-Encoder computes here differ from those saved, in some bits (float "
             "rounding of another CPU, thread count or torch version): the memory holds those computed "
             "here, so the policy may differ from the saved one in rare choices, and resumed training is "
-            "not bit-exact. The rest of the memory is as saved.",
+            "not bit-exact. The rest of the memory is as saved. To move a model between devices exactly, "
+            "save it with ANQ.save(path, store_embeddings=True).",
             stacklevel=4,
         )
     return state, index
