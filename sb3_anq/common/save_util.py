@@ -302,6 +302,8 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
       stored (``index_vectors``).
     """
     state = memory.state_dict(serialize_index=False)
+    index = memory.hnsw_index
+    graph = None if index is None else _in_thread(_encode_graph, index)  # the longest part: beside the others
     yield "format_version", np.array(MEMORY_LAYOUT_VERSION)
     yield from ((name, _to_planes(state[name])) for name in _FLOAT_COLUMNS)
     yield from ((f"{name}_steps", np.diff(state[name], prepend=0)) for name in _COUNTING_COLUMNS)
@@ -316,31 +318,25 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
         yield "sim_states_xor_observation", _xor_columns(state["sim_states"], _flat(observations), columns)
     digest = None
     if "embeddings" in state:
-        embeddings = state["embeddings"][state["has_embedding"]]
+        embeddings = _rows(state["embeddings"], np.flatnonzero(state["has_embedding"]))
         yield "embedding_dim", np.array(embeddings.shape[1])
         if embed is not None and _reproduces(embed, observations[state["has_embedding"]], embeddings):
             digest = _in_thread(_sha256, embeddings)  # beside the graph's encoding
         else:
             yield "embeddings", _to_planes(embeddings)
-    index = memory.hnsw_index
     if index is not None:
         vectors = index.vectors()
         # The vector of an indexed row still stored is its embedding (checked): only the others are kept.
-        live = memory.contains(state["index_keys"])
+        live = np.flatnonzero(memory.contains(state["index_keys"]))
         rows = np.searchsorted(state["keys"], state["index_keys"][live])
         from_row = np.zeros(len(vectors), dtype=bool)
         from_row[live] = state["has_embedding"][rows]
-        if not np.array_equal(state["embeddings"][rows].view(np.uint32), vectors[live].view(np.uint32)):
-            from_row[live] &= (state["embeddings"][rows].view(np.uint32) == vectors[live].view(np.uint32)).all(axis=1)
+        stored, indexed = _rows(state["embeddings"], rows).view(np.uint32), _rows(vectors, live).view(np.uint32)
+        if not np.array_equal(stored, indexed):
+            from_row[live] &= (stored == indexed).all(axis=1)
         yield "index_vector_from_row", from_row
         yield "index_vectors", _to_planes(vectors[~from_row])
-        graph = index.graph()
-        yield "index_levels", graph["levels"]
-        yield "index_list_lengths", np.diff(graph["offsets"]).astype(np.int32)
-        yield "index_entry", graph["entry"]
-        yield "index_build", graph["build"]
-        for name, stream in _encode_neighbors(graph["neighbors"], graph["offsets"]).items():
-            yield f"index_neighbor_{name}", stream
+        yield from graph.result().items()
     if digest is not None:
         yield "embeddings_sha256", np.array(digest.result())
 
@@ -407,6 +403,14 @@ def _decode_index(arrays: dict[str, np.ndarray], state: dict[str, np.ndarray]) -
     return HNSWIndex.from_graph(vectors, graph, int(arrays["hnsw"][1]))
 
 
+def _encode_graph(index: HNSWIndex) -> dict[str, np.ndarray]:
+    graph = index.graph()
+    arrays = {"index_levels": graph["levels"], "index_list_lengths": np.diff(graph["offsets"]).astype(np.int32),
+              "index_entry": graph["entry"], "index_build": graph["build"]}
+    arrays.update({f"index_neighbor_{name}": stream for name, stream in _encode_neighbors(graph["neighbors"], graph["offsets"]).items()})
+    return arrays
+
+
 def _encode_neighbors(neighbors: np.ndarray, offsets: np.ndarray) -> dict[str, np.ndarray]:
     """
     The graph's neighbour lists (node ``i``'s at ``offsets[i]:offsets[i+1]``, ``-1`` where not full)
@@ -453,6 +457,13 @@ def _decode_neighbors(streams: dict[str, np.ndarray], offsets: np.ndarray) -> np
         raise ValueError("saved memory is inconsistent: its graph refers to links it does not hold.")
     neighbors[two_way] = keys[positions] % len(starts)
     return neighbors
+
+
+def _rows(array: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """``array[positions]``: a view, not a copy, where the positions are consecutive (no row forgotten)."""
+    if len(positions) and positions[-1] - positions[0] + 1 == len(positions):
+        return array[positions[0] : positions[-1] + 1]
+    return array[positions]
 
 
 def _in_thread(function: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
