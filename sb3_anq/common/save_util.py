@@ -2,12 +2,13 @@
 
 The file is SB3's save file (``data``, ``policy.pth``, ...) with three more members:
 
-- ``anq_memory.npz``: the memory's ``state_dict`` (rows, q values, what the embeddings and the HNSW
-  index are derived from at load), its integer and boolean arrays deflated;
+- ``anq_memory.npz``: the memory, each value once (``encode_memory``: the rows, q values, the HNSW
+  graph; the embeddings are computed again at load), a zip of deflated ``.npy`` arrays;
 - ``anq_memory.sha256``: its SHA-256, checked at load;
 - ``anq_state.json``: the file format version and the action space's RNG state.
 
-(Not ``*.pth``: SB3 reads those as torch state dicts.)
+(Not ``*.pth``: SB3 reads those as torch state dicts.) The layout, what is derived and how it is
+checked: docs/file-format.md.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from sb3_anq.common.memory import MEMORY_FORMAT_VERSION, KeyValueMemory, episode
 MEMORY_MEMBER = "anq_memory.npz"
 CHECKSUM_MEMBER = "anq_memory.sha256"
 STATE_MEMBER = "anq_state.json"
-#: 2: the memory stores each value once (``KeyValueMemory.state_dict``), partly deflated. 1 (sb3-anq 0.1, 0.2):
-#: every column, the embeddings and the serialised index, uncompressed. Both load.
+#: 2: the memory stores each value once (``encode_memory``), deflated. 1 (sb3-anq 0.1, 0.2): the memory's
+#: ``state_dict`` whole (every column, the embeddings and the serialised index), uncompressed. Both load.
 FILE_FORMAT_VERSION = 2
 READABLE_FORMAT_VERSIONS = (1, 2)
 #: zlib level of the memory's deflated arrays: their size is about the same at any level, 1 is the fastest.
