@@ -2,6 +2,7 @@
 
     python -m benchmarks.file_size                        # Hopper-v4, memories of 100k and 500k rows, 2 threads
     python -m benchmarks.file_size --sizes 100000
+    python -m benchmarks.file_size --models ~/anq-file-size-models     # keep the filled models for the next run
 
 For each size, one model: its memory filled with random-action transitions of the env (with their
 MuJoCo states, as ``store_sim_state`` keeps them), one learning phase (so the rows have embeddings and
@@ -95,6 +96,18 @@ def filled_model(env_id: str, n_rows: int, seed: int = 0) -> ANQ:
     return model
 
 
+def cached_model(env_id: str, n_rows: int, folder: pathlib.Path | None) -> ANQ:
+    """``filled_model``, kept in ``folder`` as a format-1 file once built and loaded from it later (the same model)."""
+    if folder is None:
+        return filled_model(env_id, n_rows)
+    path = folder / f"{env_id}-{n_rows}-format1.zip"
+    if path.exists():
+        return ANQ.load(path)
+    model = filled_model(env_id, n_rows)
+    save_format1(model, path)
+    return model
+
+
 def format1_memory(memory) -> dict[str, np.ndarray]:
     """The memory as file format 1 held it: its ``state_dict`` whole, simulator states as float64."""
     state = memory.state_dict()
@@ -149,6 +162,9 @@ def main() -> None:
     parser.add_argument("--env", default="Hopper-v4")
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 500_000])
     parser.add_argument("--threads", type=int, default=2, help="FAISS and torch threads, here and in the loading process")
+    parser.add_argument("--models", type=pathlib.Path, default=None,
+                        help="folder to keep the filled models in (format-1 files): a later run loads them instead of "
+                             "filling them again, which takes most of a run (minutes at 500k rows)")
     args = parser.parse_args()
     faiss.omp_set_num_threads(args.threads)
     th.set_num_threads(args.threads)
@@ -161,7 +177,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         folder = pathlib.Path(folder)
         for size in args.sizes:
-            model = filled_model(args.env, size)
+            model = cached_model(args.env, size, args.models)
             observations = folder / "observations.npy"
             rng = np.random.default_rng(0)
             rows = model.memory.get(rng.choice(model.memory.live_keys(), 5_000, replace=False), fields=("observation",))

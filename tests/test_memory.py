@@ -182,9 +182,9 @@ def test_file_format_2_stores_each_value_once_and_derives_the_rest():
         memory.append(obs[i], obs[i + 1], np.zeros(2), [0.0], [False])
     arrays = dict(encode_memory(memory, embed))
     assert arrays["next_observation_derived"].tolist() == [True, False, True, True, True, True, True, False]
-    assert arrays["next_observations"].shape == (4, 3, 2)  # byte planes of the episode end and the last row
-    assert "embeddings" not in arrays and "embeddings_sha256" in arrays and "faiss_index" not in arrays
-    assert arrays["index_vectors"].shape == (4, 4, 2) and arrays["index_vector_from_row"].tolist() == [False] * 2 + [True] * 6
+    assert arrays["next_observations_high_bytes"].shape == (1, 3, 2)  # byte planes of the episode end and the last row
+    assert "embeddings_high_bytes" not in arrays and "embeddings_crc32" in arrays and "faiss_index" not in arrays
+    assert arrays["index_vectors_low_bytes"].shape == (3, 4, 2) and arrays["index_vector_from_row"].tolist() == [False] * 2 + [True] * 6
     restored = make_memory(capacity=8)
     restored.load_state_dict(*decode_memory(arrays, embed))
     before, after = memory.state_dict(), restored.state_dict()
@@ -195,7 +195,7 @@ def test_file_format_2_stores_each_value_once_and_derives_the_rest():
         decode_memory(arrays)
 
     stored = dict(encode_memory(memory, lambda observations: embed(observations) + 1e-3))  # not the stored embeddings
-    assert "embeddings" in stored and "embeddings_sha256" not in stored
+    assert "embeddings_high_bytes" in stored and "embeddings_crc32" not in stored
     restored.load_state_dict(*decode_memory(stored))
     np.testing.assert_array_equal(restored.get(memory.live_keys())["embedding"], memory.get(memory.live_keys())["embedding"])
 

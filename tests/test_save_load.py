@@ -107,7 +107,7 @@ def test_a_file_of_format_1_loads_and_acts_the_same(tmp_path):
     with zipfile.ZipFile(tmp_path / "format2.zip") as archive:
         assert json.loads(archive.read(STATE_MEMBER))["format_version"] == 2
         memory = read_memory_arrays(archive.read(MEMORY_MEMBER))
-        assert "embeddings_sha256" in memory and "faiss_index" not in memory and memory["index_vectors"].shape[2] == 100
+        assert "embeddings_crc32" in memory and "faiss_index" not in memory and memory["index_vectors_high_bytes"].shape[2] == 100
     assert (tmp_path / "format2.zip").stat().st_size < (DATA / "anq-format1.zip").stat().st_size / 2
     assert_same_model(loaded, again)
     more = np.random.default_rng(1).normal(size=(3_000, 11)).astype(np.float32)
@@ -120,7 +120,7 @@ def test_embeddings_the_encoder_does_not_give_again_are_stored(tmp_path):
     model = ANQ("MlpPolicy", env, seed=0, **TINY).learn(300)
     model.save(tmp_path / "normalized.zip")
     with zipfile.ZipFile(tmp_path / "normalized.zip") as archive:
-        assert "embeddings" in read_memory_arrays(archive.read(MEMORY_MEMBER))
+        assert "embeddings_high_bytes" in read_memory_arrays(archive.read(MEMORY_MEMBER))
     assert_same_model(model, ANQ.load(tmp_path / "normalized.zip"))
 
 
@@ -130,7 +130,7 @@ def test_store_embeddings_keeps_them_in_the_file(saved, tmp_path):
     model.save(tmp_path / "full.zip", store_embeddings=True)
     with zipfile.ZipFile(tmp_path / "full.zip") as archive:
         memory = read_memory_arrays(archive.read(MEMORY_MEMBER))
-    assert "embeddings" in memory and "embeddings_sha256" not in memory
+    assert "embeddings_high_bytes" in memory and "embeddings_crc32" not in memory
     assert_same_model(model, ANQ.load(tmp_path / "full.zip"))
 
 
@@ -140,9 +140,9 @@ def test_embeddings_that_differ_at_load_are_said(saved, tmp_path):
     model, path = saved
     with zipfile.ZipFile(path) as archive:
         memory = dict(read_memory_arrays(archive.read(MEMORY_MEMBER)))
-    assert "embeddings_sha256" in memory and "embeddings" not in memory
+    assert "embeddings_crc32" in memory and "embeddings_high_bytes" not in memory
     buffer = io.BytesIO()
-    np.savez(buffer, **{**memory, "embeddings_sha256": np.array("0" * 64)})
+    np.savez(buffer, **{**memory, "embeddings_crc32": np.array(int(memory["embeddings_crc32"]) ^ 1)})
     data = buffer.getvalue()
     _rewrite(path, tmp_path / "other.zip", **{MEMORY_MEMBER: data, CHECKSUM_MEMBER: hashlib.sha256(data).hexdigest()})
     with pytest.warns(UserWarning, match="the embeddings the Sim-Encoder computes here differ from those saved"):

@@ -71,18 +71,22 @@ _DAMAGED = "(truncated or corrupted?); it cannot be loaded: use an earlier copy 
 
 def memory_to_bytes(memory: KeyValueMemory | None, embed: Embed | None = None) -> bytes:
     """
-    The memory in file format 2 (``encode_memory``) as a zip of ``.npy`` arrays, each deflated
-    (``<name>.npy.zlib``): in threads, which zlib lets run at once, not by zipfile, which would
-    deflate one member after the other. Empty for no memory.
+    The memory in file format 2 (``encode_memory``) as a zip of ``.npy`` arrays, deflated
+    (``<name>.npy.zlib``) but for the low bytes of floats (``<name>_low_bytes.npy``): in threads,
+    which zlib lets run at once, not by zipfile, which would deflate one member after the other.
+    Empty for no memory.
     """
     if memory is None:
         return b""
     with concurrent.futures.ThreadPoolExecutor(COMPRESS_THREADS) as pool:
-        members = {name: pool.submit(_deflated_npy, array) for name, array in encode_memory(memory, embed)}
+        members = {}
+        for name, array in encode_memory(memory, embed):
+            deflate = not name.endswith(_STORED_SUFFIX)
+            members[f"{name}.npy.zlib" if deflate else f"{name}.npy"] = pool.submit(_npy, array, deflate)
         buffer = io.BytesIO()
         with zipfile.ZipFile(buffer, "w") as npz:
             for name, member in members.items():
-                npz.writestr(f"{name}.npy.zlib", member.result())
+                npz.writestr(name, member.result())
     return buffer.getvalue()
 
 
@@ -104,13 +108,15 @@ def memory_from_bytes(memory: KeyValueMemory, data: bytes, embed: Embed | None =
         memory.load_state_dict(arrays)
 
 
-def _deflated_npy(array: np.ndarray) -> bytes:
+def _npy(array: np.ndarray, deflate: bool) -> bytes:
     """
-    The ``.npy`` image of ``array``, deflated. Byte streams (byte planes, the graph's kinds and ranks)
-    with zlib's run-length strategy: on them it is faster than its default matching, and smaller.
+    The ``.npy`` image of ``array``, deflated or not. Byte streams (byte planes, the graph's kinds and
+    ranks) with zlib's run-length strategy: on them it is faster than its default matching, and smaller.
     """
     member = io.BytesIO()
     np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+    if not deflate:
+        return member.getvalue()
     strategy = zlib.Z_RLE if array.dtype == np.uint8 else zlib.Z_DEFAULT_STRATEGY
     deflate = zlib.compressobj(COMPRESS_LEVEL, zlib.DEFLATED, zlib.MAX_WBITS, 9, strategy)
     return deflate.compress(member.getbuffer()) + deflate.flush()
@@ -281,8 +287,10 @@ def set_rng_state(state: dict[str, Any], action_space: spaces.Space) -> None:
 # ---------------------------------------------------------------------- file format 2: the memory
 # Each value once: what can be derived again at load bit for bit is left out.
 _ROW_COLUMNS = ("terminated", "truncated", "episode_ids", "episode_steps", "env_indices", "has_embedding")
-#: float32 columns, stored as byte planes (``_to_planes``): 10-20% smaller than as they are.
+#: float32 columns, stored as byte planes (``_float_planes``).
 _FLOAT_COLUMNS = ("observations", "actions", "rewards", "q_values")
+#: Members of the memory's zip stored as they are, not deflated: the low bytes of floats, which do not deflate.
+_STORED_SUFFIX = "_low_bytes"
 _OTHERS = ("capacity", "obs_shape", "action_dim", "n_envs", "next_key", "next_episode_id", "added_timesteps", "hnsw",
            "env_episode_ids", "env_episode_steps")
 #: int64 columns that mostly count up by one: stored as the differences of consecutive values, which deflate to little.
@@ -294,7 +302,7 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
     The memory's arrays in file format 2 (docs/file-format.md), from its ``state_dict``, each
     yielded as soon as it is computed (``memory_to_bytes`` deflates it while the next is computed):
 
-    - the float columns as byte planes (``_to_planes``); keys and timesteps as differences;
+    - the float columns as byte planes (``_float_planes``); keys and timesteps as differences;
     - s_t+1 only where it is not s_t of the next row of its episode (``next_observation_derived``);
     - the simulator states XOR the observation columns they repeat;
     - the embeddings, or, where ``embed`` (the Sim-Encoder) gives them again on a sample of
@@ -306,13 +314,14 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
     index = memory.hnsw_index
     graph = None if index is None else _in_thread(_encode_graph, index)  # the longest part: beside the others
     yield "format_version", np.array(MEMORY_LAYOUT_VERSION)
-    yield from ((name, _to_planes(state[name])) for name in _FLOAT_COLUMNS)
+    for name in _FLOAT_COLUMNS:
+        yield from _float_planes(name, state[name])
     yield from ((f"{name}_steps", np.diff(state[name], prepend=0)) for name in _COUNTING_COLUMNS)
     yield from ((name, state[name]) for name in (*_OTHERS, *_ROW_COLUMNS))
     observations = state["observations"]
     derived = _next_state_rows(state) >= 0
     yield "next_observation_derived", derived
-    yield "next_observations", _to_planes(state["next_observations"][~derived])
+    yield from _float_planes("next_observations", state["next_observations"][~derived])
     if "sim_states" in state:  # mostly the observation again (MuJoCo's qpos, qvel)
         columns = _repeated_columns(state["sim_states"], _flat(observations))
         yield "sim_state_observation_column", columns
@@ -322,9 +331,9 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
         embeddings = _rows(state["embeddings"], np.flatnonzero(state["has_embedding"]))
         yield "embedding_dim", np.array(embeddings.shape[1])
         if embed is not None and _reproduces(embed, observations[state["has_embedding"]], embeddings):
-            digest = _in_thread(_sha256, embeddings)  # beside the graph's encoding
+            digest = _in_thread(_checksum, embeddings)  # beside the graph's encoding
         else:
-            yield "embeddings", _to_planes(embeddings)
+            yield from _float_planes("embeddings", embeddings)
     if index is not None:
         vectors = index.vectors()
         # The vector of an indexed row still stored is its embedding (checked): only the others are kept.
@@ -336,10 +345,10 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
         if not np.array_equal(stored, indexed):
             from_row[live] &= (stored == indexed).all(axis=1)
         yield "index_vector_from_row", from_row
-        yield "index_vectors", _to_planes(vectors[~from_row])
+        yield from _float_planes("index_vectors", vectors[~from_row])
         yield from graph.result().items()
     if digest is not None:
-        yield "embeddings_sha256", np.array(digest.result())
+        yield "embeddings_crc32", np.array(digest.result())
 
 
 def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> tuple[dict[str, np.ndarray], HNSWIndex | None]:
@@ -348,15 +357,15 @@ def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> 
     state["format_version"] = np.array(MEMORY_FORMAT_VERSION)
     state.update({name: np.cumsum(arrays[f"{name}_steps"], dtype=np.int64) for name in _COUNTING_COLUMNS})
     obs_shape = tuple(int(x) for x in arrays["obs_shape"])
-    state["observations"] = observations = _from_planes(arrays["observations"], obs_shape)
-    state["actions"] = _from_planes(arrays["actions"], (int(arrays["action_dim"]),))
-    state["rewards"], state["q_values"] = _from_planes(arrays["rewards"], ()), _from_planes(arrays["q_values"], ())
+    state["observations"] = observations = _float_column(arrays, "observations", obs_shape)
+    state["actions"] = _float_column(arrays, "actions", (int(arrays["action_dim"]),))
+    state["rewards"], state["q_values"] = _float_column(arrays, "rewards", ()), _float_column(arrays, "q_values", ())
     derived = np.asarray(arrays["next_observation_derived"], dtype=bool)
     successors = episode_successors(arrays["episode_ids"], arrays["episode_steps"])
     if len(derived) != len(observations) or (successors[derived] < 0).any():
         raise ValueError("saved memory is inconsistent: an s_t+1 is left to a next row of its episode that it does not hold.")
     state["next_observations"] = next_observations = np.empty_like(observations)
-    next_observations[~derived] = _from_planes(arrays["next_observations"], obs_shape)
+    next_observations[~derived] = _float_column(arrays, "next_observations", obs_shape)
     next_observations[derived] = observations[successors[derived]]
     if "sim_states_xor_observation" in arrays:
         bits = np.asarray(arrays["sim_states_xor_observation"], dtype=np.uint32)
@@ -365,17 +374,17 @@ def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> 
     digest = None
     if "embedding_dim" in arrays:
         dim = int(arrays["embedding_dim"])
-        if "embeddings" in arrays:
-            embeddings = _from_planes(arrays["embeddings"], (dim,))
+        if "embeddings_high_bytes" in arrays:
+            embeddings = _float_column(arrays, "embeddings", (dim,))
         elif embed is None:
             raise ValueError("the saved memory's embeddings are left to the Sim-Encoder: load it with ANQ.load.")
         else:
             embeddings = _unit_norm(embed(observations[has_embedding]))
-            digest = _in_thread(_sha256, embeddings)  # beside the graph's decoding
+            digest = _in_thread(_checksum, embeddings)  # beside the graph's decoding
         state["embeddings"] = np.zeros((len(observations), dim), dtype=np.float32)
         state["embeddings"][has_embedding] = embeddings
     index = _decode_index(arrays, state) if "index_neighbor_kinds" in arrays else None
-    if digest is not None and digest.result() != str(arrays["embeddings_sha256"]):
+    if digest is not None and digest.result() != int(arrays["embeddings_crc32"]):
         warnings.warn(
             "the embeddings the Sim-Encoder computes here differ from those saved, in some bits (float "
             "rounding of another CPU, thread count or torch version): the memory holds those computed "
@@ -393,9 +402,9 @@ def _decode_index(arrays: dict[str, np.ndarray], state: dict[str, np.ndarray]) -
     from_row = np.asarray(arrays["index_vector_from_row"], dtype=bool)
     if len(from_row) != len(index_keys) or (from_row.any() and "embeddings" not in state):
         raise ValueError(f"saved memory is inconsistent: {len(index_keys)} index keys, {len(from_row)} index rows.")
-    dim = int(arrays["embedding_dim"]) if "embedding_dim" in arrays else arrays["index_vectors"].shape[1]
+    dim = int(arrays["embedding_dim"]) if "embedding_dim" in arrays else arrays["index_vectors_high_bytes"].shape[1]
     vectors = np.empty((len(index_keys), dim), dtype=np.float32)
-    vectors[~from_row] = _from_planes(arrays["index_vectors"], (dim,))
+    vectors[~from_row] = _float_column(arrays, "index_vectors", (dim,))
     vectors[from_row] = state["embeddings"][np.searchsorted(state["keys"], index_keys[from_row])]
     offsets = np.concatenate([[0], np.cumsum(arrays["index_list_lengths"])]).astype(np.uint64)
     streams = {name: arrays[f"index_neighbor_{name}"] for name in ("kinds", "ids", "ranks")}
@@ -500,6 +509,22 @@ def _to_planes(array: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(array.reshape(len(array), columns, 1).view(np.uint8).transpose(2, 1, 0))
 
 
+def _float_planes(name: str, array: np.ndarray) -> Iterator[tuple[str, np.ndarray]]:
+    """
+    A float32 column as byte planes in two arrays: the high byte (sign, exponent, the top mantissa
+    bit), which deflates to a fraction, and the three low bytes, which do not and are stored as they
+    are (``_STORED_SUFFIX``): deflating them would cost most of the save's deflate time for 2%.
+    """
+    planes = _to_planes(array)
+    yield f"{name}_high_bytes", planes[-1:]
+    yield f"{name}{_STORED_SUFFIX}", planes[:-1]
+
+
+def _float_column(arrays: dict[str, np.ndarray], name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """The ``(n, *shape)`` float32 column ``_float_planes`` stored as ``name``."""
+    return _from_planes(np.concatenate([arrays[f"{name}{_STORED_SUFFIX}"], arrays[f"{name}_high_bytes"]]), shape)
+
+
 def _from_planes(planes: np.ndarray, shape: tuple[int, ...], dtype: Any = np.float32) -> np.ndarray:
     """The ``(n, *shape)`` array ``_to_planes`` gave ``planes`` from."""
     planes = np.asarray(planes, dtype=np.uint8)
@@ -555,5 +580,8 @@ def _xor_columns(sim_states: np.ndarray, observations: np.ndarray, columns: np.n
     return bits
 
 
-def _sha256(array: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(array).data).hexdigest()
+def _checksum(array: np.ndarray) -> int:
+    """CRC-32 of the array's bytes: it says whether the embeddings computed at load are the saved ones
+    (a check of float rounding, not of tampering: the SHA-256 of the whole memory is that), 8x faster
+    than a SHA-256 over 128 MB."""
+    return zlib.crc32(np.ascontiguousarray(array).data)
