@@ -130,12 +130,17 @@ def save_format1(model: ANQ, path: pathlib.Path) -> None:
     save_util.write_atomically(path, buffer.getvalue())
 
 
+def raw_member(npz: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
+    data = npz.read(info)
+    return zlib.decompress(data) if info.filename.endswith(".zlib") else data
+
+
 def format2_members(path: pathlib.Path, size: int, n: int = 8) -> list[str]:
     """Table rows: the ``n`` largest arrays of the memory in a format-2 file (deflated, and as arrays), and SB3's part."""
     with zipfile.ZipFile(path) as archive:
         sb3 = sum(info.compress_size for info in archive.infolist() if not info.filename.startswith("anq_"))
         with zipfile.ZipFile(io.BytesIO(archive.read(save_util.MEMORY_MEMBER))) as npz:
-            sizes = {info.filename.removesuffix(".npy.zlib"): (info.file_size, len(zlib.decompress(npz.read(info))))
+            sizes = {info.filename.removesuffix(".zlib").removesuffix(".npy"): (info.file_size, len(raw_member(npz, info)))
                      for info in npz.infolist()}
     ranked = sorted(sizes.items(), key=lambda item: -item[1][0])
     rows = [f"| {size} | {name} | {stored / 1e6:.2f} | {raw / 1e6:.2f} |" for name, (stored, raw) in ranked[:n]]
