@@ -107,3 +107,21 @@ def test_the_report_says_how_actions_are_chosen(elite_model, tmp_path):
     page = (tmp_path / "report.html").read_text()
     assert "repeats the action taken in the most similar state of its 2 best stored episodes" in page
     assert elite_model.elite.n_episodes == 2
+
+
+def test_the_viewers_what_if_forgotten_follows_the_elite(elite_model):
+    """Forgetting an elite row changes an elite choice: the viewer's answer equals ANQ.forget + explain."""
+    import copy
+
+    from sb3_anq.explain.viewer import forget_each
+
+    obs = np.random.default_rng(4).normal(size=(3, 3)).astype(np.float32)
+    explanations = elite_model.explain(obs)
+    answers, _ = forget_each(elite_model.policy, explanations, [0, 1, 2], 1)
+    for step, explanation in enumerate(explanations):
+        key = explanation.chosen.key
+        model = copy.deepcopy(elite_model)
+        model.forget([key])
+        assert answers[step][key]["chosen"] == model.explain(obs[step]).chosen.key != key
+        assert answers[step][key]["action"] == model.explain(obs[step]).action.tolist()
+    assert elite_model.explain(obs[0]).chosen.key == explanations[0].chosen.key  # the model is untouched

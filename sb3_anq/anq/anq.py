@@ -497,10 +497,8 @@ class ANQ(OffPolicyAlgorithm):
 
         :return: the keys dropped
         """
-        dropped = self.replay_buffer.forget(keys)
-        if self.elite is not None:
-            self.elite = self.elite.without(dropped)
-            self.policy.elite = self.elite
+        dropped = self.policy.forget(keys)
+        self.elite = self.policy.elite
         return dropped
 
     # ------------------------------------------------------------------ saving and loading

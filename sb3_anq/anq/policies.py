@@ -520,6 +520,14 @@ class ANQPolicy(BasePolicy):
             actions[~rows_with] = self.random_actions(int((~rows_with).sum()))
         return Choice(actions, chosen, keys, sims)
 
+    def forget(self, keys: Any) -> np.ndarray:
+        """FORGET rows (``ANQ.forget``): dropped from the memory (index rebuilt) and from the elite."""
+        assert self.memory is not None
+        dropped = self.memory.forget(keys)
+        if self.elite is not None:
+            self.elite = self.elite.without(dropped)
+        return dropped
+
     def random_actions(self, n: int) -> np.ndarray:
         """``n`` uniformly random actions, scaled to [-1, 1] (from the action space's own RNG)."""
         return self.scale_action(np.array([self.action_space.sample() for _ in range(n)]))

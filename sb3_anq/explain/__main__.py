@@ -142,7 +142,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--forget-rows", type=int, default=1,
                         help="interactive: rows per step whose forgetting is precomputed (the chosen one first; 0: none)")
     parser.add_argument("--forget-steps", type=int, default=None,
-                        help="interactive: precompute it at this many evenly spaced steps (default: every step)")
+                        help="interactive: precompute it at this many evenly spaced steps (default: every step, "
+                             "or as many evenly spaced steps as fit in about a minute of forget calls)")
     parser.add_argument("--no-render", action="store_true", help="show observation vectors instead of frames")
     parser.add_argument("--device", default="cpu")
     return parser.parse_args(argv)

@@ -89,7 +89,9 @@ def write_viewer(
         of it (and for rows rendered anyway); the others are shown as observation plots
     :param forget_rows: rows per step whose forgetting is precomputed (the chosen row first, then
         the most similar others); 0 for none
-    :param forget_steps: precompute them at this many evenly spaced steps (None: every step)
+    :param forget_steps: precompute them at this many evenly spaced steps (None: every step if that
+        fits in about ``FORGET_BUDGET_S``, else as many evenly spaced steps as do, from the time of
+        one forget measured first: each costs an index rebuild, 40 s at 500k rows)
     :param jpeg_quality: of the frames (JPEG)
     :param shadows: render MuJoCo's shadows and reflections (4x the render time: off by default)
     """
@@ -103,6 +105,8 @@ def write_viewer(
 
     # 1. What forgetting each covered row would change, on a copy.
     tic = time.perf_counter()
+    if forget_steps is None and forget_rows:
+        forget_steps = _affordable_steps(model.policy, length, forget_rows)
     covered_steps = _evenly_spaced(length, forget_steps)
     forgotten, n_reindexes = forget_each(model.policy, explanations, covered_steps, forget_rows)
     forget_seconds = time.perf_counter() - tic
@@ -192,11 +196,11 @@ def forget_each(
     if not covers:
         return answers, 0
     shadow = copy.deepcopy(policy)  # the Sim-Encoder and the choice, and (policy.memory) a copy of the memory
-    pristine = shadow.memory
+    pristine, pristine_elite = shadow.memory, shadow.elite
     for key in sorted(covers):
         # a fresh copy per row: a few percent of the forget's own cost, which rebuilds the index
-        shadow.memory = copy.deepcopy(pristine)
-        shadow.memory.forget([key])
+        shadow.memory, shadow.elite = copy.deepcopy(pristine), pristine_elite
+        shadow.forget([key])  # the code of ANQ.forget
         for step in covers[key]:
             without = explain(shadow, explanations[step].observation)
             chosen = without.chosen
@@ -209,6 +213,19 @@ def forget_each(
                 "evidence": [row.key for row in without.evidence],
             }
     return answers, len(covers)
+
+
+#: The default "what if forgotten" coverage fits in about this many seconds of forget calls.
+FORGET_BUDGET_S = 60.0
+
+
+def _affordable_steps(policy: ANQPolicy, length: int, rows_per_step: int) -> int:
+    """How many steps' rows fit in ``FORGET_BUDGET_S``, from the time of one forget on a copy."""
+    tic = time.perf_counter()
+    memory = copy.deepcopy(policy.memory)
+    memory.forget(memory.live_keys()[:1])
+    per_forget = time.perf_counter() - tic
+    return max(1, min(length, int(FORGET_BUDGET_S / (per_forget * rows_per_step))))
 
 
 def _evenly_spaced(length: int, count: int | None) -> list[int]:
