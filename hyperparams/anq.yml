@@ -47,8 +47,8 @@ Tuned: &tuned  # not a task: the settings the entries below build on
   env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
 # Hopper: the tuned settings plus the elite (issue 17; docs/research/learning-redesign.md): the policy
 # acts from a locally weighted regression over the 16 nearest rows of the 10 best stored episodes.
-# Hopper-v4 at 300k: 972 +- 44 [928, 1015] (seeds 0, 1; 10 eval episodes, benchmarks.compare) against
-# 287 +- 21 without the elite and 509 +- 56 with the nearest elite row's action (elite_neighbors 1).
+# Hopper-v4 at 300k: 974 +- 36 [928, 1015] (seeds 0, 1, 2; 10 eval episodes, benchmarks.compare) against
+# 287 +- 21 without the elite and 509 +- 56 with the nearest elite row's action (seeds 0, 1).
 # It stands (about 1 reward per step for 1000 steps); it does not hop forward yet.
 Hopper-v4: &tuned-elite
   <<: *tuned
@@ -59,8 +59,13 @@ HalfCheetah-v4: &tuned-norm
   <<: *tuned
   normalize_observations: True
 HalfCheetah-v5: *tuned-norm
-Walker2d-v4: *tuned-norm
-Walker2d-v5: *tuned-norm
+# Walker2d: the normalised settings plus the same elite: Walker2d-v4 at 300k 756 (best 976; seed 0)
+# against 325 without it (issue 17's run); PPO 2900 there.
+Walker2d-v4: &tuned-norm-elite
+  <<: *tuned-norm
+  elite_episodes: 10
+  elite_neighbors: 16
+Walker2d-v5: *tuned-norm-elite
 Ant-v4: *tuned-norm
 Ant-v5: *tuned-norm
 Swimmer-v4: *tuned-norm
