@@ -60,7 +60,7 @@ HalfCheetah-v4: &tuned-norm
   normalize_observations: True
 HalfCheetah-v5: *tuned-norm
 # Walker2d: the normalised settings plus the same elite: Walker2d-v4 at 300k 756 (best 976; seed 0)
-# against 325 without it (issue 17's run); PPO 2900 there.
+# against 325 without it (issue 17's run); PPO 2958 in the same harness and seed.
 Walker2d-v4: &tuned-norm-elite
   <<: *tuned-norm
   elite_episodes: 10
