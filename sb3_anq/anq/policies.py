@@ -288,9 +288,16 @@ class EliteEpisodes:
         """How many episodes the elite rows come from."""
         return len(np.unique(self.episode_ids))
 
-    def nearest(self, observations: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The ``k`` nearest elite rows of each observation: ``(keys (n, k), distances (n, k))``, nearest first."""
-        z = ((np.asarray(observations, dtype=np.float64).reshape(len(observations), -1) - self.mean) / self.std).astype(np.float32)
+    def standardize(self, observations: np.ndarray) -> np.ndarray:
+        """Observations in the elite's coordinates (float64): minus the phase's mean, over its std."""
+        return (np.asarray(observations, dtype=np.float64).reshape(len(observations), -1) - self.mean) / self.std
+
+    def nearest(self, observations: np.ndarray, k: int, standardized: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """
+        The ``k`` nearest elite rows of each observation: ``(positions in the elite (n, k), distances
+        (n, k))``, nearest first. ``standardized``: ``standardize(observations)``, when the caller has it.
+        """
+        z = (self.standardize(observations) if standardized is None else standardized).astype(np.float32)
         sq = np.maximum(np.einsum("ij,ij->i", z, z)[:, None] - 2 * z @ self._points.T + self._sq_norms, 0.0)
         k = min(int(k), len(self.keys))
         near = np.argpartition(sq, k - 1, axis=1)[:, :k] if k < len(self.keys) else np.tile(np.arange(k), (len(z), 1))
@@ -304,8 +311,8 @@ class EliteEpisodes:
         the distance and a ridge penalty on ``K``, and act with ``b``. ``b`` is linear in the stored
         actions, ``b = sum_j w_j a_j``: this returns ``(near (n, k), distances (n, k), w (n, k))``.
         """
-        near, distances = self.nearest(observations, k)
-        z = ((np.asarray(observations, dtype=np.float64).reshape(len(observations), -1) - self.mean) / self.std)
+        z = self.standardize(observations)
+        near, distances = self.nearest(observations, k, standardized=z)
         diffs = self._points[near].astype(np.float64) - z[:, None, :]  # (n, k, d)
         scale = np.maximum(distances[:, -1:], 1e-9) * 1.0001
         kernel = (1 - np.minimum(distances / scale, 1.0) ** 3) ** 3  # tricube
