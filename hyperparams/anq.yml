@@ -12,7 +12,8 @@
 #   noise_std_final 0.0: the exploration noise (0.1) decays linearly to 0 over n_timesteps.
 # Measured at 300k steps on Hopper-v4 and HalfCheetah-v4, and at 1M on HalfCheetah-v4 (2241 +- 39
 # without the normalisation below, 3 seeds; Hopper-v4 300 +- 16 at 950k, 3 seeds: README, Results);
-# the other tasks take the same settings untested. Budget: the zoo's usual 1M steps (the paper ran 10M).
+# Walker2d-v4 and Ant-v4 at 300k (one or two seeds, figures at their entries); Swimmer,
+# InvertedDoublePendulum, Reacher and Humanoid take the normalised settings untested. Budget: the zoo's usual 1M steps (the paper ran 10M).
 # HalfCheetah and the other MuJoCo tasks below Hopper add `normalize_observations: True` (the
 # Sim-Encoder's inputs standardised by the memory's mean and std at each phase): HalfCheetah-v4
 # at 1M 2388 +- 20 with it against 2241 +- 39 without (3 seeds each; 1454 +- 136 against
@@ -66,8 +67,9 @@ Walker2d-v4: &tuned-norm-elite
   elite_episodes: 10
   elite_neighbors: 16
 Walker2d-v5: *tuned-norm-elite
-Ant-v4: *tuned-norm
-Ant-v5: *tuned-norm
+# Ant: Ant-v4 at 300k 1113 (best 1133) with the elite against 869 (best 901) without (seed 0, one run each).
+Ant-v4: *tuned-norm-elite
+Ant-v5: *tuned-norm-elite
 Swimmer-v4: *tuned-norm
 Swimmer-v5: *tuned-norm
 InvertedDoublePendulum-v4: *tuned-norm
