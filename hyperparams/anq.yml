@@ -60,8 +60,8 @@ HalfCheetah-v4: &tuned-norm
   <<: *tuned
   normalize_observations: True
 HalfCheetah-v5: *tuned-norm
-# Walker2d: the normalised settings plus the same elite: Walker2d-v4 at 300k 756 (best 976; seed 0)
-# against 325 without it (issue 17's run); PPO 2958 in the same harness and seed.
+# Walker2d: the normalised settings plus the same elite: Walker2d-v4 at 300k 756 (best 976) on seed 0
+# against 325 without it (issue 17's run), 275 (best 320) on seed 1; PPO 2958 on seed 0, same harness.
 Walker2d-v4: &tuned-norm-elite
   <<: *tuned-norm
   elite_episodes: 10
