@@ -61,7 +61,7 @@ HalfCheetah-v4: &tuned-norm
   normalize_observations: True
 HalfCheetah-v5: *tuned-norm
 # Walker2d: the normalised settings plus the same elite: Walker2d-v4 at 300k 756 (best 976) on seed 0
-# against 325 without it (issue 17's run), 275 (best 320) on seed 1; PPO 2958 on seed 0, same harness.
+# against 325 without it (issue 17's run), 275 (best 320) against 432 on seed 1; PPO 2958 on seed 0.
 Walker2d-v4: &tuned-norm-elite
   <<: *tuned-norm
   elite_episodes: 10
