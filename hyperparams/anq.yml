@@ -13,7 +13,8 @@
 # Measured at 300k steps on Hopper-v4 and HalfCheetah-v4, and at 1M on HalfCheetah-v4 (2241 +- 39
 # without the normalisation below, 3 seeds; Hopper-v4 300 +- 16 at 950k, 3 seeds: README, Results);
 # Walker2d-v4 and Ant-v4 at 300k (one or two seeds, figures at their entries); Swimmer,
-# InvertedDoublePendulum, Reacher and Humanoid take the normalised settings untested. Budget: the zoo's usual 1M steps (the paper ran 10M).
+# InvertedDoublePendulum, Reacher and Humanoid take the normalised settings untested.
+# Budget: the zoo's usual 1M steps (the paper ran 10M).
 # HalfCheetah and the other MuJoCo tasks below Hopper add `normalize_observations: True` (the
 # Sim-Encoder's inputs standardised by the memory's mean and std at each phase): HalfCheetah-v4
 # at 1M 2388 +- 20 with it against 2241 +- 39 without (3 seeds each; 1454 +- 136 against
