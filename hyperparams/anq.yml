@@ -61,18 +61,18 @@ HalfCheetah-v4: &tuned-norm
   <<: *tuned
   normalize_observations: True
 HalfCheetah-v5: *tuned-norm
-# Walker2d: the normalised settings plus the same elite: Walker2d-v4 at 300k 756 (best 976) on seed 0
-# against 325 without it (issue 17's run), 275 (best 320) against 432 on seed 1; PPO 2958 on seed 0.
+# Walker2d: the normalised settings plus the same elite: Walker2d-v4 at 300k 756 / 275 / 1011 on seeds
+# 0 / 1 / 2 (681 +- 305) against 325 / 432 without it on seeds 0 / 1; PPO 2958 / 540 / 1008 (1502 +- 1047).
 Walker2d-v4: &tuned-norm-elite
   <<: *tuned-norm
   elite_episodes: 10
   elite_neighbors: 16
 Walker2d-v5: *tuned-norm-elite
-# Ant: Ant-v4 at 300k 1113 (best 1133) with the elite against 869 (best 901) without (seed 0, one run each).
+# Ant: Ant-v4 at 300k 1113 / 1063 / 931 with the elite on seeds 0 / 1 / 2 (1036 +- 77); 869 without (seed 0).
 Ant-v4: *tuned-norm-elite
 Ant-v5: *tuned-norm-elite
 # The tasks below were each run once (seed 0, 10 eval episodes, benchmarks.compare; docs/results.md,
-# "Every anq.yml entry measured") with the normalised settings and with the small preset's scale
+# "Every entry of anq.yml") with the normalised settings and with the small preset's scale
 # (train_freq 2000, buffer_size 100000, gradient_steps 50); the better is kept. All are far below PPO/SAC.
 # Swimmer-v4 at 300k: 54.6 with gamma 0.9999 (as the zoo's PPO and TD3 entries) against 43.0 at 0.99
 # (41.4 small scale, 40.6 with the elite); published PPO-1M 282. At 0.9999 the Q iteration stops at
