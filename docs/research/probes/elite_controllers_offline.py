@@ -12,12 +12,12 @@ low, high = env.action_space.low, env.action_space.high
 def act_lwr(obs, k, subset=None):
     e = elite if subset is None else subset
     near, d, w = e.regression_weights(obs[None], k)
-    a = np.clip(w @ e.actions[near[0]], -1, 1)[0] if False else np.clip(np.einsum("nk,nka->na", w, e.actions[near]), -1, 1)[0]
+    a = np.clip(np.einsum("nk,nka->na", w, e.actions[near]), -1, 1)[0]
     return a, near[0], d[0]
 
 def subset_of(mask):
-    from sb3_anq.anq.policies import EliteEpisodes
-    return EliteEpisodes(elite.keys[mask], elite.observations[mask], elite.actions[mask], elite.returns[mask], elite.episode_ids[mask], elite.mean, elite.std)
+    """The elite rows marked in ``mask`` (EliteEpisodes.without drops the others)."""
+    return elite.without(elite.keys[~mask])
 
 def run(controller, seed0=1000):
     rets, lens, dists = [], [], []

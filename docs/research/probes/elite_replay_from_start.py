@@ -6,16 +6,23 @@ elite, mem = model.elite, model.memory
 rows = mem.get(elite.keys, fields=("episode_id", "episode_step", "sim_state", "observation"))
 env = gym.make("Hopper-v4").unwrapped
 nq = env.model.nq
+
+
+def restart(first):
+    """Put the env in the stored MuJoCo state of row ``first``; its observation."""
+    env.reset(seed=0)
+    s = rows["sim_state"][first]
+    env.set_state(s[:nq], s[nq:])
+    return env._get_obs()
+
+
 out = []
 for ep in np.unique(rows["episode_id"]):
     sel = rows["episode_id"] == ep
     first = np.flatnonzero(sel)[np.argmin(rows["episode_step"][sel])]
     if rows["episode_step"][first] != 0:
         continue
-    env.reset(seed=0)
-    s = rows["sim_state"][first]
-    env.set_state(s[:nq], s[nq:])
-    obs = env._get_obs()
+    obs = restart(first)
     assert np.allclose(obs, rows["observation"][first], atol=1e-5), (obs, rows["observation"][first])
     ret = 0.0
     for t in range(1000):
@@ -26,9 +33,9 @@ for ep in np.unique(rows["episode_id"]):
 for e in out:
     print(f"elite episode return {e[0]:7.1f} length {e[1]:4d} | deterministic replay from its start: return {e[2]:7.1f} length {e[3]:4d}")
 
-from sb3_anq.anq.policies import EliteEpisodes
 def sub(mask):
-    return EliteEpisodes(elite.keys[mask], elite.observations[mask], elite.actions[mask], elite.returns[mask], elite.episode_ids[mask], elite.mean, elite.std)
+    """The elite rows marked in ``mask``."""
+    return elite.without(elite.keys[~mask])
 print("controllers restricted to the episode's own rows, from its own start:")
 for ep in np.unique(rows["episode_id"]):
     sel = rows["episode_id"] == ep
@@ -36,7 +43,7 @@ for ep in np.unique(rows["episode_id"]):
     own = sub(elite.episode_ids == ep)
     res = []
     for k in (1, 16):
-        env.reset(seed=0); s = rows["sim_state"][first]; env.set_state(s[:nq], s[nq:]); obs = env._get_obs(); ret = 0.0
+        obs, ret = restart(first), 0.0
         for t in range(1000):
             if k == 1:
                 near, _ = own.nearest(obs[None], 1); a = own.actions[near[0, 0]]
@@ -46,7 +53,7 @@ for ep in np.unique(rows["episode_id"]):
             if term: break
         res.append((ret, t + 1))
     # open loop: the stored actions in order
-    env.reset(seed=0); s = rows["sim_state"][first]; env.set_state(s[:nq], s[nq:]); ret = 0.0
+    restart(first); ret = 0.0
     order = np.flatnonzero(sel)[np.argsort(rows["episode_step"][sel])]
     for t, i in enumerate(order):
         _, r, term, _, _ = env.step(elite.actions[i]); ret += r

@@ -1,7 +1,6 @@
 """From random resets: track the elite episode whose start is nearest (its nearest row), against the policy's own choice."""
 import sys, numpy as np, gymnasium as gym
 from sb3_anq import ANQ
-from sb3_anq.anq.policies import EliteEpisodes
 model = ANQ.load(sys.argv[1], device="cpu"); n = int(sys.argv[2]) if len(sys.argv) > 2 else 20
 elite, mem = model.elite, model.memory
 rows = mem.get(elite.keys, fields=("episode_id", "episode_step", "observation"))
@@ -11,7 +10,7 @@ eps = np.unique(rows["episode_id"])
 subs, starts, steps = {}, [], {}
 for ep in eps:
     m = elite.episode_ids == ep
-    subs[ep] = EliteEpisodes(elite.keys[m], elite.observations[m], elite.actions[m], elite.returns[m], elite.episode_ids[m], elite.mean, elite.std)
+    subs[ep] = elite.without(elite.keys[~m])
     steps[ep] = rows["episode_step"][m]
     first = np.flatnonzero(m)[np.argmin(rows["episode_step"][m])]
     starts.append(elite.standardize(rows["observation"][first][None])[0])
