@@ -50,7 +50,8 @@ Tuned: &tuned  # not a task: the settings the entries below build on
 # Hopper: the tuned settings plus the elite (issue 17; docs/research/learning-redesign.md): the policy
 # acts from a locally weighted regression over the 16 nearest rows of the 10 best stored episodes.
 # Hopper-v4 at 300k: 974 +- 36 [928, 1015] (seeds 0, 1, 2; 10 eval episodes, benchmarks.compare) against
-# 287 +- 21 without the elite and 509 +- 56 with the nearest elite row's action (seeds 0, 1).
+# 287 +- 21 without the elite and 509 +- 56 with the nearest elite row's action (seeds 0, 1); on a second
+# machine over 17 seeds 724 +- 261 [245, 1019] (docs/results.md, issue 17 session 15).
 # It stands (about 1 reward per step for 1000 steps); it does not hop forward yet.
 Hopper-v4: &tuned-elite
   <<: *tuned
