@@ -2,7 +2,9 @@
 whole elite, against the same regression over the rows of ONE elite episode (the nearest row's; kept
 while its nearest row is within `hyst` times the distance of the elite's nearest row), optionally only
 over that episode's steps within 20 of the last matched step. Same final model, same initial states
-(reset seeds 1000, 1001, ...).
+(reset seeds 1000, 1001, ...). `lwr` repeats `EliteEpisodes.regression_weights` (tricube weights, ridge 1)
+in float64 over any subset of the elite rows, which the library's method does not take; its "entry"
+row is that reimplementation (rounding alone moves a chaotic 1000-step rollout: docs/research, session 15).
 
     python docs/research/probes/elite_one_episode_offline.py MODEL.zip Hopper-v4 20
 """
