@@ -104,10 +104,18 @@ def test_a_file_of_format_1_loads_and_acts_the_same(tmp_path):
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message=".*differ")  # the embeddings and the graph, computed again: the same
         again = ANQ.load(tmp_path / "format2.zip")
+    # Format 1 stored the embeddings; format 2 leaves them to the Sim-Encoder where it gives them again bit
+    # for bit, which depends on the CPU's float kernels (the file was written on an AVX-512 machine).
+    rows = loaded.memory.live_keys() % loaded.memory.capacity
+    rows = rows[loaded.memory.has_embedding[rows]]
+    embedded = loaded.policy.embed(loaded.memory.observations[rows])
+    faiss.normalize_L2(embedded)
+    reproduced = np.array_equal(embedded.view(np.uint32), loaded.memory.embeddings[rows].view(np.uint32))
     with zipfile.ZipFile(tmp_path / "format2.zip") as archive:
         assert json.loads(archive.read(STATE_MEMBER))["format_version"] == 2
         memory = read_memory_arrays(archive.read(MEMORY_MEMBER))
-        assert "embeddings_crc32" in memory and "faiss_index" not in memory and memory["index_vectors_high_bytes"].shape[2] == 100
+        assert ("embeddings_crc32" in memory) == reproduced and ("embeddings_high_bytes" in memory) == (not reproduced)
+        assert "faiss_index" not in memory and memory["index_vectors_high_bytes"].shape[2] == 100
     assert (tmp_path / "format2.zip").stat().st_size < (DATA / "anq-format1.zip").stat().st_size / 2
     assert_same_model(loaded, again)
     more = np.random.default_rng(1).normal(size=(3_000, 11)).astype(np.float32)
