@@ -27,7 +27,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_anq import ANQ
-from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, read_memory_arrays
+from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, _reproduces, read_memory_arrays
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 DATA = pathlib.Path(__file__).parent / "data"
@@ -108,9 +108,7 @@ def test_a_file_of_format_1_loads_and_acts_the_same(tmp_path):
     # for bit, which depends on the CPU's float kernels (the file was written on an AVX-512 machine).
     rows = loaded.memory.live_keys() % loaded.memory.capacity
     rows = rows[loaded.memory.has_embedding[rows]]
-    embedded = loaded.policy.embed(loaded.memory.observations[rows])
-    faiss.normalize_L2(embedded)
-    reproduced = np.array_equal(embedded.view(np.uint32), loaded.memory.embeddings[rows].view(np.uint32))
+    reproduced = _reproduces(loaded.policy.embed, loaded.memory.observations[rows], loaded.memory.embeddings[rows])
     with zipfile.ZipFile(tmp_path / "format2.zip") as archive:
         assert json.loads(archive.read(STATE_MEMBER))["format_version"] == 2
         memory = read_memory_arrays(archive.read(MEMORY_MEMBER))
