@@ -125,3 +125,22 @@ def test_the_viewers_what_if_forgotten_follows_the_elite(elite_model):
         assert answers[step][key]["chosen"] == model.explain(obs[step]).chosen.key != key
         assert answers[step][key]["action"] == model.explain(obs[step]).action.tolist()
     assert elite_model.explain(obs[0]).chosen.key == explanations[0].chosen.key  # the model is untouched
+
+
+def test_the_regression_weights_are_the_weighted_ridge_solution(elite_model):
+    """``regression_weights`` against the textbook formula, one observation at a time."""
+    elite, k = elite_model.elite, 6
+    obs = np.random.default_rng(4).normal(size=(12, 3)).astype(np.float32)
+    near, distances, weights = elite.regression_weights(obs, k)
+    points = (elite.observations.astype(np.float64) - elite.mean) / elite.std
+    for i, z in enumerate(elite.standardize(obs)):
+        d = np.linalg.norm(points - z, axis=1)
+        order = np.argsort(d, kind="stable")[:k]
+        assert np.array_equal(near[i], order) and np.allclose(distances[i], d[order], atol=1e-5)
+        # the fit itself, on the rows and distances found (float32 points, as the policy keeps them)
+        x = np.hstack([np.ones((k, 1)), elite._points[near[i]].astype(np.float64) - z])
+        w = np.diag((1 - np.minimum(distances[i] / (max(distances[i][-1], 1e-9) * 1.0001), 1.0) ** 3) ** 3)
+        penalty = np.eye(x.shape[1]) * 1.0
+        penalty[0, 0] = 0.0
+        expected = np.linalg.solve(x.T @ w @ x + penalty, x.T @ w)[0]
+        assert np.allclose(weights[i], expected, rtol=1e-9, atol=1e-12)

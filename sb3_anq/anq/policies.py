@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from typing import Any, NamedTuple
@@ -298,11 +299,16 @@ class EliteEpisodes:
         (n, k))``, nearest first. ``standardized``: ``standardize(observations)``, when the caller has it.
         """
         z = (self.standardize(observations) if standardized is None else standardized).astype(np.float32)
-        sq = np.maximum(np.einsum("ij,ij->i", z, z)[:, None] - 2 * z @ self._points.T + self._sq_norms, 0.0)
+        # |z|^2 - 2 z.p + |p|^2, clipped at 0, in place: one (n, m) array instead of four (every env step).
+        sq = (2 * z) @ self._points.T
+        np.subtract(np.einsum("ij,ij->i", z, z)[:, None], sq, out=sq)
+        sq += self._sq_norms
+        np.maximum(sq, 0.0, out=sq)
         k = min(int(k), len(self.keys))
         near = np.argpartition(sq, k - 1, axis=1)[:, :k] if k < len(self.keys) else np.tile(np.arange(k), (len(z), 1))
-        near = np.take_along_axis(near, np.argsort(np.take_along_axis(sq, near, 1), axis=1, kind="stable"), 1)
-        return near, np.sqrt(np.take_along_axis(sq, near, 1))
+        rows = np.arange(len(z))[:, None]
+        near = near[rows, np.argsort(sq[rows, near], axis=1, kind="stable")]
+        return near, np.sqrt(sq[rows, near])
 
     def regression_weights(self, observations: np.ndarray, k: int, ridge: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
@@ -313,16 +319,25 @@ class EliteEpisodes:
         """
         z = self.standardize(observations)
         near, distances = self.nearest(observations, k, standardized=z)
-        diffs = self._points[near].astype(np.float64) - z[:, None, :]  # (n, k, d)
+        design = np.empty(near.shape + (z.shape[1] + 1,))  # (n, k, d + 1): 1, z_j - z
+        design[:, :, 0] = 1.0
+        np.subtract(self._points[near], z[:, None, :], out=design[:, :, 1:])
         scale = np.maximum(distances[:, -1:], 1e-9) * 1.0001
         kernel = (1 - np.minimum(distances / scale, 1.0) ** 3) ** 3  # tricube
-        design = np.concatenate([np.ones(diffs.shape[:2] + (1,)), diffs], axis=2)  # (n, k, d + 1)
         weighted = design * kernel[:, :, None]
         gram = np.einsum("nki,nkj->nij", weighted, design)
-        penalty = np.eye(design.shape[2]) * ridge
-        penalty[0, 0] = 0.0  # the intercept is not shrunk: the weights sum to 1
-        rows = np.linalg.solve(gram + penalty, np.transpose(weighted, (0, 2, 1)))  # (n, d + 1, k)
+        gram += self._ridge_penalty(design.shape[2], ridge)
+        rows = np.linalg.solve(gram, np.transpose(weighted, (0, 2, 1)))  # (n, d + 1, k)
         return near, distances, rows[:, 0, :]
+
+    @staticmethod
+    @functools.cache
+    def _ridge_penalty(size: int, ridge: float) -> np.ndarray:
+        """``ridge`` on the gains' diagonal; the intercept is not shrunk: the weights sum to 1."""
+        penalty = np.eye(size) * ridge
+        penalty[0, 0] = 0.0
+        penalty.setflags(write=False)
+        return penalty
 
     def without(self, keys: np.ndarray) -> EliteEpisodes | None:
         """The elite less the rows ``keys`` (``model.forget``); None when nothing is left."""
@@ -489,8 +504,11 @@ class ANQPolicy(BasePolicy):
         weights = None
         if self.elite_neighbors > 1:
             near, distances, weights = self.elite.regression_weights(observations, self.elite_neighbors)
-            actions = np.clip(np.einsum("nk,nka->na", weights, self.elite.actions[near]), -1.0, 1.0).astype(np.float32)
-            chosen = self.elite.keys[np.take_along_axis(near, weights.argmax(axis=1)[:, None], 1)[:, 0]]
+            actions = np.einsum("nk,nka->na", weights, self.elite.actions[near])
+            np.minimum(actions, 1.0, out=actions)  # np.clip, in fewer microseconds
+            np.maximum(actions, -1.0, out=actions)
+            actions = actions.astype(np.float32)
+            chosen = self.elite.keys[near[np.arange(len(near)), weights.argmax(axis=1)]]
             weights = weights.astype(np.float32)
         else:
             near, distances = self.elite.nearest(observations, self.n_neighbors)
