@@ -1,6 +1,11 @@
 """The elite choice of a git revision (old) against the working tree (new) on one saved model: bit-identity and
 microseconds per call. `python docs/research/probes/elite_choice_speed.py MODEL.zip REV` (run from the repository root)."""
-import sys, time, types, importlib.util, numpy as np, subprocess
+import subprocess
+import sys
+import time
+import types
+
+import numpy as np
 src_old = subprocess.run(["git", "show", f"{sys.argv[2]}:sb3_anq/anq/policies.py"], capture_output=True, text=True).stdout
 from sb3_anq import ANQ
 import sb3_anq.anq.policies as NEW
