@@ -504,10 +504,7 @@ class ANQPolicy(BasePolicy):
         weights = None
         if self.elite_neighbors > 1:
             near, distances, weights = self.elite.regression_weights(observations, self.elite_neighbors)
-            actions = np.einsum("nk,nka->na", weights, self.elite.actions[near])
-            np.minimum(actions, 1.0, out=actions)  # np.clip, in fewer microseconds
-            np.maximum(actions, -1.0, out=actions)
-            actions = actions.astype(np.float32)
+            actions = _clip_to_unit(np.einsum("nk,nka->na", weights, self.elite.actions[near])).astype(np.float32)
             chosen = self.elite.keys[near[np.arange(len(near)), weights.argmax(axis=1)]]
             weights = weights.astype(np.float32)
         else:
@@ -571,10 +568,7 @@ class ANQPolicy(BasePolicy):
         if not (np.ndim(noise) == 2 and len(noise) == len(actions)) and not (np.ndim(noise) == 1 and len(actions) == 1):
             # a batch that is not one row per env: one draw (of the first env's noise) per row
             noise = np.stack([np.reshape(action_noise(), (-1, actions.shape[1]))[0] for _ in range(len(actions))])
-        actions = actions + noise
-        np.minimum(actions, 1.0, out=actions)  # np.clip, in fewer microseconds
-        np.maximum(actions, -1.0, out=actions)
-        return actions
+        return _clip_to_unit(actions + noise)
 
     def predict(
         self,
@@ -625,6 +619,13 @@ class ANQPolicy(BasePolicy):
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
         actions = self.scaled_action(observation.cpu().numpy(), None if deterministic else self.action_noise)
         return th.as_tensor(actions, device=self.device)
+
+
+def _clip_to_unit(actions: np.ndarray) -> np.ndarray:
+    """``np.clip(actions, -1, 1)`` in place, in fewer microseconds (every env step); returns ``actions``."""
+    np.minimum(actions, 1.0, out=actions)
+    np.maximum(actions, -1.0, out=actions)
+    return actions
 
 
 def _one_hot_weights(choice: Choice) -> np.ndarray:
