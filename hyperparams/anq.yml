@@ -53,8 +53,14 @@ Tuned: &tuned  # not a task: the settings the entries below build on
 # 287 +- 21 without the elite and 509 +- 56 with the nearest elite row's action (seeds 0, 1); on a second
 # machine over 17 seeds 724 +- 261 [245, 1019] (docs/results.md, issue 17 session 15).
 # It stands (about 1 reward per step for 1000 steps); it does not hop forward yet.
+# buffer_size 250000 (the tuned 500000 elsewhere): a phase costs in proportion to the rows it embeds,
+# indexes and searches. Hopper-v4 at 1M: 1016 / 886 with 2335 / 2251 s of training (seeds 0, 1) against
+# 1016 / 997 with 3695 / 3536 s with 500000, same machine; at 300k paired with 500000 on seeds 0-2,
+# 1015 / 808 / 827 against 1015 / 969 / 786 (docs/results.md, issue 17 session 18). To 250k steps the runs
+# are the same. 300000 rows: 2838 / 2716 s; 200000: 1946 / 1930 s but -155 at 300k.
 Hopper-v4: &tuned-elite
   <<: *tuned
+  buffer_size: 250000
   elite_episodes: 10
   elite_neighbors: 16
 Hopper-v5: *tuned-elite
