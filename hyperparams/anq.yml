@@ -51,7 +51,8 @@ Tuned: &tuned  # not a task: the settings the entries below build on
 # acts from a locally weighted regression over the 16 nearest rows of the 10 best stored episodes.
 # Hopper-v4 at 300k: 974 +- 36 [928, 1015] (seeds 0, 1, 2; 10 eval episodes, benchmarks.compare) against
 # 287 +- 21 without the elite and 509 +- 56 with the nearest elite row's action (seeds 0, 1); on a second
-# machine over 17 seeds 724 +- 261 [245, 1019] (docs/results.md, issue 17 session 15).
+# machine over 17 seeds 724 +- 261 [245, 1019] (docs/results.md, issue 17 session 15); this entry (250k rows)
+# over seeds 0-9 on a third machine 756 +- 166 [362, 1015] (docs/results.md, issue 17 session 19).
 # It stands (about 1 reward per step for 1000 steps); it does not hop forward yet.
 # buffer_size 250000 (the tuned 500000 elsewhere): a phase costs in proportion to the rows it embeds,
 # indexes and searches. Hopper-v4 at 1M: 1016 / 886 with 2335 / 2251 s of training (seeds 0, 1) against
