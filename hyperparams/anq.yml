@@ -55,7 +55,7 @@ Tuned: &tuned  # not a task: the settings the entries below build on
 # over seeds 0-9 on a third machine 756 +- 166 [362, 1015] (docs/results.md, issue 17 session 19).
 # It stands (about 1 reward per step for 1000 steps); it does not hop forward yet.
 # buffer_size 250000 (the tuned 500000 elsewhere): a phase costs in proportion to the rows it embeds,
-# indexes and searches. Hopper-v4 at 1M: 1016 / 886 with 2335 / 2251 s of training (seeds 0, 1) against
+# indexes and searches. Hopper-v4 at 1M: 1016 / 886 with 2335 / 2251 s of training (seeds 0, 1; seed 2 771 in 2548 s) against
 # 1016 / 997 with 3695 / 3536 s with 500000, same machine; at 300k paired with 500000 on seeds 0-2,
 # 1015 / 808 / 827 against 1015 / 969 / 786 (docs/results.md, issue 17 session 18). To 250k steps the runs
 # are the same. 300000 rows: 2838 / 2716 s; 200000: 1946 / 1930 s but -155 at 300k.
