@@ -2,11 +2,10 @@
 Refactoring changes no result: fixed small training runs give bit-identical deterministic actions,
 chosen rows, q values and embeddings to those recorded in ``tests/data/identity.npz``.
 
-The structural redesign of 0.2 passed it against data recorded on the code before it. ANQ's own
-random generators (issue 18) then changed the random draws on purpose, and the data was recorded
-again (``python -m tests.test_identity``) on that commit. A change meant to change results records
-it again and says so in its commit. Float kernels differ between CPU models (AVX2 against AVX-512
-paths in numpy, torch and FAISS), so the comparison runs only on the CPU model that recorded the
+Every change meant to change results records it again (``python -m tests.test_identity``) and says
+so in its commit; the file now was recorded at commit 701812f, before the acting-rule seam, so the
+redesign is checked against the code before it. Float kernels differ between CPU models (AVX2 against
+AVX-512 paths in numpy, torch and FAISS), so the comparison runs only on the CPU model that recorded the
 file; elsewhere it is skipped and says why.
 """
 
@@ -22,12 +21,17 @@ from sb3_anq import ANQ
 
 DATA = pathlib.Path(__file__).parent / "data" / "identity.npz"
 
-#: Two runs, each with several learning phases: the paper's defaults (scaled down) on Pendulum-v1,
-#: and the tuned Hopper entry's levers (trajectory bound, noise decay, normalised inputs) on Hopper-v4.
+#: Four runs, each with several learning phases: the paper's defaults (scaled down) on Pendulum-v1,
+#: the tuned Hopper entry's levers (trajectory bound, noise decay, normalised inputs) on Hopper-v4,
+#: and each of the two with the elite acting rule (the nearest elite row; the regression over 16).
+_HOPPER = dict(buffer_size=2_500, train_freq=1_000, gradient_steps=10, batch_size=64,
+               q_lower_bound="trajectory", noise_std_final=0.0, normalize_observations=True)
 RUNS = {
     "pendulum": ("Pendulum-v1", 3_000, dict(buffer_size=5_000, train_freq=1_000, gradient_steps=10, batch_size=64)),
-    "hopper": ("Hopper-v4", 3_000, dict(buffer_size=2_500, train_freq=1_000, gradient_steps=10, batch_size=64,
-                                        q_lower_bound="trajectory", noise_std_final=0.0, normalize_observations=True)),
+    "hopper": ("Hopper-v4", 3_000, _HOPPER),
+    "pendulum-elite": ("Pendulum-v1", 3_000, dict(buffer_size=5_000, train_freq=1_000, gradient_steps=10, batch_size=64,
+                                                  elite_episodes=3)),
+    "hopper-elite": ("Hopper-v4", 4_000, dict(_HOPPER, elite_episodes=5, elite_neighbors=16)),
 }
 
 
@@ -56,7 +60,9 @@ def run(name: str) -> dict[str, np.ndarray]:
     queries = np.concatenate([rows["observation"][::7], rows["next_observation"][::11]])
     actions, _ = model.predict(queries, deterministic=True)
     chosen = model.policy.choose(queries).chosen
-    return {"keys": keys, "q": rows["q"], "embeddings": rows["embedding"], "actions": actions, "chosen": chosen}
+    explored, _ = model.predict(queries[:50], deterministic=False)  # the exploring policy: noise (and the elite's draw)
+    return {"keys": keys, "q": rows["q"], "embeddings": rows["embedding"], "actions": actions, "chosen": chosen,
+            "explored": explored}
 
 
 @pytest.mark.skipif(not DATA.exists(), reason="no recorded identity data")
