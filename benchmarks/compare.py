@@ -32,7 +32,10 @@ wall-clock that ANQ took on the same env and seed (SAC jobs then wait for those 
 
 Writes per env, under ``--out``: ``<env>/evaluations.csv`` (every evaluation: algo, seed, timestep,
 training seconds, mean and std return), ``<env>/summary.md`` (the table) and
-``<env>/curves_steps.png`` / ``<env>/curves_wallclock.png`` (mean over seeds, shaded +- std).
+``<env>/curves_steps.png`` / ``<env>/curves_wallclock.png`` (mean over seeds, shaded +- std), and per
+finished job ``<env>/done_<label>_seed<S>.json`` (its record, with the commit) and
+``<env>/config_<label>_seed<S>.yml`` (the zoo's ``config.yml`` of the run: its effective
+hyperparameters), which ``benchmarks.table`` reads.
 ``--report-only`` rebuilds those from the runs without training. ``--variant anq-tf5k=anq`` with
 ``--hyperparams anq-tf5k:train_freq:5000`` runs a second configuration of one zoo algo under its
 own label (an ablation column).
@@ -637,6 +640,28 @@ def plot_curves(env: str, algos: list[str], rows: list[dict], out_dir: Path, n_e
         plt.close(fig)
 
 
+def zoo_config(job: Job) -> Path | None:
+    """The ``config.yml`` the zoo saved for a job (its effective hyperparameters), the last run if several."""
+    found = list((job.run_dir / "logs" / (job.zoo_algo or job.algo)).glob(f"{job.env}_*/{job.env}/config.yml"))
+    return max(found, key=lambda p: int(p.parts[-3].rpartition("_")[2] or 0)) if found else None
+
+
+def record_jobs(env: str, jobs: list[Job], out_dir: Path) -> None:
+    """Copy each finished job's ``done.json`` (settings, machine, commit) and zoo ``config.yml`` beside the table.
+
+    They make the results folder traceable on its own: ``done_<label>_seed<S>.json`` names the commit
+    (``machine.sb3_anq_commit``), ``config_<label>_seed<S>.yml`` holds the hyperparameters the zoo used
+    (the entry with ``-params`` applied). ``benchmarks.table`` reads these files.
+    """
+    for job in jobs:
+        if job.env != env or job.status != "done" or not job.done_file.exists():
+            continue
+        shutil.copyfile(job.done_file, out_dir / f"done_{job.algo}_seed{job.seed}.json")
+        config = zoo_config(job)
+        if config is not None:
+            shutil.copyfile(config, out_dir / f"config_{job.algo}_seed{job.seed}.yml")
+
+
 def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
     for job in jobs:
         if job.status == "pending" and job.done_file.exists():
@@ -669,8 +694,10 @@ def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
         extra = "\n\nFailed or skipped jobs:\n" + "\n".join(failures) if failures else ""
         machines_text = "\n\n" + machines_section(env, jobs, labels, machines)
         (out_dir / "summary.md").write_text(header + "\n" + table + extra + machines_text + "\n")
+        record_jobs(env, jobs, out_dir)
         plot_curves(env, args.algos, env_rows, out_dir, args.eval_episodes)
-        print(f"\n{header}\n{table}{extra}{machines_text}\n(wrote {out_dir}/evaluations.csv, summary.md, curves_*.png)")
+        print(f"\n{header}\n{table}{extra}{machines_text}\n(wrote {out_dir}/evaluations.csv, summary.md, curves_*.png, "
+              f"done_*.json, config_*.yml)")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

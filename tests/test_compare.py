@@ -121,6 +121,9 @@ def test_report_from_runs(tmp_path):
     assert "| 600 (1 of 2 seeds) |" in anq_line  # seed 1 reached -800 at 600 steps, seed 0 never
     assert "| -850 ± 50 [-900, -800] |" in anq_line
     assert (out / "curves_steps.png").stat().st_size > 1000
+    assert sorted(p.name for p in out.glob("done_*.json")) == ["done_anq_seed0.json", "done_anq_seed1.json",
+                                                             "done_sac_seed0.json", "done_sac_seed1.json"]
+    assert json.loads((out / "done_anq_seed1.json").read_text()) == json.loads(jobs[2].done_file.read_text())
     assert (out / "curves_wallclock.png").stat().st_size > 1000
 
 
@@ -231,6 +234,14 @@ def test_sweep_through_the_zoo_with_a_failure_and_equal_wall_clock(tmp_path):
     table = (tmp_path / "out" / "Pendulum-v1" / "summary.md").read_text()
     assert "ppo Pendulum-v1 seed 0: failed" in table
     assert "- **M1** (anq seed 0; sac seed 0): " in table
+    # The results folder is traceable on its own: each job's record (with the commit) and the zoo's config.yml.
+    out = tmp_path / "out" / "Pendulum-v1"
+    assert "sb3_anq_commit" in json.loads((out / "done_anq_seed0.json").read_text())["machine"]
+    from benchmarks.provenance import load_config
+
+    config = load_config(out / "config_anq_seed0.yml")
+    assert config["train_freq"] == 300 and config["gradient_steps"] == 2  # the entry with -params applied
+    assert (out / "config_sac_seed0.yml").exists() and not (out / "done_ppo_seed0.json").exists()
     # Running it again resumes: nothing left to do but the failed job.
     again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert "2 of 3 jobs already done" in again.stdout

@@ -1,0 +1,287 @@
+"""The published results tables, rebuilt from the run folders in ``results/``.
+
+    python -m benchmarks.table            # rewrite the tables in README.md and docs/results.md
+    python -m benchmarks.table --check    # exit 1 (and show the difference) where a published table differs
+    python -m benchmarks.table --print    # print every table
+
+Each table sits between marker comments, ``<!-- table:NAME -->`` and ``<!-- /table:NAME -->``:
+``readme`` in README.md (one row per task and budget), one per task in docs/results.md (``hopper``,
+``walker2d``, ``halfcheetah``, ``ant``, ``other``). Every figure is computed here from a run folder written by
+``benchmarks.compare`` (``results/<run>/<env>/``): per job ``done_<algo>_seed<S>.json`` (settings,
+timing, the machine and ``sb3_anq_commit``), ``config_<algo>_seed<S>.yml`` (the effective
+hyperparameters: the zoo's ``config.yml`` of the run, or ``benchmarks.provenance``'s resolution of it)
+and ``evaluations.csv`` (every evaluation). A seed's return is its last evaluation (10 deterministic
+episodes) at or before the budget; a cell is the mean ± std over seeds (population std, as in
+``benchmarks.compare``). A figure whose folder is not in the tree yet is shown as "rerun in
+progress", never as a number from elsewhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import difflib
+import json
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.provenance import config_path, done_files, load_config
+from benchmarks.published import published
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One published figure: a configuration of one algorithm on one task at one budget, over seeds."""
+
+    table: str  # the task table of docs/results.md it belongs to
+    folder: str  # results/<run>/<env>, relative to the repository root
+    steps: int
+    what: str  # the configuration, in words
+    labels: tuple[str, ...] = ("anq",)  # the job labels (compare's --algos / --variant) that ran it
+    algo: str = "anq"  # the zoo algorithm, for the published column
+    command: str = ""  # what made it
+    readme: bool = True  # a row of the README's table
+
+    @property
+    def env(self) -> str:
+        return Path(self.folder).name
+
+
+FIGURES: tuple[Figure, ...] = (
+    Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the entry (elite, 250,000-row memory)",
+           labels=("anq", "anq-m250"),
+           command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
+                   "--seeds 0 1 2 3 4 5 6 7 8 9"),
+    Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the entry (elite, 250,000-row memory)",
+           labels=("anq", "anq-m250"),
+           command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2"),
+    Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the entry (elite, normalised inputs)",
+           command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo --n-timesteps 300000 "
+                   "--seeds 0 1 2 --jobs 1"),
+    Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "PPO, its RL Zoo entry", labels=("ppo",),
+           algo="ppo", command="(the same command)"),
+    Figure("walker2d", "results/walker2d_1m/Walker2d-v4", 1_000_000, "the entry (elite, normalised inputs)",
+           command="python -m benchmarks.compare --envs Walker2d-v4 Ant-v4 --algos anq --n-timesteps 1000000 "
+                   "--seeds 0 1 2"),
+    Figure("halfcheetah", "results/halfcheetah_1m/HalfCheetah-v4", 1_000_000, "the entry (normalised inputs)",
+           command="python -m benchmarks.compare --envs HalfCheetah-v4 --algos anq --n-timesteps 1000000 --seeds 0 "
+                   "--eval-freq 50000 --fraction 0.3 --jobs 1"),
+    Figure("ant", "results/ant_300k/Ant-v4", 300_000, "the entry (elite, normalised inputs)",
+           labels=("anq", "anq-elite-lwr16"),
+           command="python -m benchmarks.compare --envs Ant-v4 --algos anq --n-timesteps 300000 --seeds 0 1 2"),
+    Figure("ant", "results/ant_1m/Ant-v4", 1_000_000, "the entry (elite, normalised inputs)",
+           command="python -m benchmarks.compare --envs Walker2d-v4 Ant-v4 --algos anq --n-timesteps 1000000 "
+                   "--seeds 0 1 2"),
+    # The other tasks: one seed each, the entry of today's anq.yml (run under a --variant label where the
+    # entry was changed to those settings afterwards).
+    Figure("other", "results/other_tasks/Swimmer-v4", 300_000, "the entry (gamma 0.9999)", labels=("anq-g9999",),
+           readme=False, command="python -m benchmarks.compare --envs Swimmer-v4 InvertedDoublePendulum-v4 Reacher-v4 "
+                                 "--algos anq --n-timesteps 300000 --seeds 0"),
+    Figure("other", "results/other_tasks/InvertedDoublePendulum-v4", 300_000, "the entry (tuned settings)",
+           readme=False, command="(the same command)"),
+    Figure("other", "results/other_tasks/Reacher-v4", 300_000, "the entry (small-scale preset)",
+           labels=("anq-small",), readme=False, command="(the same command)"),
+    Figure("other", "results/other_tasks/Humanoid-v4", 100_000, "the entry (small-scale preset)",
+           labels=("anq-small",), readme=False,
+           command="python -m benchmarks.compare --envs Humanoid-v4 MountainCarContinuous-v0 --algos anq "
+                   "--n-timesteps 100000 --seeds 0"),
+    Figure("other", "results/other_tasks/MountainCarContinuous-v0", 100_000, "the entry (small-scale preset)",
+           readme=False, command="(the same command)"),
+)
+
+PENDING = "rerun in progress"
+
+
+@dataclass
+class Seed:
+    label: str
+    seed: int
+    final: float
+    best: float
+    train_seconds: float
+    cpu: str
+    commit: str
+    config: dict
+
+
+def _steps(n: int) -> str:
+    return f"{n // 1_000_000}M" if n % 1_000_000 == 0 else f"{n // 1000}k"
+
+
+def _cpu(done: dict) -> str:
+    """A short CPU name: the model without trade marks, frequency or 'Processor'."""
+    model = ((done.get("machine") or {}).get("cpu") or {}).get("model") or "not recorded"
+    model = re.sub(r"\((R|TM)\)|\bProcessor\b|\bCPU\b|@.*$", "", model)
+    return " ".join(model.split())
+
+
+def load_seeds(figure: Figure, root: Path | None = None) -> list[Seed] | None:
+    """Every seed of a figure, or None when its folder is not in the tree."""
+    folder = (root or ROOT) / figure.folder
+    if not (folder / "evaluations.csv").exists():
+        return None
+    with open(folder / "evaluations.csv") as f:
+        rows = list(csv.DictReader(f))
+    seeds = []
+    for label, seed, path in done_files(folder):
+        if label not in figure.labels:
+            continue
+        done = json.loads(path.read_text())
+        curve = sorted((int(r["timestep"]), float(r["mean_return"])) for r in rows
+                       if r["algo"] == label and int(r["seed"]) == seed and int(r["timestep"]) <= figure.steps)
+        if not curve:
+            raise ValueError(f"{folder}: {label} seed {seed} has no evaluation up to {figure.steps} steps")
+        config = config_path(folder, label, seed)
+        seeds.append(Seed(label, seed, curve[-1][1], max(v for _, v in curve), done["summary"]["train_seconds"],
+                          _cpu(done), str((done.get("machine") or {}).get("sb3_anq_commit") or "not recorded")[:7],
+                          load_config(config) if config.exists() else {}))
+    return sorted(seeds, key=lambda s: s.seed)
+
+
+def problems(figure: Figure, root: Path | None = None) -> list[str]:
+    """What makes a figure untraceable: a seed without a commit or hyperparameters, or seeds that differ in them."""
+    seeds = load_seeds(figure, root)
+    if seeds is None:
+        return []
+    found = [f"{figure.folder}: {s.label} seed {s.seed} records no commit" for s in seeds if s.commit == "not recorded"]
+    found += [f"{figure.folder}: {s.label} seed {s.seed} has no config_{s.label}_seed{s.seed}.yml" for s in seeds
+              if not s.config]
+    configs = {json.dumps(s.config, sort_keys=True, default=str) for s in seeds if s.config}
+    if len(configs) > 1:
+        found.append(f"{figure.folder}: the seeds of {figure.labels} ran with different hyperparameters")
+    return found
+
+
+def _mean_std(values: list[float]) -> str:
+    return f"{np.mean(values):.0f} ± {np.std(values):.0f}" if len(values) > 1 else f"{values[0]:.0f}"
+
+
+def _counted(values: list[str]) -> str:
+    counts: dict[str, int] = {}
+    for value in values:
+        counts[value] = counts.get(value, 0) + 1
+    return ", ".join(f"{value} ×{n}" if len(counts) > 1 else value for value, n in counts.items())
+
+
+def cells(figure: Figure, root: Path | None = None) -> dict[str, str]:
+    """The figure's table cells (every one "rerun in progress" while its folder is missing)."""
+    seeds = load_seeds(figure, root)
+    if seeds is None:
+        return {**dict.fromkeys(("n", "per_seed", "best", "minutes", "machine", "commit"), "-"), "mean": PENDING}
+    if not seeds:
+        raise ValueError(f"{figure.folder}: no job labelled {figure.labels}")
+    finals = [s.final for s in seeds]
+    minutes = [s.train_seconds / 60 for s in seeds]
+    return {
+        "mean": _mean_std(finals),
+        "n": str(len(seeds)),
+        "per_seed": " / ".join(f"{v:.0f}" for v in finals),
+        "best": _mean_std([s.best for s in seeds]),
+        "minutes": f"{min(minutes):.0f}" if round(min(minutes)) == round(max(minutes))
+        else f"{min(minutes):.0f}-{max(minutes):.0f}",
+        "machine": _counted([s.cpu for s in seeds]),
+        "commit": ", ".join(sorted({s.commit for s in seeds})),
+    }
+
+
+def readme_table(root: Path | None = None) -> str:
+    lines = ["| task | steps | configuration | return, mean ± std | seeds | machine (2 cores) | commit | "
+             "published RL Zoo, 1M |",
+             "|---|---:|---|---:|---:|---|---|---|"]
+    for figure in FIGURES:
+        if not figure.readme:
+            continue
+        c = cells(figure, root)
+        reference = (", ".join(f"{a.upper()} {published(figure.env, a).split(' ')[0]}" for a in ("ppo", "trpo", "a2c")
+                               if published(figure.env, a) != "-") if figure.algo == "anq" else "-")
+        name = f"**{c['mean']}**" if figure.algo == "anq" and c["mean"] != PENDING else c["mean"]
+        lines.append(f"| {figure.env} | {_steps(figure.steps)} | {'ANQ' if figure.algo == 'anq' else 'PPO'}, "
+                     f"{figure.what.removeprefix('PPO, ')} | {name} | {c['n']} | {c['machine']} | {c['commit']} "
+                     f"| {reference} |")
+    return "\n".join(lines)
+
+
+def task_table(table: str, root: Path | None = None) -> str:
+    first = "| task " if table == "other" else ""
+    lines = [first + "| steps | configuration | return, mean ± std | per seed | best evaluation | seeds | training min "
+             "| machine | commit | run folder |",
+             ("|---" if first else "") + "|---:|---|---:|---|---:|---:|---:|---|---|---|"]
+    commands = []
+    for figure in FIGURES:
+        if figure.table != table:
+            continue
+        c = cells(figure, root)
+        lines.append((f"| {figure.env} " if first else "") + f"| {_steps(figure.steps)} | {'ANQ' if figure.algo == 'anq' else 'PPO'}, "
+                     f"{figure.what.removeprefix('PPO, ')} | {c['mean']} | {c['per_seed']} | {c['best']} | {c['n']} "
+                     f"| {c['minutes']} | {c['machine']} | {c['commit']} | `{figure.folder}` |")
+        if figure.command and not figure.command.startswith("("):
+            commands.append(figure.command)
+    return "\n".join(lines) + "\n\n```bash\n" + "\n".join(dict.fromkeys(commands)) + "\n```"
+
+
+def tables(root: Path | None = None) -> dict[str, str]:
+    """{marker name: table text} for every marker this script fills."""
+    built = {"readme": readme_table(root)}
+    for figure in FIGURES:
+        built.setdefault(figure.table, task_table(figure.table, root))
+    return built
+
+
+FILES = {"readme": "README.md"}  # every other table: docs/results.md
+
+
+def replace_between(text: str, name: str, body: str) -> str:
+    begin, end = f"<!-- table:{name} -->", f"<!-- /table:{name} -->"
+    pattern = re.compile(re.escape(begin) + r"\n.*?" + re.escape(end), flags=re.S)
+    if not pattern.search(text):
+        raise ValueError(f"no {begin} ... {end} markers")
+    return pattern.sub(lambda _: f"{begin}\n{body}\n{end}", text)
+
+
+def rebuilt(root: Path | None = None) -> dict[Path, tuple[str, str]]:
+    """{file: (its text now, its text with every table rebuilt)}."""
+    out: dict[Path, tuple[str, str]] = {}
+    for name, body in tables(root).items():
+        path = (root or ROOT) / FILES.get(name, "docs/results.md")
+        old = out[path][0] if path in out else path.read_text()
+        new = out[path][1] if path in out else old
+        out[path] = (old, replace_between(new, name, body))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.table", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 where a table differs")
+    parser.add_argument("--print", action="store_true", help="print the tables, change nothing")
+    args = parser.parse_args(argv)
+    if args.print:
+        for name, body in tables().items():
+            print(f"<!-- table:{name} -->\n{body}\n")
+        return 0
+    untraceable = [problem for figure in FIGURES for problem in problems(figure)]
+    for problem in untraceable:
+        print(problem)
+    stale = len(untraceable)
+    for path, (old, new) in rebuilt().items():
+        if old == new:
+            continue
+        if args.check:
+            stale += 1
+            sys.stdout.writelines(difflib.unified_diff(old.splitlines(True), new.splitlines(True), str(path),
+                                                       f"{path} (rebuilt)"))
+        else:
+            path.write_text(new)
+            print(f"rewrote the tables of {path.relative_to(ROOT)}")
+    if stale:
+        print(f"\n{stale} file(s) publish figures that differ from results/: run python -m benchmarks.table")
+    return 1 if stale else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,34 @@
+# resolved: hyperparams/anq.yml at a174127, entry Humanoid-v4 + -params train_freq:2000 buffer_size:100000 gradient_steps:50 (the run's zoo config.yml was not kept)
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 512
+  - - buffer_size
+    - 100000
+  - - ef_search
+    - 10
+  - - env_wrapper
+    - sb3_anq.zoo.wrappers.FastOffscreenRendering
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 50
+  - - hnsw_m
+    - 16
+  - - learning_rate
+    - 0.0003
+  - - n_neighbors
+    - 10
+  - - n_timesteps
+    - 1000000.0
+  - - noise_std
+    - 0.1
+  - - noise_std_final
+    - 0.0
+  - - normalize_observations
+    - true
+  - - policy
+    - MlpPolicy
+  - - q_lower_bound
+    - trajectory
+  - - train_freq
+    - 2000
