@@ -4,9 +4,9 @@
 # eval episodes every 20k steps, every 10k on InvertedPendulum-v4 as in the PPO comparison).
 # Every column is the paper preset (`-conf paper`, hyperparams/anq_paper.yml) plus its own -params,
 # so the table does not depend on the tuned defaults of hyperparams/anq.yml. Resumable: rerun it and
-# finished jobs are kept. (The runs in results/ablation were made before `--conf` existed, at commit
-# 2f3ded5, whose anq.yml entries for these three tasks held the paper's settings, the same as
-# anq_paper.yml; rerunning this script now reruns them under `-conf paper`, moving the old aside.)
+# finished jobs are kept. (The published columns, docs/results.md, were run before `--conf` existed,
+# at commit 2f3ded5, whose anq.yml entries for these three tasks held the paper's settings, the same
+# as anq_paper.yml; their run folders are in the history at 112c2db, results/ablation.)
 #
 #   bash benchmarks/ablation_300k.sh                      # seeds 0 1 2, every column, one seed after another
 #   SEEDS="1" LOCO="paper tf10k" IP="small" bash benchmarks/ablation_300k.sh   # some columns only

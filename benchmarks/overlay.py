@@ -1,8 +1,7 @@
 """Curves of several finished comparisons on one plot, from their ``evaluations.csv``.
 
-    python -m benchmarks.overlay --env HalfCheetah-v4 \\
-        --runs "anq tuned=results/anq_1m_tuned" "anq tuned + norm=results/anq_1m_norm" \\
-        --out results/anq_1m_norm/HalfCheetah-v4/tuned_vs_norm
+    python -m benchmarks.overlay --env Hopper-v4 \\
+        --runs "300k=results/hopper_300k" "1M=results/hopper_1m" --out logs/overlay
 
 Each ``LABEL=DIR`` reads ``DIR/<env>/evaluations.csv`` (written by ``benchmarks.compare``; with
 ``LABEL=DIR:ALGO`` only that algo's rows, else all of them under LABEL) and the plot shows its mean ±
