@@ -121,6 +121,14 @@ def _cpu(done: dict) -> str:
     return " ".join(model.split())
 
 
+def _commit(done: dict) -> str:
+    """The short commit a job ran at; ``+dirty`` stays visible (uncommitted changes: not traceable)."""
+    commit = (done.get("machine") or {}).get("sb3_anq_commit")
+    if not commit:
+        return "not recorded"
+    return commit[:7] + ("+dirty" if commit.endswith("+dirty") else "")
+
+
 def load_seeds(figure: Figure, root: Path | None = None) -> list[Seed] | None:
     """Every seed of a figure, or None when its folder is not in the tree."""
     folder = (root or ROOT) / figure.folder
@@ -139,7 +147,7 @@ def load_seeds(figure: Figure, root: Path | None = None) -> list[Seed] | None:
             raise ValueError(f"{folder}: {label} seed {seed} has no evaluation up to {figure.steps} steps")
         config = config_path(folder, label, seed)
         seeds.append(Seed(label, seed, curve[-1][1], max(v for _, v in curve), done["summary"]["train_seconds"],
-                          _cpu(done), str((done.get("machine") or {}).get("sb3_anq_commit") or "not recorded")[:7],
+                          _cpu(done), _commit(done),
                           load_config(config) if config.exists() else {}))
     return sorted(seeds, key=lambda s: s.seed)
 
@@ -150,6 +158,8 @@ def problems(figure: Figure, root: Path | None = None) -> list[str]:
     if seeds is None:
         return []
     found = [f"{figure.folder}: {s.label} seed {s.seed} records no commit" for s in seeds if s.commit == "not recorded"]
+    found += [f"{figure.folder}: {s.label} seed {s.seed} ran with uncommitted changes" for s in seeds
+              if s.commit.endswith("+dirty")]
     found += [f"{figure.folder}: {s.label} seed {s.seed} has no config_{s.label}_seed{s.seed}.yml" for s in seeds
               if not s.config]
     configs = {json.dumps(s.config, sort_keys=True, default=str) for s in seeds if s.config}

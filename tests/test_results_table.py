@@ -90,6 +90,9 @@ def test_untraceable_seeds_are_named(tmp_path):
     assert any("different hyperparameters" in p for p in table.problems(FAKE, tmp_path))
     (folder / "config_anq_seed1.yml").unlink()
     assert any("no config_anq_seed1.yml" in p for p in table.problems(FAKE, tmp_path))
+    _fake_folder(tmp_path, {2: [-100, -100]}, commit="abcdef1234+dirty")
+    assert table.cells(FAKE, tmp_path)["commit"] == "abcdef1, abcdef1+dirty"
+    assert any("seed 2 ran with uncommitted changes" in p for p in table.problems(FAKE, tmp_path))
 
 
 def test_check_finds_a_published_figure_that_differs(tmp_path, monkeypatch):
