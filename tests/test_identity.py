@@ -18,20 +18,25 @@ import numpy as np
 import pytest
 
 from sb3_anq import ANQ
+from sb3_anq.common.noise import DecayingGaussianActionNoise
 
 DATA = pathlib.Path(__file__).parent / "data" / "identity.npz"
 
 #: Four runs, each with several learning phases: the paper's defaults (scaled down) on Pendulum-v1,
 #: the tuned Hopper entry's levers (trajectory bound, noise decay, normalised inputs) on Hopper-v4,
 #: and each of the two with the elite acting rule (the nearest elite row; the regression over 16).
-_HOPPER = dict(buffer_size=2_500, train_freq=1_000, gradient_steps=10, batch_size=64,
-               q_lower_bound="trajectory", noise_std_final=0.0, normalize_observations=True)
+_ENCODER = dict(net_arch=[64, 64, 64], embedding_dim=16)
+_HOPPER = dict(buffer_size=2_500, train_freq=1_000, gradient_steps=10, batch_size=64, q_lower_bound="trajectory",
+               normalize_observations=True, policy_kwargs=_ENCODER)
 RUNS = {
-    "pendulum": ("Pendulum-v1", 3_000, dict(buffer_size=5_000, train_freq=1_000, gradient_steps=10, batch_size=64)),
+    "pendulum": ("Pendulum-v1", 3_000, dict(buffer_size=5_000, train_freq=1_000, gradient_steps=10, batch_size=64,
+                                            policy_kwargs=_ENCODER)),
     "hopper": ("Hopper-v4", 3_000, _HOPPER),
     "pendulum-elite": ("Pendulum-v1", 3_000, dict(buffer_size=5_000, train_freq=1_000, gradient_steps=10, batch_size=64,
-                                                  elite_episodes=3)),
-    "hopper-elite": ("Hopper-v4", 4_000, dict(_HOPPER, elite_episodes=5, elite_neighbors=16)),
+                                                  policy_kwargs=dict(_ENCODER, acting_rule="elite",
+                                                                     acting_rule_kwargs=dict(elite_episodes=3)))),
+    "hopper-elite": ("Hopper-v4", 4_000, dict(_HOPPER, policy_kwargs=dict(
+        _ENCODER, acting_rule="elite", acting_rule_kwargs=dict(elite_episodes=5, elite_neighbors=16)))),
 }
 
 
@@ -52,7 +57,9 @@ def run(name: str) -> dict[str, np.ndarray]:
     torch.set_num_threads(1)
     faiss.omp_set_num_threads(1)
     env_id, steps, kwargs = RUNS[name]
-    model = ANQ("MlpPolicy", env_id, seed=0, policy_kwargs=dict(net_arch=[64, 64, 64], embedding_dim=16), **kwargs)
+    if env_id.startswith("Hopper"):  # sigma 0.1 decayed to 0 over the budget (3 action dimensions)
+        kwargs = dict(kwargs, action_noise=DecayingGaussianActionNoise(np.zeros(3), np.full(3, 0.1), final_sigma=0.0))
+    model = ANQ("MlpPolicy", env_id, seed=0, **kwargs)
     model.learn(steps)
     memory = model.memory
     keys = memory.live_keys()

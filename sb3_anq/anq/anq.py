@@ -2,35 +2,36 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import pathlib
 import time
 import warnings
+from collections.abc import Iterator
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, VectorizedActionNoise
+from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_anq.anq.policies import ANQPolicy, EliteEpisodes, GaussianActionNoise, check_spaces, contrastive_loss
+from sb3_anq.anq.checks import check_policy, check_spaces
+from sb3_anq.anq.policies import ANQPolicy, contrastive_loss
 from sb3_anq.common import save_util
 from sb3_anq.common.buffers import ANQMemory
 from sb3_anq.common.memory import sorted_positions
-from sb3_anq.common.q_iteration import LOWER_BOUNDS, episode_returns, iterate_q
+from sb3_anq.common.noise import GaussianActionNoise, gaussian_noise
+from sb3_anq.common.q_iteration import LOWER_BOUNDS, QIterationResult, episode_returns, iterate_q
 from sb3_anq.common.sim_state import SimStateReader
 from sb3_anq.common.utils import release_free_heap
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
 
-#: With an elite, the share of exploring episodes that follow it (the rest take the paper's choice,
-#: which keeps other behaviour coming into the memory): issue 17's probe value, not tuned.
-ELITE_FRACTION = 0.8
 
 class ANQ(OffPolicyAlgorithm):
     """
@@ -40,20 +41,23 @@ class ANQ(OffPolicyAlgorithm):
 
     - acting (``collect_rollouts``): embed s_t with the Sim-Encoder, SEARCH the ``n_neighbors``
       nearest stored rows, take the stored action of the one with the highest q, add Gaussian
-      noise (eq. 8-10), APPEND the transition; with ``elite_episodes`` (not in the paper) the
-      action comes from the best stored episodes instead (``ANQPolicy.choose``);
-    - every ``train_freq`` steps, a learning phase (``train``): 1. update the Sim-Encoder by
-      contrastive learning on (s_t, s_t+1) pairs (eq. 4); 2. re-embed every row and INDEX;
-      3. SEARCH the neighbours of every row's s_t+1 once; 4. iterate ``q = r + gamma *
+      noise (eq. 8-10), APPEND the transition. The policy's acting rule
+      (``policy_kwargs=dict(acting_rule=...)``, :mod:`sb3_anq.anq.acting`) makes the choice: the
+      paper's by default, or the best stored episodes' (``"elite"``, not in the paper);
+    - every ``train_freq`` steps, a learning phase (``train``), each step a method:
+      1. ``_update_encoder``: contrastive learning on (s_t, s_t+1) pairs (eq. 4);
+      2. ``_embed``: re-embed every row, then INDEX; 3. ``_search_successors``: SEARCH the
+      neighbours of every row's s_t+1 once; 4. ``_evaluate_policy``: iterate ``q = r + gamma *
       mean(q[neighbours])`` over all rows until the largest change is below ``q_tolerance``
-      (eq. 6-7), then UPDATE the q column; 5. with ``elite_episodes``, choose the elite.
+      (eq. 6-7), then UPDATE the q column; 5. the acting rule's ``refresh`` (the elite's choice).
 
     New rows start their first policy evaluation from the discounted return of their episode: any
     start converges to the same fixed point (a gamma-contraction), a close one in fewer sweeps.
 
     The defaults are the paper's settings (section 4.1) where it gives them: learning rate 3e-4,
-    batch 512, Adam, memory of 500,000 rows, HNSW M=16 and ef=10, learning every 40,000 env steps,
-    10 neighbours. Where it is silent the choice is documented below and in docs/hyperparameters.md.
+    batch 512, Adam, memory of 500,000 rows, HNSW M=16 and ef=10 (the memory's defaults), learning
+    every 40,000 env steps, 10 neighbours. Where it is silent the choice is documented below and in
+    docs/hyperparameters.md.
 
     :param policy: the policy (``"MlpPolicy"``, i.e. :class:`ANQPolicy`)
     :param env: the environment (Box observation and action spaces)
@@ -67,40 +71,31 @@ class ANQ(OffPolicyAlgorithm):
         tuple ``(n, "episode")`` counts episodes instead
     :param gradient_steps: Sim-Encoder minibatches per learning phase (paper: not stated; 100)
     :param n_neighbors: neighbours retrieved per action choice and per value estimate (paper 10)
-    :param noise_mean: mean mu of the Gaussian exploration noise, in scaled action units ([-1, 1])
-    :param noise_std: its standard deviation sigma, scaled units (paper: not stated; 0.1)
-    :param noise_std_final: None (paper: constant noise) or the ``noise_std`` reached at the end of
-        the ``learn()`` budget, decayed linearly at each learning phase (not in the paper)
-    :param action_noise: an SB3 ``ActionNoise`` to use instead of the Gaussian one
+    :param action_noise: the exploration noise, an SB3 ``ActionNoise`` in scaled action units
+        ([-1, 1]). None: the paper's N(0, 0.1) (sigma not stated there), drawn from ANQ's own noise
+        stream. ``sb3_anq.common.noise.DecayingGaussianActionNoise`` decays sigma linearly over the
+        ``learn()`` budget (not in the paper); a ``GaussianActionNoise`` given without a generator
+        draws from ANQ's noise stream
     :param q_tolerance: stop the Q iteration when the largest change of a sweep is below this (> 0)
     :param max_q_iterations: at most this many sweeps per learning phase
     :param q_lower_bound: ``"none"`` (paper: eq. 7 alone) or ``"trajectory"``: each sweep takes
         ``q = max(r + gamma v, G)``, G the discounted return along the row's own stored trajectory
         (GEM/MFEC-style; not in the paper)
-    :param elite_episodes: 0 (paper) or how many of the best finished episodes stored the policy
-        replays: the deterministic policy acts from the elite rows nearest to the state (standardised
-        observation distance), and so do 80% of the exploring episodes (``ELITE_FRACTION``; the
-        others take the paper's choice); not in the paper (docs/research/learning-redesign.md)
-    :param elite_neighbors: 1: act with the nearest elite row's action; k > 1: with a locally
-        weighted linear regression of the action over the k nearest elite rows (a feedback
-        controller; its weights on the stored actions are exact)
-    :param hnsw_m: HNSW graph degree (paper 16)
-    :param ef_search: HNSW efSearch (paper "ef" 10)
-    :param ef_construction: HNSW efConstruction (paper: not stated; FAISS's default is 40). 16
-        builds the index about twice as fast at the same recall on the learned embeddings
     :param normalize_observations: standardise the Sim-Encoder's inputs with the memory's mean and
         std at each learning phase (not in the paper: False; redundant with ``VecNormalize``)
     :param store_sim_state: keep the MuJoCo state (qpos, qvel) of s_t in every row, so that retrieved
         states can be rendered (``sb3_anq.explain``). None: for MuJoCo envs in a DummyVecEnv (free)
         but not through SubprocVecEnv (a pipe round trip per step); True: both; False: never
     :param replay_buffer_class: the memory class (default :class:`ANQMemory`)
-    :param replay_buffer_kwargs: extra arguments of the memory
-    :param policy_kwargs: arguments of the policy (``net_arch``, ``embedding_dim``, ``temperature``, ...)
+    :param replay_buffer_kwargs: arguments of the memory: the HNSW index's ``hnsw_m`` (graph degree,
+        paper 16), ``ef_search`` (paper "ef" 10) and ``ef_construction`` (not stated; 16)
+    :param policy_kwargs: arguments of the policy: the Sim-Encoder's (``net_arch``, ``embedding_dim``,
+        ``temperature``, ...) and the acting rule (``acting_rule``, ``acting_rule_kwargs``)
     :param stats_window_size: episodes averaged in the rollout logs
     :param tensorboard_log: tensorboard log folder (None: no tensorboard)
     :param verbose: 0 none, 1 info, 2 debug
-    :param seed: random seed (SB3's global seeding, and ANQ's own generators for the noise and the
-        encoder's minibatches, which never touch numpy's global state)
+    :param seed: random seed (SB3's global seeding, and ANQ's own generators for the noise, the
+        encoder's minibatches and the acting rule's draws, which never touch numpy's global state)
     :param device: torch device of the Sim-Encoder (``"auto"``: CUDA when available)
     :param _init_setup_model: whether to build the networks and memory at creation
     """
@@ -121,18 +116,10 @@ class ANQ(OffPolicyAlgorithm):
         train_freq: int | tuple[int, str] = 40_000,
         gradient_steps: int = 100,
         n_neighbors: int = 10,
-        noise_mean: float = 0.0,
-        noise_std: float = 0.1,
-        noise_std_final: float | None = None,
         action_noise: ActionNoise | None = None,
         q_tolerance: float = 0.01,
         max_q_iterations: int = 1000,
         q_lower_bound: str = "none",
-        elite_episodes: int = 0,
-        elite_neighbors: int = 1,
-        hnsw_m: int = 16,
-        ef_search: int = 10,
-        ef_construction: int = 16,
         normalize_observations: bool = False,
         store_sim_state: bool | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
@@ -145,6 +132,7 @@ class ANQ(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
+        check_policy(policy, self.policy_aliases)
         super().__init__(
             policy, env, learning_rate, buffer_size, learning_starts, batch_size, tau=1.0, gamma=gamma,
             train_freq=train_freq, gradient_steps=gradient_steps, action_noise=action_noise,
@@ -154,20 +142,9 @@ class ANQ(OffPolicyAlgorithm):
             supported_action_spaces=(spaces.Box,), support_multi_env=True,
         )
         self.n_neighbors = n_neighbors
-        self.noise_mean = noise_mean
-        self.noise_std = noise_std
-        self.noise_std_final = noise_std_final
-        self._own_noise = action_noise is None  # ANQ builds its NormalActionNoise(noise_mean, noise_std)
         self.q_tolerance = q_tolerance
         self.max_q_iterations = max_q_iterations
         self.q_lower_bound = q_lower_bound
-        self.elite_episodes = elite_episodes
-        self.elite_neighbors = elite_neighbors
-        self.elite: EliteEpisodes | None = None
-        self._following_elite = np.zeros(0, dtype=bool)  # per env: does its current episode follow the elite?
-        self.hnsw_m = hnsw_m
-        self.ef_search = ef_search
-        self.ef_construction = ef_construction
         self.normalize_observations = normalize_observations
         self.store_sim_state = store_sim_state
         # Env steps (per env) collected since the last learning phase: learning phases fall on
@@ -175,11 +152,11 @@ class ANQ(OffPolicyAlgorithm):
         self._steps_since_learning = 0
         self._n_learning_phases = 0
         self._evaluated_next_key = 0  # rows with a key from here on have not been evaluated yet
-        # ANQ's own random streams (the noise of eq. 10, the encoder's minibatches), never numpy's
-        # global state: saved with the model, so resumption is exact without touching the user's RNG.
-        noise_seed, sample_seed, elite_seed = np.random.SeedSequence(seed).spawn(3)
+        # ANQ's own random streams (the noise of eq. 10, the encoder's minibatches, the acting rule's
+        # draws), never numpy's global state: saved with the model, so resumption is exact.
+        noise_seed, sample_seed, rule_seed = np.random.SeedSequence(seed).spawn(3)
         self._noise_rng, self._sample_rng = np.random.default_rng(noise_seed), np.random.default_rng(sample_seed)
-        self._elite_rng = np.random.default_rng(elite_seed)
+        self._rule_rng = np.random.default_rng(rule_seed)
         if _init_setup_model:
             self._setup_model()
 
@@ -193,22 +170,15 @@ class ANQ(OffPolicyAlgorithm):
             (int(self.n_neighbors) <= int(self.buffer_size),
              f"n_neighbors ({self.n_neighbors}) cannot exceed the memory size buffer_size ({self.buffer_size})."),
             (0.0 <= float(self.gamma) < 1.0, f"gamma must lie in [0, 1), got {self.gamma}."),
-            (float(self.noise_std) >= 0.0, f"noise_std (sigma of the exploration noise) must be >= 0, got {self.noise_std}."),
-            (self.noise_std_final is None or float(self.noise_std_final) >= 0.0,
-             f"noise_std_final must be None (constant noise) or >= 0, got {self.noise_std_final}."),
-            (self.noise_std_final is None or self._own_noise,
-             "noise_std_final decays ANQ's own Gaussian noise (noise_std); it cannot schedule a user's "
-             f"action_noise ({type(self.action_noise).__name__}). Pass one or the other."),
+            (self.action_noise is None or isinstance(self.action_noise, ActionNoise),
+             f"action_noise must be an SB3 ActionNoise or None (the paper's Gaussian noise), got {self.action_noise!r}."),
             (float(self.q_tolerance) > 0.0, f"q_tolerance must be > 0, got {self.q_tolerance}."),
             (int(self.max_q_iterations) >= 1, f"max_q_iterations must be at least 1, got {self.max_q_iterations}."),
             (int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}."),
             (self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}."),
-            (int(self.elite_episodes) >= 0, f"elite_episodes must be >= 0 (0: no elite), got {self.elite_episodes}."),
-            (int(self.elite_neighbors) >= 1, f"elite_neighbors must be at least 1, got {self.elite_neighbors}."),
             (int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}."),
             (int(freq) >= 1, f"train_freq must be at least 1, got {freq}."),
-        ] + [(int(getattr(self, name)) >= 1, f"{name} must be at least 1, got {getattr(self, name)}.")
-             for name in ("hnsw_m", "ef_search", "ef_construction")]
+        ]
         for passed, message in checks:
             if not passed:
                 raise ValueError(message)
@@ -222,39 +192,49 @@ class ANQ(OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         self._check_hyperparameters()
-        self.replay_buffer_kwargs = {
-            "hnsw_m": self.hnsw_m,
-            "ef_search": self.ef_search,
-            "ef_construction": self.ef_construction,
-            **(self.replay_buffer_kwargs or {}),
-        }
+        self.replay_buffer_kwargs = dict(self.replay_buffer_kwargs or {})
         if "sim_state_dim" not in self.replay_buffer_kwargs:  # a loaded model keeps its saved width
             self.replay_buffer_kwargs["sim_state_dim"] = SimStateReader.width(self.env, self.store_sim_state)
+        self.policy_kwargs = {**self.policy_kwargs, "n_neighbors": int(self.n_neighbors)}
         super()._setup_model()
-        if self.action_noise is None and (self.noise_std > 0 or self.noise_std_final is not None):
-            action_dim = int(np.prod(self.action_space.shape))  # type: ignore[arg-type]
-            self.action_noise = GaussianActionNoise(
-                np.full(action_dim, self.noise_mean, dtype=np.float32), np.full(action_dim, self.noise_std, dtype=np.float32),
-                self._noise_rng,
-            )
-        self._attach_memory()
+        if self.action_noise is None:
+            self.action_noise = gaussian_noise(int(np.prod(self.action_space.shape)), rng=self._noise_rng)  # type: ignore[arg-type]
+        elif isinstance(self.action_noise, GaussianActionNoise) and self.action_noise.rng is None:
+            self.action_noise = self.action_noise.with_generator(self._noise_rng)
+        self._attach()
 
-    def _attach_memory(self) -> None:
-        self.policy.memory = self.replay_buffer
-        self.policy.n_neighbors = int(self.n_neighbors)
-        self.policy.action_noise = self.action_noise
-        self.policy.elite = self.elite
-        self.policy.elite_neighbors = int(self.elite_neighbors)
+    def _attach(self) -> None:
+        """Give the policy the memory, the exploration noise and the acting rule's random stream."""
+        self.policy.attach(self.replay_buffer, self.action_noise, self._rule_rng)
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
-        """SB3's ``load_replay_buffer`` (a pickled memory), then the policy searches the loaded memory."""
+        """SB3's ``load_replay_buffer`` (a pickled memory), then the policy acts from the loaded memory."""
         super().load_replay_buffer(path, truncate_last_traj)
-        self._attach_memory()
+        self._attach()
+
+    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
+        """
+        SB3's ``set_parameters``: the Sim-Encoder's weights and its optimiser only. ANQ's policy is its
+        memory (and its acting rule's state): to copy a trained agent use ``save``/``load``, or
+        ``load_replay_buffer`` for the memory (acting needs a learning phase after it, or a loaded index).
+        """
+        super().set_parameters(load_path_or_dict, exact_match, device)
+        if len(self.replay_buffer) == 0 and self.num_timesteps == 0:
+            warnings.warn(
+                "set_parameters copied the Sim-Encoder's weights only: ANQ's policy is its memory, and this model's "
+                "memory is empty, so it acts at random. Use ANQ.load(path) for the whole agent, or load_replay_buffer.",
+                stacklevel=2,
+            )
 
     @property
     def memory(self) -> ANQMemory:
         """The key-value memory (the same object as ``replay_buffer``)."""
         return self.replay_buffer
+
+    @property
+    def acting_rule(self) -> Any:
+        """The policy's acting rule (``policy.acting_rule``)."""
+        return self.policy.acting_rule
 
     # ------------------------------------------------------------------ collecting (acting, APPEND)
     def _sample_action(
@@ -264,24 +244,13 @@ class ANQ(OffPolicyAlgorithm):
             scaled = self.policy.random_actions(n_envs)
         else:
             assert self._last_obs is not None, "self._last_obs was not set"
-            scaled = self.policy.scaled_action(self._last_obs, action_noise, self._elite_followers(n_envs))  # type: ignore[arg-type]  # eq. (8)-(10)
+            scaled = self.policy.scaled_action(self._last_obs, action_noise, exploring=True)  # type: ignore[arg-type]  # eq. (8)-(10)
         if self.replay_buffer.sim_state_dim:  # the state of s_t: env.step comes right after this
             reader = getattr(self, "_sim_state_reader", None)
             if reader is None or reader.env is not self.env:
                 reader = self._sim_state_reader = SimStateReader(self.env, bool(self.store_sim_state))
             self._last_sim_states = reader.read_or_nan(self.replay_buffer.sim_state_dim)
         return self.policy.unscale_action(scaled), scaled
-
-    def _elite_followers(self, n_envs: int) -> np.ndarray | None:
-        """Which envs' current episodes follow the elite, drawn at each episode's first step."""
-        if self.elite is None:
-            return None
-        if len(self._following_elite) != n_envs:
-            self._following_elite = np.zeros(n_envs, dtype=bool)
-        starts = self.replay_buffer.steps_into_episode() == 0
-        if starts.any():
-            self._following_elite[starts] = self._elite_rng.random(int(starts.sum())) < ELITE_FRACTION
-        return self._following_elite
 
     def _store_transition(
         self,
@@ -318,7 +287,7 @@ class ANQ(OffPolicyAlgorithm):
         progress_bar: bool = False,
     ) -> SelfANQ:
         total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        self._attach_memory()  # _setup_learn may have vectorised the action noise
+        self._attach()  # _setup_learn may have vectorised the action noise
         callback.on_training_start(locals(), globals())
         assert self.env is not None and isinstance(self.train_freq, TrainFreq)
         per_step = self.train_freq.unit == TrainFrequencyUnit.STEP
@@ -368,18 +337,43 @@ class ANQ(OffPolicyAlgorithm):
         return observations
 
     def train(self, gradient_steps: int, batch_size: int = 512) -> None:
-        """One learning phase of Algorithm 1 over the whole memory."""
-        memory, policy = self.replay_buffer, self.policy
+        """One learning phase of Algorithm 1 over the whole memory, its steps in order (each a method)."""
+        memory = self.replay_buffer
         timings: dict[str, float] = {}
         memory.trim()
         keys = memory.live_keys()
         rows = memory.get(keys, fields=("observation", "next_observation", "reward", "terminated", "q", "episode_id", "episode_step"))
+        inputs = self._encoder_inputs(rows["observation"])
         if self.normalize_observations:
-            inputs = self._encoder_inputs(rows["observation"])
-            policy.encoder.set_input_statistics(inputs.mean(axis=0), inputs.std(axis=0))
+            self.policy.encoder.set_input_statistics(inputs.mean(axis=0), inputs.std(axis=0))
+        with _timed(timings, "encoder_update"):
+            losses = self._update_encoder(keys, gradient_steps, batch_size)  # 1.
+        with _timed(timings, "encode"):
+            next_embeddings, successors, next_rows = self._embed(keys, rows, inputs)  # 2.
+        with _timed(timings, "index"):
+            memory.index()
+        with _timed(timings, "search"):
+            neighbor_rows = self._search_successors(keys, rows, next_embeddings, next_rows)  # 3.
+        with _timed(timings, "q_iteration"):
+            result = self._evaluate_policy(keys, rows, neighbor_rows, successors)  # 4.
+        refreshed = self.policy.acting_rule.refresh(keys, rows, inputs)  # 5. after policy evaluation
+        self._step_noise_schedule()
+        self._n_updates += gradient_steps
+        self._n_learning_phases += 1
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if losses:
+            self.logger.record("train/contrastive_loss", float(np.mean(losses)))
+        for name, value in (("learning_phases", self._n_learning_phases), ("q_iterations", result.n_iterations),
+                            ("q_max_change", result.max_change), ("q_converged", int(result.converged)),
+                            ("memory_size", len(memory)), ("mean_q", float(np.mean(result.q_values))), *refreshed.items()):
+            self.logger.record(f"train/{name}", value)
+        for name, seconds in timings.items():
+            self.logger.record(f"time/learn_{name}_s", seconds)
+        release_free_heap()
 
-        # 1. Sim-Encoder: eq. (4), contrastive learning with s_t+1 as the positive of s_t.
-        tic = time.perf_counter()
+    def _update_encoder(self, keys: np.ndarray, gradient_steps: int, batch_size: int) -> list[float]:
+        """1. The Sim-Encoder: eq. (4), contrastive learning with s_t+1 as the positive of s_t. Returns the losses."""
+        memory, policy = self.replay_buffer, self.policy
         policy.set_training_mode(True)
         self._update_learning_rate(policy.optimizer)
         losses = []
@@ -393,11 +387,15 @@ class ANQ(OffPolicyAlgorithm):
             policy.optimizer.step()
             losses.append(loss.item())
         policy.set_training_mode(False)
-        timings["encoder_update"] = time.perf_counter() - tic
+        return losses
 
-        # 2. Re-embed every row (e_t for SEARCH, e_t+1 for the value of s_t+1), then INDEX.
-        tic = time.perf_counter()
-        embeddings = policy.embed(self._encoder_inputs(rows["observation"]))
+    def _embed(self, keys: np.ndarray, rows: dict[str, np.ndarray], inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        2. Re-embed every row: e_t, stored for SEARCH (INDEX follows), and e_t+1 for the value of s_t+1.
+        Returns ``(e_t+1, each row's successor position, the position whose s_t is the row's s_t+1 or -1)``.
+        """
+        memory, policy = self.replay_buffer, self.policy
+        embeddings = policy.embed(inputs)
         # s_t+1 of a row is mostly s_t of the next row of its episode: reuse that embedding.
         successors = memory.successor_positions(keys)
         next_rows = memory.next_state_positions(keys, successors)
@@ -406,27 +404,28 @@ class ANQ(OffPolicyAlgorithm):
         next_embeddings[reuse] = embeddings[next_rows[reuse]]
         next_embeddings[~reuse] = policy.embed(self._encoder_inputs(rows["next_observation"][~reuse]))
         memory.set_embeddings(keys, embeddings)
-        timings["encode"] = time.perf_counter() - tic
-        tic = time.perf_counter()
-        memory.index()
-        timings["index"] = time.perf_counter() - tic
+        return next_embeddings, successors, next_rows
 
-        # 3. SEARCH the neighbours of every s_t+1, once per phase. A terminal s_t+1 has no value
-        # (eq. 7 does not bootstrap there): no search. Where s_t+1 is the next row's s_t, the search
-        # starts from that row's own node in the graph (about 40% less search time, same recall).
-        tic = time.perf_counter()
+    def _search_successors(self, keys: np.ndarray, rows: dict[str, np.ndarray], next_embeddings: np.ndarray,
+                           next_rows: np.ndarray) -> np.ndarray:
+        """
+        3. SEARCH the ``n_neighbors`` of every s_t+1, once per phase: their positions in ``keys`` (-1: none).
+        A terminal s_t+1 has no value (eq. 7 does not bootstrap there): no search. Where s_t+1 is the next
+        row's s_t, the search starts from that row's own node in the graph (about 40% less search time,
+        same recall).
+        """
         bootstraps = ~rows["terminated"]
         neighbor_keys = np.full((len(keys), self.n_neighbors), -1, dtype=np.int64)
         if bootstraps.any():
-            entry_keys = np.where(reuse, keys[np.maximum(next_rows, 0)], -1)
-            neighbor_keys[bootstraps] = memory.search(
+            entry_keys = np.where(next_rows >= 0, keys[np.maximum(next_rows, 0)], -1)
+            neighbor_keys[bootstraps] = self.replay_buffer.search(
                 next_embeddings[bootstraps], self.n_neighbors, normalized=True, entry_keys=entry_keys[bootstraps]
             )[0]
-        neighbor_rows = np.where(neighbor_keys >= 0, sorted_positions(keys, neighbor_keys), -1)
-        timings["search"] = time.perf_counter() - tic
+        return np.where(neighbor_keys >= 0, sorted_positions(keys, neighbor_keys), -1)
 
-        # 4. Policy evaluation in memory, eq. (6)-(7), iterated to convergence; then UPDATE.
-        tic = time.perf_counter()
+    def _evaluate_policy(self, keys: np.ndarray, rows: dict[str, np.ndarray], neighbor_rows: np.ndarray,
+                         successors: np.ndarray) -> QIterationResult:
+        """4. Policy evaluation in memory, eq. (6)-(7), iterated to convergence; then UPDATE the q column."""
         q_init = rows["q"].copy()
         new_rows = keys >= self._evaluated_next_key  # not yet in any policy evaluation
         if new_rows.any():
@@ -434,56 +433,25 @@ class ANQ(OffPolicyAlgorithm):
             q_init[new_rows] = returns[new_rows]
         result = iterate_q(rows["reward"], rows["terminated"], neighbor_rows, q_init, self.gamma, self.q_tolerance,
                            self.max_q_iterations, successors=successors if self.q_lower_bound == "trajectory" else None)
-        memory.update(keys, result.q_values)
-        self._evaluated_next_key = memory.next_key
-        timings["q_iteration"] = time.perf_counter() - tic
+        self.replay_buffer.update(keys, result.q_values)
+        self._evaluated_next_key = self.replay_buffer.next_key
+        return result
 
-        # 5. The elite (not in the paper): the best finished episodes, which the policy replays.
-        if self.elite_episodes:
-            self._choose_elite(keys, rows)
-
-        if self.noise_std_final is not None:
-            self._decay_noise()
-        self._n_updates += gradient_steps
-        self._n_learning_phases += 1
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        if losses:
-            self.logger.record("train/contrastive_loss", float(np.mean(losses)))
-        for name, value in (("learning_phases", self._n_learning_phases), ("q_iterations", result.n_iterations),
-                            ("q_max_change", result.max_change), ("q_converged", int(result.converged)),
-                            ("memory_size", len(memory)), ("mean_q", float(np.mean(result.q_values)))):
-            self.logger.record(f"train/{name}", value)
-        for name, seconds in timings.items():
-            self.logger.record(f"time/learn_{name}_s", seconds)
-        release_free_heap()
-
-    def _choose_elite(self, keys: np.ndarray, rows: dict[str, np.ndarray]) -> None:
-        positions, returns = self.replay_buffer.best_episodes(keys, self.elite_episodes)
-        if not len(positions):
-            return
-        inputs = self._encoder_inputs(rows["observation"])
-        self.elite = EliteEpisodes(keys[positions], inputs[positions], self.replay_buffer.action_of(keys[positions]), returns,
-                                   rows["episode_id"][positions], inputs.mean(axis=0), inputs.std(axis=0))
-        self.policy.elite = self.elite
-        self.logger.record("train/elite_rows", len(self.elite))
-        self.logger.record("train/elite_return_min", float(returns.min()))
-        self.logger.record("train/elite_return_max", float(returns.max()))
-
-    def _decay_noise(self) -> None:
-        """``noise_std_final``: sigma falls linearly over the learn() budget, stepped at each learning phase."""
-        sigma = self.noise_std_final + (self.noise_std - self.noise_std_final) * self._current_progress_remaining  # type: ignore[operator]
+    def _step_noise_schedule(self) -> None:
+        """A noise with a schedule (``set_progress``, e.g. ``DecayingGaussianActionNoise``) follows the learn() budget."""
         noises = self.action_noise.noises if isinstance(self.action_noise, VectorizedActionNoise) else [self.action_noise]
-        for noise in noises:
-            if isinstance(noise, NormalActionNoise):
-                noise._sigma[:] = sigma
-        self.logger.record("train/noise_std", float(sigma))
+        scheduled = [noise for noise in noises if hasattr(noise, "set_progress")]
+        for noise in scheduled:
+            noise.set_progress(self._current_progress_remaining)
+        if scheduled and hasattr(scheduled[0], "sigma"):
+            self.logger.record("train/noise_std", float(np.mean(scheduled[0].sigma)))
 
     # ------------------------------------------------------------------ explaining
     def explain(self, observation: np.ndarray) -> Any:
         """
         Why does the deterministic policy take its action in ``observation``? An
         :class:`~sb3_anq.explain.Explanation` (a list for a batch): the action, exactly
-        ``predict(observation, deterministic=True)``, and the retrieved rows it came from, best first.
+        ``predict(observation, deterministic=True)``, and the rows it came from, with how they combine.
         """
         from sb3_anq.explain.explanation import explain
 
@@ -493,15 +461,13 @@ class ANQ(OffPolicyAlgorithm):
         """
         Remove evidence from the policy: drop the memory rows ``keys`` (or, given a boolean mask over
         ``memory.live_keys()``, the rows it marks) and re-index, so the next choice no longer sees
-        them. Their q values' influence on other rows goes at the next learning phase.
+        them (nor does the acting rule). Their q values' influence on other rows goes at the next
+        learning phase.
 
         :return: the keys dropped
         """
-        dropped = self.policy.forget(keys)
-        self.elite = self.policy.elite
-        return dropped
+        return self.policy.forget(keys)
 
-    # ------------------------------------------------------------------ saving and loading
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_sim_state_reader", "_last_sim_states"]
 
@@ -521,7 +487,13 @@ class ANQ(OffPolicyAlgorithm):
             same kind of device and torch build: for a model to be loaded on another device (CPU, GPU)
         """
         buffer = io.BytesIO()
-        super().save(buffer, exclude=exclude, include=include)
+        # What the acting rule learnt (e.g. the elite) is no tensor, so not in the policy's state dict:
+        # it goes with the attributes SB3 pickles, for this write only.
+        self._acting_rule_state = self.policy.acting_rule.state_dict()
+        try:
+            super().save(buffer, exclude=exclude, include=include)
+        finally:
+            del self._acting_rule_state
         embed = None if store_embeddings else self.policy.embed
         save_util.write_atomically(path, save_util.add_anq_members(buffer, self.replay_buffer, self.action_space, embed))
 
@@ -559,6 +531,15 @@ class ANQ(OffPolicyAlgorithm):
             save_util.memory_from_bytes(model.replay_buffer, memory_bytes, model.policy.embed)
         except (KeyError, ValueError, OSError) as error:
             raise ValueError(f"cannot load {path}: its memory does not fit this model: {error}") from error
-        model._attach_memory()
+        rule_state = model.__dict__.pop("_acting_rule_state", None)
+        if rule_state:
+            model.policy.acting_rule.load_state_dict(rule_state)
         save_util.set_rng_state(state, model.action_space)
         return model
+
+
+@contextlib.contextmanager
+def _timed(timings: dict[str, float], name: str) -> Iterator[None]:
+    tic = time.perf_counter()
+    yield
+    timings[name] = time.perf_counter() - tic

@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-import functools
 import math
-import warnings
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch as th
 import torch.nn.functional as F
 from gymnasium import spaces
-from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
+from sb3_anq.anq.acting import ActingRule, Decision, rule_class, uniform_actions
+from sb3_anq.anq.checks import check_spaces
 from sb3_anq.common.memory import KeyValueMemory
 
 
@@ -195,164 +194,12 @@ def contrastive_loss(z_t: th.Tensor, z_next: th.Tensor, temperature: float) -> t
     return F.cross_entropy(logits, targets)
 
 
-def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
-    """Raise a ``ValueError`` that names the space ANQ cannot take, and what to do instead."""
-    if not isinstance(action_space, spaces.Box):
-        raise ValueError(
-            f"ANQ acts in continuous action spaces only: it needs a gymnasium.spaces.Box action space, got "
-            f"{action_space}. For Discrete, MultiDiscrete or MultiBinary actions use an algorithm made for them "
-            "(e.g. DQN or PPO); combine a Dict or Tuple of continuous actions into one Box with an "
-            "action wrapper around the env."
-        )
-    if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
-        raise ValueError(
-            f"ANQ stores actions scaled to [-1, 1] and needs finite action bounds, got {action_space}. "
-            "Give the env's action space finite bounds (e.g. gymnasium.wrappers.RescaleAction)."
-        )
-    if not isinstance(observation_space, spaces.Box):
-        raise ValueError(
-            f"ANQ's Sim-Encoder takes a flat Box observation space, got {observation_space}. "
-            "Wrap Dict/Tuple observations with gymnasium.wrappers.FlattenObservation and one-hot encode Discrete ones."
-        )
-    if is_image_space(observation_space, check_channels=False):
-        raise ValueError(
-            f"ANQ's Sim-Encoder is an MLP and does not take image observations ({observation_space}). "
-            "Use a state-vector observation or a wrapper that turns images into features."
-        )
-
-
-class GaussianActionNoise(NormalActionNoise):
-    """
-    The exploration noise N(mu, sigma) of eq. (10), drawn from its own numpy ``Generator`` rather
-    than numpy's global state, so that ANQ never touches the user's random state. Copies (SB3 makes
-    one per env) share the generator: each env draws its own noise from one stream.
-    """
-
-    def __init__(self, mean: np.ndarray, sigma: np.ndarray, rng: np.random.Generator):
-        super().__init__(mean, sigma)
-        self.rng = rng
-
-    def __call__(self) -> np.ndarray:
-        return self.rng.normal(self._mu, self._sigma).astype(self._dtype)
-
-    def __deepcopy__(self, memo: dict) -> GaussianActionNoise:
-        return GaussianActionNoise(np.copy(self._mu), np.copy(self._sigma), self.rng)
-
-
-class Choice(NamedTuple):
-    """What ``ANQPolicy.choose`` decided, for a batch of ``n`` observations and ``k`` neighbours."""
-
-    actions: np.ndarray  #: (n, action_dim) scaled to [-1, 1]
-    chosen: np.ndarray  #: (n,) the key of the row whose action was taken (the largest weight); -1: random
-    keys: np.ndarray  #: (n, k) the neighbours' keys, nearest first (-1: none)
-    similarities: np.ndarray  #: (n, k) cosine similarity (elite: minus the standardised distance)
-    #: (n, k) the action as ``clip(sum_j weights_j * stored_action_j)`` over the neighbours; None
-    #: when every action is the chosen row's stored action itself
-    weights: np.ndarray | None = None
-
-
-class EliteEpisodes:
-    """
-    The best stored episodes, as the policy replays them (not in the paper: issue 17's research,
-    docs/research/learning-redesign.md). After each learning phase the ``elite_episodes`` finished
-    episodes of highest return are chosen; acting from them means taking the stored action of the
-    elite row nearest to the state, by the Euclidean distance of the observations standardised with
-    the memory's mean and std at that phase. A closed-loop replay of the best behaviour stored: a
-    noisy replay that survives longer becomes elite in turn (hill-climbing in trajectory space).
-
-    :param keys: the elite rows' memory keys
-    :param observations: their observations (as the policy sees them), ``(m, obs_dim)``
-    :param actions: their stored (scaled) actions
-    :param returns: the return of each row's episode
-    :param episode_ids: each row's episode
-    :param mean: per-dimension mean of the memory's observations at the phase
-    :param std: their standard deviation
-    """
-
-    def __init__(self, keys: np.ndarray, observations: np.ndarray, actions: np.ndarray, returns: np.ndarray,
-                 episode_ids: np.ndarray, mean: np.ndarray, std: np.ndarray):
-        self.keys = np.asarray(keys, dtype=np.int64)
-        self.observations = np.asarray(observations, dtype=np.float32).reshape(len(self.keys), -1)
-        self.actions = np.asarray(actions, dtype=np.float32)
-        self.returns = np.asarray(returns, dtype=np.float64)
-        self.episode_ids = np.asarray(episode_ids, dtype=np.int64)
-        self.mean = np.asarray(mean, dtype=np.float64).reshape(-1)
-        self.std = np.maximum(np.asarray(std, dtype=np.float64).reshape(-1), 1e-6)
-        self._points = ((self.observations - self.mean) / self.std).astype(np.float32)
-        self._sq_norms = np.einsum("ij,ij->i", self._points, self._points)
-
-    def __len__(self) -> int:
-        return len(self.keys)
-
-    @property
-    def n_episodes(self) -> int:
-        """How many episodes the elite rows come from."""
-        return len(np.unique(self.episode_ids))
-
-    def standardize(self, observations: np.ndarray) -> np.ndarray:
-        """Observations in the elite's coordinates (float64): minus the phase's mean, over its std."""
-        return (np.asarray(observations, dtype=np.float64).reshape(len(observations), -1) - self.mean) / self.std
-
-    def nearest(self, observations: np.ndarray, k: int, standardized: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """
-        The ``k`` nearest elite rows of each observation: ``(positions in the elite (n, k), distances
-        (n, k))``, nearest first. ``standardized``: ``standardize(observations)``, when the caller has it.
-        """
-        z = (self.standardize(observations) if standardized is None else standardized).astype(np.float32)
-        # |z|^2 - 2 z.p + |p|^2, clipped at 0, in place: one (n, m) array instead of four (every env step).
-        sq = (2 * z) @ self._points.T
-        np.subtract(np.einsum("ij,ij->i", z, z)[:, None], sq, out=sq)
-        sq += self._sq_norms
-        np.maximum(sq, 0.0, out=sq)
-        k = min(int(k), len(self.keys))
-        near = np.argpartition(sq, k - 1, axis=1)[:, :k] if k < len(self.keys) else np.tile(np.arange(k), (len(z), 1))
-        rows = np.arange(len(z))[:, None]
-        near = near[rows, np.argsort(sq[rows, near], axis=1, kind="stable")]
-        return near, np.sqrt(sq[rows, near])
-
-    def regression_weights(self, observations: np.ndarray, k: int, ridge: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """
-        Locally weighted linear regression of the action on the state over the ``k`` nearest elite
-        rows (Atkeson, Moore & Schaal 1997): fit ``a_j = b + K (z_j - z)`` with tricube weights of
-        the distance and a ridge penalty on ``K``, and act with ``b``. ``b`` is linear in the stored
-        actions, ``b = sum_j w_j a_j``: this returns ``(near (n, k), distances (n, k), w (n, k))``.
-        """
-        z = self.standardize(observations)
-        near, distances = self.nearest(observations, k, standardized=z)
-        design = np.empty(near.shape + (z.shape[1] + 1,))  # (n, k, d + 1): 1, z_j - z
-        design[:, :, 0] = 1.0
-        np.subtract(self._points[near], z[:, None, :], out=design[:, :, 1:])
-        scale = np.maximum(distances[:, -1:], 1e-9) * 1.0001
-        kernel = (1 - np.minimum(distances / scale, 1.0) ** 3) ** 3  # tricube
-        weighted = design * kernel[:, :, None]
-        gram = np.einsum("nki,nkj->nij", weighted, design)
-        gram += self._ridge_penalty(design.shape[2], ridge)
-        rows = np.linalg.solve(gram, np.transpose(weighted, (0, 2, 1)))  # (n, d + 1, k)
-        return near, distances, rows[:, 0, :]
-
-    @staticmethod
-    @functools.cache
-    def _ridge_penalty(size: int, ridge: float) -> np.ndarray:
-        """``ridge`` on the gains' diagonal; the intercept is not shrunk: the weights sum to 1."""
-        penalty = np.eye(size) * ridge
-        penalty[0, 0] = 0.0
-        penalty.setflags(write=False)
-        return penalty
-
-    def without(self, keys: np.ndarray) -> EliteEpisodes | None:
-        """The elite less the rows ``keys`` (``model.forget``); None when nothing is left."""
-        kept = ~np.isin(self.keys, keys)
-        if not kept.any():
-            return None
-        return EliteEpisodes(self.keys[kept], self.observations[kept], self.actions[kept], self.returns[kept],
-                             self.episode_ids[kept], self.mean, self.std)
-
-
 class ANQPolicy(BasePolicy):
     """
-    ANQ's policy: no actor network. It embeds the observation with the Sim-Encoder, SEARCHes the
-    ``n_neighbors`` nearest rows of the memory, and takes the stored action of the neighbour with
-    the highest q (eq. 8-10). The policy is therefore its data: ``memory`` is set by the algorithm.
+    ANQ's policy: no actor network. It embeds the observation with the Sim-Encoder and acts from
+    the memory's rows through its acting rule (:mod:`sb3_anq.anq.acting`): by default the paper's,
+    the stored action of the neighbour with the highest q (eq. 8-10). The policy is therefore its
+    data: the algorithm passes it the memory (:meth:`attach`).
 
     :param observation_space: observation space (flat Box)
     :param action_space: action space (Box)
@@ -363,10 +210,15 @@ class ANQPolicy(BasePolicy):
     :param temperature: temperature of the contrastive loss
     :param optimizer_class: optimiser of the Sim-Encoder (paper: Adam)
     :param optimizer_kwargs: extra optimiser arguments
+    :param n_neighbors: rows retrieved per choice (ANQ sets it from its own ``n_neighbors``)
+    :param acting_rule: ``"best_q"`` (the paper's, eq. 8-9), ``"elite"`` (the best stored episodes,
+        not in the paper) or an :class:`~sb3_anq.anq.acting.ActingRule` subclass
+    :param acting_rule_kwargs: the rule's own settings, e.g. ``dict(elite_episodes=10, elite_neighbors=16)``
     """
 
     memory: KeyValueMemory | None
     action_noise: ActionNoise | None
+    acting_rule: ActingRule
 
     def __init__(
         self,
@@ -379,6 +231,9 @@ class ANQPolicy(BasePolicy):
         temperature: float = 0.1,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
+        n_neighbors: int = 10,
+        acting_rule: str | type[ActingRule] = "best_q",
+        acting_rule_kwargs: dict[str, Any] | None = None,
     ):
         check_spaces(observation_space, action_space)
         if int(embedding_dim) < 1:
@@ -399,16 +254,25 @@ class ANQPolicy(BasePolicy):
         self.obs_dim = int(np.prod(observation_space.shape))
         self.encoder = SimEncoder(self.obs_dim, self.embedding_dim, self.net_arch, activation_fn)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
-        # Set by the algorithm: the memory searched, how many neighbours, the exploration noise,
-        # and the elite episodes the policy replays (None: the paper's choice, eq. 9, alone).
-        self.memory = None
-        self.elite: EliteEpisodes | None = None
-        self.elite_neighbors = 1
-        self.n_neighbors = 10
-        self.action_noise = None
+        self.acting_rule_kwargs = dict(acting_rule_kwargs or {})
+        self.acting_rule = rule_class(acting_rule)(action_space, self.embed, n_neighbors, **self.acting_rule_kwargs)  # type: ignore[arg-type]
+        self._acting_rule_spec = acting_rule
+        self.memory, self.action_noise = None, None  # given by the algorithm: attach()
         self._numpy_forward: Any = None  # the encoder's numpy forward while it can run in numpy (else False)
-        self._warned_random = False
         self._set_action_bounds()
+
+    def attach(self, memory: KeyValueMemory, action_noise: ActionNoise | None = None,
+               rng: np.random.Generator | None = None) -> None:
+        """
+        Act from ``memory`` (the algorithm's), explore with ``action_noise`` (``predict(deterministic=False)``),
+        and draw the acting rule's own random choices from ``rng``.
+        """
+        self.memory, self.action_noise = memory, action_noise
+        self.acting_rule.attach(memory, rng)
+
+    @property
+    def n_neighbors(self) -> int:
+        return self.acting_rule.n_neighbors
 
     def _apply(self, *args: Any, **kwargs: Any) -> ANQPolicy:
         self._numpy_forward = None  # the device may change
@@ -432,6 +296,9 @@ class ANQPolicy(BasePolicy):
             temperature=self.temperature,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
+            n_neighbors=self.n_neighbors,
+            acting_rule=self._acting_rule_spec,
+            acting_rule_kwargs=self.acting_rule_kwargs,
         )
         return data
 
@@ -468,100 +335,28 @@ class ANQPolicy(BasePolicy):
             raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
         return self.memory.search(self.embed(observations), self.n_neighbors, normalized=True)
 
-    def choose(self, observations: np.ndarray, from_elite: np.ndarray | None = None) -> Choice:
-        """
-        The action choice. The paper's, eq. (8)-(9): among the neighbours, the row with the highest
-        q (the first on ties); before any index exists (nothing learnt yet) the action is uniform
-        random. With an elite (``elite_episodes``), an action from the best stored episodes instead
-        (``_choose_from_elite``): for every observation, or for those marked in ``from_elite`` (the
-        exploring policy draws per episode which one it follows).
-        """
-        if self.elite is None or (from_elite is not None and not from_elite.any()):
-            return self._choose_by_q(observations)
-        if from_elite is None or from_elite.all():
-            return self._choose_from_elite(observations)
-        by_q, elite = self._choose_by_q(observations), self._choose_from_elite(observations[from_elite])
-        width = max(by_q.keys.shape[1], elite.keys.shape[1])
-        merged = []
-        for name, fill in (("actions", None), ("chosen", None), ("keys", -1), ("similarities", -np.inf), ("weights", 0.0)):
-            mine, theirs = getattr(by_q, name), getattr(elite, name)
-            if name == "weights":
-                mine, theirs = _one_hot_weights(by_q) if mine is None else mine, _one_hot_weights(elite) if theirs is None else theirs
-            if fill is not None:
-                mine, theirs = _pad_columns(mine, width, fill), _pad_columns(theirs, width, fill)
-            mine = mine.copy()
-            mine[from_elite] = theirs
-            merged.append(mine)
-        return Choice(*merged)
-
-    def _choose_from_elite(self, observations: np.ndarray) -> Choice:
-        """
-        The nearest elite row's stored action (``elite_neighbors=1``), or a locally weighted linear
-        regression of the action over the ``elite_neighbors`` nearest elite rows, ``clip(sum_j w_j
-        a_j)`` (``EliteEpisodes.regression_weights``; the chosen row is the one of largest weight).
-        """
-        assert self.elite is not None
-        weights = None
-        if self.elite_neighbors > 1:
-            near, distances, weights = self.elite.regression_weights(observations, self.elite_neighbors)
-            actions = _clip_to_unit(np.einsum("nk,nka->na", weights, self.elite.actions[near])).astype(np.float32)
-            chosen = self.elite.keys[near[np.arange(len(near)), weights.argmax(axis=1)]]
-            weights = weights.astype(np.float32)
-        else:
-            near, distances = self.elite.nearest(observations, self.n_neighbors)
-            actions, chosen = self.elite.actions[near[:, 0]], self.elite.keys[near[:, 0]]
-        return Choice(actions, chosen, self.elite.keys[near], (-distances).astype(np.float32), weights)
-
-    def _choose_by_q(self, observations: np.ndarray) -> Choice:
-        assert self.memory is not None
-        memory = self.memory
-        keys, sims = self.neighbors(observations)
-        n = len(keys)
-        if n == 1 and min(keys[0].tolist()) >= 0:  # one env step, every neighbour found: kept lean
-            chosen = keys[:, memory.q_of(keys[0]).argmax()]
-            return Choice(memory.action_of(chosen), chosen, keys, sims)
-        if (keys >= 0).all():
-            chosen = keys[np.arange(n), np.argmax(memory.q_of(keys), axis=1)]
-            return Choice(memory.action_of(chosen), chosen, keys, sims)
-        found = keys >= 0
-        rows_with = found.any(axis=1)
-        q = np.where(found, memory.q_of(np.where(found, keys, 0)), -np.inf)  # a missing neighbour never wins
-        picked = keys[np.arange(n), np.argmax(q, axis=1)]
-        chosen = np.where(rows_with, picked, -1)
-        actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)  # type: ignore[index]
-        actions[rows_with] = memory.action_of(picked[rows_with])
-        if not rows_with.all():  # no neighbour at all (nothing indexed yet)
-            if not memory.is_indexed and not self._warned_random:
-                warnings.warn(
-                    "ANQ acts uniformly at random (also with deterministic=True): no learning phase has run yet, "
-                    "so the memory has no index to act from. The first phase comes after train_freq env steps "
-                    "of learn(); train longer or lower train_freq.",
-                    stacklevel=3,
-                )
-                self._warned_random = True
-            actions[~rows_with] = self.random_actions(int((~rows_with).sum()))
-        return Choice(actions, chosen, keys, sims)
+    def choose(self, observations: np.ndarray) -> Decision:
+        """The deterministic policy's decision for a batch of observations, with its evidence (the acting rule's ``act``)."""
+        return self.acting_rule.act(observations)
 
     def forget(self, keys: Any) -> np.ndarray:
-        """FORGET rows (``ANQ.forget``): dropped from the memory (index rebuilt) and from the elite."""
+        """FORGET rows (``ANQ.forget``): dropped from the memory (index rebuilt) and from the acting rule."""
         assert self.memory is not None
         dropped = self.memory.forget(keys)
-        if self.elite is not None:
-            self.elite = self.elite.without(dropped)
+        self.acting_rule.forget(dropped)
         return dropped
 
     def random_actions(self, n: int) -> np.ndarray:
         """``n`` uniformly random actions, scaled to [-1, 1] (from the action space's own RNG)."""
-        return self.scale_action(np.array([self.action_space.sample() for _ in range(n)]))
+        return uniform_actions(self.action_space, n)  # type: ignore[arg-type]
 
-    def scaled_action(
-        self, observations: np.ndarray, action_noise: ActionNoise | None = None, from_elite: np.ndarray | None = None
-    ) -> np.ndarray:
+    def scaled_action(self, observations: np.ndarray, action_noise: ActionNoise | None = None, exploring: bool = False) -> np.ndarray:
         """
-        Action in [-1, 1]: the chosen neighbour's, plus one draw of ``action_noise`` (eq. 10; the
-        exploring policy), clipped to the bounds. Without noise, exactly a stored action.
+        Action in [-1, 1]: the acting rule's, plus one draw of ``action_noise`` (eq. 10; the
+        exploring policy), clipped to the bounds. ``exploring``: one row per env of ``learn()``'s
+        rollout (the rule's ``explore``). Without noise and not exploring, the deterministic policy.
         """
-        actions = self.choose(observations, from_elite).actions
+        actions = self.acting_rule.explore(observations) if exploring else self.acting_rule.act(observations).actions
         if action_noise is None:
             return actions
         noise = action_noise()
@@ -578,9 +373,9 @@ class ANQPolicy(BasePolicy):
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """
-        SB3's ``predict``: the action in the env's bounds. ``deterministic=True`` returns exactly the
-        stored action of the best neighbour; otherwise (the exploring policy) the exploration noise
-        is added once and the result clipped to the bounds.
+        SB3's ``predict``: the action in the env's bounds. ``deterministic=True`` returns the acting
+        rule's action (the paper's: exactly the stored action of the best neighbour); otherwise the
+        exploration noise is added once and the result clipped to the bounds.
         """
         obs, vectorized = self.check_observation(observation)
         actions = self.unscale_action(self.scaled_action(obs, None if deterministic else self.action_noise))
@@ -626,16 +421,6 @@ def _clip_to_unit(actions: np.ndarray) -> np.ndarray:
     np.minimum(actions, 1.0, out=actions)
     np.maximum(actions, -1.0, out=actions)
     return actions
-
-
-def _one_hot_weights(choice: Choice) -> np.ndarray:
-    return ((choice.keys == choice.chosen[:, None]) & (choice.chosen[:, None] >= 0)).astype(np.float32)
-
-
-def _pad_columns(values: np.ndarray, width: int, fill: float) -> np.ndarray:
-    if values.shape[1] >= width:
-        return values
-    return np.concatenate([values, np.full((len(values), width - values.shape[1]), fill, dtype=values.dtype)], axis=1)
 
 
 MlpPolicy = ANQPolicy
