@@ -1,4 +1,4 @@
-"""The elite (``elite_episodes``): the policy replays the best finished episodes stored."""
+"""The elite acting rule (``acting_rule="elite"``): the policy replays the best finished episodes stored."""
 
 import numpy as np
 import pytest
@@ -6,12 +6,18 @@ from conftest import TINY
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_anq import ANQ
+from sb3_anq.anq.acting import EliteRule
 from sb3_anq.common.memory import KeyValueMemory
+
+
+def elite(**settings):
+    """``policy_kwargs`` of the elite rule with these settings (and TINY's encoder)."""
+    return {"policy_kwargs": {**TINY["policy_kwargs"], "acting_rule": "elite", "acting_rule_kwargs": settings}}
 
 
 @pytest.fixture(scope="module")
 def elite_model():
-    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, elite_episodes=2, **TINY)
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, **{**TINY, **elite(elite_episodes=2)})
     model.learn(800)
     return model
 
@@ -29,7 +35,7 @@ def test_best_episodes_are_the_finished_ones_of_highest_return():
 
 
 def test_the_deterministic_policy_takes_the_nearest_elite_rows_action(elite_model):
-    elite = elite_model.elite
+    elite = elite_model.acting_rule.elite
     assert elite is not None and len(np.unique(elite.returns)) <= 2
     rows = elite_model.memory.get(elite.keys)
     obs = np.random.default_rng(1).normal(size=(50, 3)).astype(np.float32)
@@ -43,38 +49,59 @@ def test_the_deterministic_policy_takes_the_nearest_elite_rows_action(elite_mode
     assert "best episodes" in str(explanations[0])
 
 
+class _Episodes:
+    """A memory stand-in for the rule's draw: every env starts an episode at each step."""
+
+    def __init__(self, n_envs):
+        self.n_envs = n_envs
+
+    def steps_into_episode(self):
+        return np.zeros(self.n_envs, dtype=np.int64)
+
+
 def test_exploring_episodes_draw_whether_they_follow_the_elite(elite_model):
+    rule = elite_model.acting_rule
     obs = np.random.default_rng(2).normal(size=(20, 3)).astype(np.float32)
-    by_q = elite_model.policy.choose(obs, from_elite=np.zeros(20, bool))
-    from_elite = elite_model.policy.choose(obs, from_elite=np.ones(20, bool))
-    mask = np.arange(20) % 2 == 0
-    mixed = elite_model.policy.choose(obs, from_elite=mask)
-    for got, a, b in zip(mixed[:4], by_q[:4], from_elite[:4]):
-        assert np.array_equal(got[mask], b[mask]) and np.array_equal(got[~mask], a[~mask])
-    assert np.array_equal(mixed.weights, (mixed.keys == mixed.chosen[:, None]).astype(np.float32))
-    assert set(elite_model.elite.keys.tolist()) >= set(from_elite[1].tolist())
-    assert not set(elite_model.elite.keys.tolist()) >= set(by_q[1].tolist())
+    by_q, from_elite = rule.paper.act(obs), rule.act(obs)
+    assert by_q.rule == "q" and from_elite.rule == "elite"
+    assert set(rule.elite.keys.tolist()) >= set(from_elite.chosen.tolist())
+    assert not set(rule.elite.keys.tolist()) >= set(by_q.chosen.tolist())
+    memory, following = rule.memory, rule.following
+    try:
+        rule.memory = _Episodes(20)
+        rng_state = rule.rng.bit_generator.state
+        explored = rule.explore(obs)
+        rule.rng.bit_generator.state = rng_state
+        mask = rule.rng.random(20) < rule.elite_fraction  # the draw explore made, one per episode start
+        assert np.array_equal(rule.following, mask) and 0 < mask.sum() < 20
+        assert np.array_equal(explored[mask], from_elite.actions[mask])
+        assert np.array_equal(explored[~mask], by_q.actions[~mask])
+    finally:
+        rule.memory, rule.following = memory, following
 
 
 def test_forgetting_an_elite_row_removes_it_from_the_elite(tmp_path):
-    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, elite_episodes=1, **TINY)
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, **{**TINY, **elite(elite_episodes=1)})
     model.learn(400)
     obs = np.zeros((1, 3), np.float32)
     chosen = model.explain(obs[0]).chosen.key
     model.forget([chosen])
-    assert chosen not in model.elite.keys and model.explain(obs[0]).chosen.key != chosen
+    assert chosen not in model.acting_rule.elite.keys and model.explain(obs[0]).chosen.key != chosen
 
 
 def test_elite_settings_are_checked():
     env = make_vec_env("Pendulum-v1", n_envs=1, seed=0)
-    for name, value in [("elite_episodes", -1), ("elite_neighbors", 0)]:
+    for name, value in [("elite_episodes", -1), ("elite_neighbors", 0), ("elite_fraction", 1.5)]:
         with pytest.raises(ValueError, match=name):
-            ANQ("MlpPolicy", env, **{**TINY, name: value})
+            ANQ("MlpPolicy", env, **{**TINY, **elite(**{name: value})})
+    with pytest.raises(ValueError, match="acting_rule must be one of"):
+        ANQ("MlpPolicy", env, **{**TINY, "policy_kwargs": {"acting_rule": "best"}})
 
 
 def test_the_regression_over_elite_rows_is_an_exact_combination_of_stored_actions(elite_model):
     """elite_neighbors > 1: action = clip(sum_j w_j a_j) with the weights the explanation reports."""
-    elite_model.policy.elite_neighbors = 8  # more than n_neighbors (5)
+    rule = elite_model.acting_rule
+    rule.elite_neighbors = 8  # more than n_neighbors (5)
     try:
         obs = np.random.default_rng(3).normal(size=(30, 3)).astype(np.float32)
         actions, _ = elite_model.predict(obs, deterministic=True)
@@ -85,19 +112,27 @@ def test_the_regression_over_elite_rows_is_an_exact_combination_of_stored_action
             assert np.isclose(weights.sum(), 1.0, atol=1e-4)
             assert np.allclose(elite_model.policy.unscale_action(combined), action, atol=1e-5)
             assert np.array_equal(explanation.action, action)
-            assert explanation.chosen.weight == weights.max()
-        assert "locally weighted linear regression" in str(explanation)
-        mixed = elite_model.policy.choose(obs, from_elite=np.arange(30) % 2 == 0)
-        assert mixed.keys.shape == (30, 8) and np.allclose(mixed.weights.sum(axis=1), 1.0, atol=1e-4)
+            assert explanation.chosen.weight == weights.max() and explanation.n_neighbors == 8
+            # the sum before the clip, from the rows' float32 weights and stored actions, and the clip itself
+            assert np.allclose(weights @ np.stack([e.scaled_action for e in explanation.evidence]),
+                               explanation.weighted_sum, atol=1e-5)
+            assert np.array_equal(np.clip(explanation.weighted_sum, -1, 1).astype(np.float32), explanation.scaled_action)
+            assert np.array_equal(explanation.weights, weights)
+        assert "locally weighted linear regression" in str(explanation) and "clipped to [-1, 1]" in str(explanation)
+        assert explanation.to_dict()["combination"].startswith("action = unscale(clip(sum_j")
+        decision = elite_model.policy.choose(obs)
+        assert decision.keys.shape == (30, 8) and np.allclose(decision.weights.sum(axis=1), 1.0, atol=1e-4)
     finally:
-        elite_model.policy.elite_neighbors = 1
+        rule.elite_neighbors = 1
 
 
 def test_two_envs_learn_with_an_elite_regression():
-    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), seed=0, elite_episodes=2,
-                elite_neighbors=8, **{**TINY, "train_freq": 100})
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), seed=0,
+                **{**TINY, "train_freq": 100, **elite(elite_episodes=2, elite_neighbors=8)})
     model.learn(800)
-    assert model.elite is not None and model.policy.elite_neighbors == 8
+    rule = model.acting_rule
+    assert isinstance(rule, EliteRule) and rule.elite is not None and rule.elite_neighbors == 8
+    assert rule is model.policy.acting_rule and len(rule.following) == 2
 
 
 def test_the_report_says_how_actions_are_chosen(elite_model, tmp_path):
@@ -106,7 +141,7 @@ def test_the_report_says_how_actions_are_chosen(elite_model, tmp_path):
     write_report(elite_model, "Pendulum-v1", tmp_path / "report.html", n_samples=2, top=2, max_steps=20)
     page = (tmp_path / "report.html").read_text()
     assert "repeats the action taken in the most similar state of its 2 best stored episodes" in page
-    assert elite_model.elite.n_episodes == 2
+    assert elite_model.acting_rule.elite.n_episodes == 2
 
 
 def test_the_viewers_what_if_forgotten_follows_the_elite(elite_model):
@@ -129,7 +164,7 @@ def test_the_viewers_what_if_forgotten_follows_the_elite(elite_model):
 
 def test_the_regression_weights_are_the_weighted_ridge_solution(elite_model):
     """``regression_weights`` against the textbook formula, one observation at a time."""
-    elite, k = elite_model.elite, 6
+    elite, k = elite_model.acting_rule.elite, 6
     obs = np.random.default_rng(4).normal(size=(12, 3)).astype(np.float32)
     near, distances, weights = elite.regression_weights(obs, k)
     points = (elite.observations.astype(np.float64) - elite.mean) / elite.std

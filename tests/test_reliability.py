@@ -10,7 +10,6 @@ import pytest
 from conftest import TINY, SpacesEnv, assert_same_model
 from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_anq import ANQ
@@ -74,6 +73,19 @@ def test_rejects_unsupported_observation_spaces(observation_space, message):
         ANQ("MlpPolicy", SpacesEnv(observation_space, BOX1), **TINY)
 
 
+@pytest.mark.parametrize("policy", ["MultiInputPolicy", "CnnPolicy"])
+def test_rejects_sb3_policies_it_does_not_have_and_says_what_to_do(policy):
+    with pytest.raises(ValueError, match=rf"ANQ has no policy '{policy}': its one policy is 'MlpPolicy'.*FlattenObservation"):
+        ANQ(policy, "Pendulum-v1", **TINY)
+
+
+def test_set_parameters_warns_that_the_policy_is_the_memory(saved):
+    model, _ = saved
+    fresh = ANQ("MlpPolicy", "Pendulum-v1", **TINY)
+    with pytest.warns(UserWarning, match="ANQ's policy is its memory.*ANQ.load"):
+        fresh.set_parameters(model.get_parameters())
+
+
 def test_predict_and_explain_reject_wrong_observations(saved):
     model, _ = saved
     for call in (model.predict, model.explain):
@@ -130,15 +142,13 @@ def test_non_finite_value_in_the_second_of_two_envs(tmp_path):
         (dict(q_tolerance=-1.0), "q_tolerance must be > 0"),
         (dict(q_tolerance=float("nan")), "q_tolerance must be > 0"),
         (dict(gamma=float("nan")), r"gamma must lie in \[0, 1\)"),
-        (dict(noise_std=-1e-3), "noise_std"),
+        (dict(action_noise="normal"), "action_noise must be an SB3 ActionNoise"),
         (dict(n_neighbors=10_000), "n_neighbors"),
         (dict(gamma=1.0), "gamma"),
         (dict(gamma=-0.1), "gamma"),
         (dict(q_lower_bound="mc"), "q_lower_bound"),
-        (dict(noise_std_final=-1.0), "noise_std_final"),
-        (dict(noise_std_final=0.0, action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), np.ones(1))), "noise_std_final"),
         (dict(max_q_iterations=0), "max_q_iterations"),
-        (dict(ef_search=0), "ef_search"),
+        (dict(replay_buffer_kwargs=dict(ef_search=0)), "ef_search"),
     ],
 )
 def test_hyperparameters_are_checked_at_construction_and_at_load(saved, kwargs, message):

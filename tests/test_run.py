@@ -7,6 +7,8 @@ from conftest import SMALL
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+from sb3_anq.common.noise import DecayingGaussianActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
 from sb3_anq import ANQ
@@ -35,7 +37,8 @@ def test_deterministic_action_is_a_stored_action():
     model.learn(1_000)
     obs = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
     actions, _ = model.predict(obs, deterministic=True)
-    scaled, chosen, keys, _, _ = model.policy.choose(obs)
+    scaled, chosen, keys, _, rule, weights, _ = model.policy.choose(obs)
+    assert rule == "q" and weights is None
     rows = model.memory.get(chosen)
     np.testing.assert_array_equal(scaled, rows["action"])  # exactly the stored action
     np.testing.assert_array_equal(model.policy.unscale_action(rows["action"]), actions)
@@ -88,13 +91,15 @@ def test_learning_leaves_the_global_random_state_alone():
 
 def test_noise_differs_between_envs_and_follows_its_own_stream():
     env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
-    model = ANQ("MlpPolicy", env, seed=0, noise_std=0.3, noise_std_final=0.1, **SMALL)
+    given = DecayingGaussianActionNoise(np.zeros(1), np.full(1, 0.3), final_sigma=0.1)
+    model = ANQ("MlpPolicy", env, seed=0, action_noise=given, **SMALL)
+    assert given.rng is None and model.action_noise.rng is model._noise_rng  # ANQ's stream, the user's object untouched
     model.learn(1_000)
     noise = model.action_noise
     assert len(noise.noises) == 2 and noise.noises[0].rng is noise.noises[1].rng
     draws = noise()
     assert not np.array_equal(draws[0], draws[1])  # each env its own draw
-    assert np.allclose([n._sigma for n in noise.noises], 0.1, atol=1e-6)  # decayed in every env (0.1 in 0.1: none)
+    assert np.allclose([n.sigma for n in noise.noises], 0.1, atol=1e-6)  # decayed to the final sigma in every env
 
 
 def test_learning_phases_fall_on_multiples_of_train_freq():
@@ -142,12 +147,12 @@ def test_sb3_action_noise_object_is_used():
 
 
 def test_trajectory_bound_and_noise_decay_in_a_run():
-    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, q_lower_bound="trajectory", noise_std=0.2,
-                noise_std_final=0.0, **SMALL)
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, q_lower_bound="trajectory",
+                action_noise=DecayingGaussianActionNoise(np.zeros(1), np.full(1, 0.2), final_sigma=0.0), **SMALL)
     model.learn(2_000)
     # noise stepped down at each phase: after the last one (at 2000 of 2000 steps) it is the final value
     assert model._n_learning_phases == 4
-    assert np.allclose(model.action_noise._sigma, 0.0, atol=1e-6)
+    assert np.allclose(model.action_noise.sigma, 0.0, atol=1e-6) and model.logger.name_to_value["train/noise_std"] == 0.0
     assert model.policy.action_noise is model.action_noise
     # every q is at least its row's own-trajectory return bootstrapped by the chain end's q
     from sb3_anq.common.q_iteration import trajectory_terms

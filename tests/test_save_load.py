@@ -27,6 +27,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_anq import ANQ
+from sb3_anq.common.noise import DecayingGaussianActionNoise
 from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, _reproduces, read_memory_arrays
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -180,12 +181,29 @@ def test_load_leaves_the_global_random_state_alone(tmp_path):
 
 
 def test_trajectory_bound_and_noise_decay_survive_save_load(tmp_path):
-    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, q_lower_bound="trajectory", noise_std=0.2, noise_std_final=0.0, **SMALL)
+    noise = DecayingGaussianActionNoise(np.zeros(1), np.full(1, 0.2), final_sigma=0.0)
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, q_lower_bound="trajectory", action_noise=noise, **SMALL)
     model.learn(1_000)
     model.save(tmp_path / "m.zip")
     loaded = ANQ.load(tmp_path / "m.zip")
-    assert loaded.q_lower_bound == "trajectory" and loaded.noise_std_final == 0.0
-    assert np.allclose(loaded.action_noise._sigma, 0.0, atol=1e-6)
+    assert loaded.q_lower_bound == "trajectory" and isinstance(loaded.action_noise, DecayingGaussianActionNoise)
+    assert np.allclose(loaded.action_noise.sigma, 0.0, atol=1e-6) and loaded.action_noise.final_sigma == 0.0
+
+
+def test_a_model_with_the_elite_regression_acts_the_same_after_load(tmp_path):
+    rule = {"acting_rule": "elite", "acting_rule_kwargs": {"elite_episodes": 2, "elite_neighbors": 6}}
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **{**TINY, "policy_kwargs": {**TINY["policy_kwargs"], **rule}})
+    model.learn(800)
+    model.save(tmp_path / "elite.zip")
+    loaded = ANQ.load(tmp_path / "elite.zip")
+    assert loaded.policy.acting_rule_kwargs == rule["acting_rule_kwargs"] and loaded.acting_rule.elite_neighbors == 6
+    assert np.array_equal(loaded.acting_rule.elite.keys, model.acting_rule.elite.keys)
+    assert np.array_equal(loaded.acting_rule.following, model.acting_rule.following)
+    assert loaded._rule_rng.bit_generator.state == model._rule_rng.bit_generator.state
+    obs = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
+    assert np.array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    assert [e.to_dict() for e in loaded.explain(obs)] == [e.to_dict() for e in model.explain(obs)]
+    assert not hasattr(model, "_acting_rule_state") and not hasattr(loaded, "_acting_rule_state")
 
 
 # ---------------------------------------------------------------------------------------- files
@@ -357,7 +375,10 @@ def test_load_rejects_an_env_whose_spaces_differ(saved):
 
 
 # ---------------------------------------------------------------------------------------- resumption
-@pytest.mark.parametrize("n_envs, n_steps, extra", [(1, 400, {}), (2, 400, {}), (1, 700, {}), (2, 400, {"elite_episodes": 2})],
+ELITE = {"policy_kwargs": {**TINY["policy_kwargs"], "acting_rule": "elite", "acting_rule_kwargs": {"elite_episodes": 2}}}
+
+
+@pytest.mark.parametrize("n_envs, n_steps, extra", [(1, 400, {}), (2, 400, {}), (1, 700, {}), (2, 400, ELITE)],
                          ids=["1env", "2envs", "wrapped-before-save", "elite"])
 def test_resumed_training_is_bit_exact(tmp_path, n_envs, n_steps, extra):
     """learn(N); save; load; learn(M) == learn(N + M): memory, index, q, Sim-Encoder, Adam, actions. 800 rows

@@ -1,7 +1,8 @@
 """Answers to "why this action?" (paper section 4.2, Figure 4): the retrieved memory rows behind a choice.
 
-An explanation is built from the very call that acts (``ANQPolicy.choose``), so its action is the
-deterministic policy's action by construction, not a reconstruction of it.
+An explanation is built from the very call that acts (the acting rule's decision,
+``ANQPolicy.choose``), so its action is the deterministic policy's action by construction, not a
+reconstruction of it, and it says how the rule formed the action from the rows.
 """
 
 from __future__ import annotations
@@ -29,7 +30,9 @@ class Evidence:
 
     rank: int  #: 0 = the most similar
     key: int  #: memory key (``memory.get(key)`` returns this row while it is kept)
-    similarity: float  #: cosine similarity of its embedding to the query's (elite: minus the standardised distance)
+    #: cosine similarity of its embedding to the query's; under the elite rules minus the Euclidean
+    #: distance of the standardised observations (so that larger is nearer under every rule)
+    similarity: float
     observation: np.ndarray  #: stored s_t (unnormalised)
     next_observation: np.ndarray  #: stored s_t+1
     action: np.ndarray  #: the action taken there, in the env's bounds
@@ -43,8 +46,8 @@ class Evidence:
     env_index: int
     timestep: int  #: global env step at which it was collected
     sim_state: np.ndarray | None = None  #: MuJoCo concat(qpos, qvel) of s_t, if kept
-    #: its weight in the action, which is ``clip(sum of weight * stored action)`` over the evidence
-    #: (``elite_neighbors > 1``); None where the action is the chosen row's own
+    #: its weight in the action, which is ``clip(sum of weight * scaled_action, -1, 1)`` over the
+    #: evidence (rule "elite regression"); None where the action is the chosen row's own
     weight: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -60,10 +63,14 @@ class Explanation:
     """
     The answer to "why did you take this action in this state?".
 
-    ``action`` is exactly ``predict(observation, deterministic=True)``; ``chosen`` is the memory row
-    whose stored action it is (the neighbour with the highest q, eq. 9); ``evidence`` holds all the
-    retrieved neighbours, most similar first. When ``random`` is true there was nothing to retrieve
-    (see ``reason``): the action was uniform random, ``chosen`` is None and ``evidence`` empty.
+    ``action`` is exactly ``predict(observation, deterministic=True)``; ``evidence`` holds the rows
+    the rule used, most similar first; ``combination`` says how they formed the action. Under the
+    rules "q" (the neighbour with the highest q, eq. 9) and "elite" (the nearest row of the best
+    episodes) the action is the stored action of ``chosen``; under "elite regression" it is
+    ``clip(weighted_sum, -1, 1)`` in scaled units, ``weighted_sum = sum of e.weight * e.scaled_action``,
+    unscaled to the env's bounds (``chosen``: the row of largest weight). When ``random`` is true there
+    was nothing to retrieve (see ``reason``): the action was uniform random, ``chosen`` is None and
+    ``evidence`` empty.
     """
 
     observation: np.ndarray  #: as given to ``explain`` (what ``predict`` takes)
@@ -73,15 +80,35 @@ class Explanation:
     random: bool = False
     reason: str = ""
     #: how the action was chosen: "q" (the highest q among the neighbours, eq. 9), "elite" (the
-    #: nearest state of the best stored episodes, ``elite_episodes``) or "elite regression" (a
-    #: weighted combination of the actions of the nearest states of the best episodes)
+    #: nearest state of the best stored episodes) or "elite regression" (a weighted combination of
+    #: the actions of the nearest states of the best episodes)
     rule: str = "q"
-    elite_returns: tuple[float, ...] = ()  #: for ``rule == "elite"``: each evidence row's episode return
+    elite_returns: tuple[float, ...] = ()  #: under the elite rules: each evidence row's episode return
+    n_neighbors: int = 0  #: how many rows the rule retrieved (the evidence: fewer where some were missing)
+    scaled_action: np.ndarray | None = None  #: the action in scaled units ([-1, 1]), as the rule formed it
+    weighted_sum: np.ndarray | None = None  #: "elite regression": the weighted sum before the clip (scaled units)
 
     @property
     def chosen(self) -> Evidence | None:
         """The evidence row the action came from (None when it was random)."""
         return None if self.chosen_rank is None else self.evidence[self.chosen_rank]
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Each evidence row's weight in the scaled action (1 on ``chosen``, 0 elsewhere where the action is its own)."""
+        if self.rule == "elite regression":
+            return np.array([e.weight for e in self.evidence], dtype=np.float64)
+        return np.array([1.0 if e.rank == self.chosen_rank else 0.0 for e in self.evidence])
+
+    @property
+    def combination(self) -> str:
+        """How the action was formed from the evidence, as a formula."""
+        if self.random:
+            return "uniform random (no evidence)"
+        if self.rule == "elite regression":
+            return "action = unscale(clip(sum_j weight_j * scaled_action_j, -1, 1))"
+        which = "the highest q among the neighbours" if self.rule == "q" else "the nearest row of the best episodes"
+        return f"action = the stored action of the chosen row ({which})"
 
     def __str__(self) -> str:
         act = _vector(self.action)
@@ -133,6 +160,8 @@ class Explanation:
                 "of the action on the state, evaluated here, i.e. the sum of weight * action over the rows below "
                 "(the weights sum to 1; the result clipped to the action bounds). "
                 f"The largest weight, {best.weight:.3f}, is on {where}.",
+                f"Sum of weight * stored action (scaled to [-1, 1]): {_vector(self.weighted_sum)}; clipped to [-1, 1]: "
+                f"{_vector(self.scaled_action)}; in the env's bounds: {_vector(self.action)}.",
             ]
         else:
             lines = [
@@ -158,7 +187,12 @@ class Explanation:
         """Plain lists, numbers and strings (JSON-ready)."""
         return {
             "rule": self.rule,
+            "combination": self.combination,
+            "n_neighbors": self.n_neighbors,
             "elite_returns": list(self.elite_returns),
+            "weights": self.weights.tolist(),
+            "scaled_action": None if self.scaled_action is None else self.scaled_action.tolist(),
+            "weighted_sum": None if self.weighted_sum is None else self.weighted_sum.tolist(),
             "action": self.action.tolist(),
             "random": self.random,
             "reason": self.reason,
@@ -175,14 +209,16 @@ class Explanation:
 
 def choice_rule(policy: ANQPolicy) -> str:
     """In words, how the deterministic policy forms its action (the report and the viewer say it)."""
-    if policy.elite is None:
+    rule = policy.acting_rule
+    elite = getattr(rule, "elite", None)
+    if elite is None:
         return ("in each state it retrieves the most similar past states and repeats the action taken in the one "
                 "worth the most (the highest q)")
-    if policy.elite_neighbors > 1:
-        return (f"in each state it combines the actions taken in the {policy.elite_neighbors} most similar states of its "
-                f"{policy.elite.n_episodes} best stored episodes (a locally weighted regression on the state; the "
-                "weights are shown)")
-    return (f"in each state it repeats the action taken in the most similar state of its {policy.elite.n_episodes} "
+    if rule.elite_neighbors > 1:  # type: ignore[attr-defined]
+        return (f"in each state it combines the actions taken in the {rule.elite_neighbors} most similar states of its "  # type: ignore[attr-defined]
+                f"{elite.n_episodes} best stored episodes (a locally weighted regression on the state: the action is "
+                "the weighted sum of their stored actions, clipped to the action bounds)")
+    return (f"in each state it repeats the action taken in the most similar state of its {elite.n_episodes} "
             "best stored episodes")
 
 
@@ -193,22 +229,25 @@ def _vector(values: np.ndarray) -> str:
 def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanation]:
     """
     Explanations of the deterministic choices of ``policy`` for ``observation`` (one observation,
-    or a batch ``(n, *obs_shape)`` giving a list). The same validation, the same ``choose`` call and
-    the same unscaling as ``predict(observation, deterministic=True)``.
+    or a batch ``(n, *obs_shape)`` giving a list). The same validation, the same decision of the
+    acting rule (``policy.choose``) and the same unscaling as ``predict(observation, deterministic=True)``.
     """
     memory = policy.memory
     if memory is None:
         raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
     obs, vectorized = policy.check_observation(observation)
-    choice = policy.choose(obs)
-    chosen, keys, sims = choice.chosen, choice.keys, choice.similarities
-    actions = policy.unscale_action(choice.actions).reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
+    decision = policy.choose(obs)
+    chosen, keys = decision.chosen, decision.keys
+    actions = policy.unscale_action(decision.actions).reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
 
     found = keys >= 0
     rows = memory.get(keys[found])  # one GET for the whole batch, rows in (observation, rank) order
-    all_evidence = _evidence_rows(rows, sims[found], policy)
+    all_evidence = _evidence_rows(rows, decision.similarities[found], policy)
+    if decision.weights is not None:
+        for row, weight in zip(all_evidence, decision.weights[found].tolist()):
+            row.weight = weight
     reason = NO_INDEX_REASON if not memory.is_indexed else NO_NEIGHBOUR_REASON
-    elite = policy.elite  # with an elite the deterministic choice comes from it (ANQPolicy.choose)
+    elite = getattr(policy.acting_rule, "elite", None) if decision.rule.startswith("elite") else None
     returns_of = {} if elite is None else dict(zip(elite.keys.tolist(), elite.returns.tolist()))
     n_found = found.sum(axis=1).tolist()
     chosen_list = chosen.tolist()
@@ -224,15 +263,11 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
                 row.rank = rank
                 if row.key == chosen_list[i]:
                     chosen_rank = rank
-            if elite is None:
-                explanations.append(Explanation(obs[i], actions[i], tuple(evidence), chosen_rank))
-            else:
-                if choice.weights is not None:
-                    for row, weight in zip(evidence, choice.weights[i][found[i]].tolist()):
-                        row.weight = weight
-                explanations.append(Explanation(
-                    obs[i], actions[i], tuple(evidence), chosen_rank, rule="elite" if choice.weights is None else "elite regression",
-                    elite_returns=tuple(returns_of[e.key] for e in evidence)))
+            explanations.append(Explanation(
+                obs[i], actions[i], tuple(evidence), chosen_rank, rule=decision.rule,
+                elite_returns=tuple(returns_of[e.key] for e in evidence) if returns_of else (),
+                n_neighbors=keys.shape[1], scaled_action=decision.actions[i],
+                weighted_sum=None if decision.weighted_sum is None else decision.weighted_sum[i]))
         offset += n_found[i]
     return explanations if vectorized else explanations[0]
 

@@ -195,11 +195,10 @@ def forget_each(
     answers: dict[int, dict[int, dict[str, Any]]] = defaultdict(dict)
     if not covers:
         return answers, 0
-    shadow = copy.deepcopy(policy)  # the Sim-Encoder and the choice, and (policy.memory) a copy of the memory
-    pristine, pristine_elite = shadow.memory, shadow.elite
     for key in sorted(covers):
-        # a fresh copy per row: a few percent of the forget's own cost, which rebuilds the index
-        shadow.memory, shadow.elite = copy.deepcopy(pristine), pristine_elite
+        # a fresh copy per row (the Sim-Encoder, the acting rule and the memory): a few percent of the
+        # forget's own cost, which rebuilds the index
+        shadow = copy.deepcopy(policy)
         shadow.forget([key])  # the code of ANQ.forget
         for step in covers[key]:
             without = explain(shadow, explanations[step].observation)
