@@ -33,8 +33,8 @@ args = parser.parse_args()
 
 def objective(trial: optuna.Trial) -> float:
     trial.set_user_attr("n_timesteps", args.n_timesteps)  # caps train_freq at a quarter of the budget
-    params = sample_anq_params(trial)
     env = make_vec_env(args.env, n_envs=1)
+    params = sample_anq_params(trial, n_actions=env.action_space.shape[0])  # noise_std: an action noise that wide
     eval_env = make_vec_env(args.env, n_envs=1)
     # Fixed, small-scale settings; the sampled ones (n_neighbors, noise_std, ...) come on top.
     model = ANQ("MlpPolicy", env, buffer_size=100_000, gradient_steps=50, **params)

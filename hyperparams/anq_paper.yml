@@ -4,12 +4,14 @@
 #
 # (sb3-anq resolves `-conf paper` to this file; `-conf path/to/anq_paper.yml` works too). These are
 # also the ANQ class defaults: learning rate 3e-4, batch 512, memory of 500,000 rows, HNSW M=16 and
-# ef=10, a learning phase every 40,000 env steps, 10 neighbours; the paper does not state the number
-# of encoder minibatches per phase (100 here), the exploration noise (sigma 0.1) or gamma (0.99).
+# ef=10 (`replay_buffer_kwargs`, the memory's index), a learning phase every 40,000 env steps, 10
+# neighbours; the paper does not state the number of encoder minibatches per phase (100 here), the
+# exploration noise (`noise_std`: sigma 0.1 of ANQ's Gaussian noise, in scaled action units [-1, 1])
+# or gamma (0.99). The keys are described in hyperparams/anq.yml and docs/hyperparameters.md.
 # The paper's budget is 10 million steps on its tasks (Hopper, Walker2d, HalfCheetah, Ant, and
 # Humanoid here); the other tasks, which the paper did not run, keep the budget of anq.yml.
 # hyperparams/anq.yml (the default without -conf) holds the settings tuned in this project's
-# ablation (README, Results).
+# ablation (docs/results.md).
 
 Hopper-v4: &paper
   n_timesteps: !!float 1e7
@@ -17,8 +19,7 @@ Hopper-v4: &paper
   learning_rate: !!float 3e-4
   batch_size: 512
   buffer_size: 500000
-  hnsw_m: 16
-  ef_search: 10
+  replay_buffer_kwargs: "dict(hnsw_m=16, ef_search=10)"
   train_freq: 40000
   gradient_steps: 100
   n_neighbors: 10
@@ -56,8 +57,7 @@ MountainCarContinuous-v0: &paper-classic
   learning_rate: !!float 3e-4
   batch_size: 512
   buffer_size: 500000
-  hnsw_m: 16
-  ef_search: 10
+  replay_buffer_kwargs: "dict(hnsw_m=16, ef_search=10)"
   train_freq: 40000
   gradient_steps: 100
   n_neighbors: 10

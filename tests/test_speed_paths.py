@@ -124,7 +124,7 @@ def test_search_from_entries_where_given_and_from_the_top_elsewhere():
 
 
 def test_learning_phase_with_ef_construction():
-    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, ef_construction=16, **SMALL)
+    model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, replay_buffer_kwargs=dict(ef_construction=16), **SMALL)
     model.learn(1_000)
     assert model.memory.ef_construction == 16
     assert model.memory.is_indexed and np.isfinite(model.memory.get(model.memory.live_keys())["q"]).all()

@@ -35,6 +35,8 @@ from stable_baselines3.common.noise import NormalActionNoise  # noqa: E402
 
 from sb3_anq import ANQ  # noqa: E402
 from sb3_anq.zoo import hyperparams_path  # noqa: E402
+from sb3_anq.common.memory import KeyValueMemory  # noqa: E402
+from sb3_anq.common.noise import DEFAULT_SIGMA  # noqa: E402
 from sb3_anq.zoo.hyperparams_opt import convert_anq_params, sample_anq_params  # noqa: E402
 
 IN_CI = os.environ.get("SB3_ANQ_CI") == "1"
@@ -222,7 +224,8 @@ def test_distributed_tuning_journal_file(tmp_path):
     runs = sorted((tmp_path / "logs" / "anq").glob("Pendulum-v1_*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
     model = ANQ.load(runs[-1] / "Pendulum-v1.zip")
     trial = study.trials[1].params
-    assert model.n_neighbors == trial["n_neighbors"] and model.ef_search == trial["ef_search"]
+    assert model.n_neighbors == trial["n_neighbors"] and model.memory.ef_search == trial["ef_search"]
+    assert np.isclose(model.action_noise.sigma[0], trial["noise_std"])
     assert model.gamma == pytest.approx(1 - trial["one_minus_gamma"])
     assert model.policy.embedding_dim == trial["embedding_dim"]
 
@@ -320,20 +323,26 @@ def test_search_space_caps_train_freq_by_budget_and_builds_anq():
         params = sample_anq_params(trial, n_actions=1, n_envs=1, additional_args={})
         assert 500 <= params["train_freq"] <= max(500, min(40_000, budget // 4))
         assert 0.9 <= params["gamma"] < 1.0
-        assert convert_anq_params(trial.params) == params  # what --trial-id reloads
+        reloaded = convert_anq_params(trial.params)  # what --trial-id reloads: noise_std stays the zoo's key
+        assert np.isclose(reloaded.pop("noise_std"), params["action_noise"].sigma[0])
+        assert reloaded == {name: value for name, value in params.items() if name != "action_noise"}
         model = ANQ("MlpPolicy", "Pendulum-v1", buffer_size=1_000, batch_size=64, **params)
         assert model.policy.embedding_dim == params["policy_kwargs"]["embedding_dim"]
-        assert model.n_neighbors == params["n_neighbors"] and model.ef_search == params["ef_search"]
+        assert model.n_neighbors == params["n_neighbors"]
+        assert model.memory.ef_search == params["replay_buffer_kwargs"]["ef_search"]
+        assert model.action_noise.sigma[0] == params["action_noise"].sigma[0]
         study.tell(trial, 0.0)
     for _ in range(50):  # a search keeps only ef_search candidates: never fewer than the neighbours asked for
         trial = study.ask()
         params = sample_anq_params(trial)
-        assert params["ef_search"] >= params["n_neighbors"], params
+        assert params["replay_buffer_kwargs"]["ef_search"] >= params["n_neighbors"], params
         study.tell(trial, 0.0)
 
 
-ZOO_KEYS = {"n_timesteps", "policy", "env_wrapper", "normalize", "n_envs", "noise_type", "frame_stack",
+ZOO_KEYS = {"n_timesteps", "policy", "env_wrapper", "normalize", "n_envs", "noise_type", "noise_std", "frame_stack",
             "callback", "vec_env_wrapper", "monitor_kwargs", "env_kwargs"}
+#: The plugin's own key (sb3_anq.zoo.registration.zoo_action_noise): ANQ's noise decays to this sigma.
+PLUGIN_KEYS = {"noise_std_final"}
 TASKS = ["Hopper", "Walker2d", "HalfCheetah", "Ant", "Swimmer", "InvertedPendulum", "InvertedDoublePendulum",
          "Reacher", "Humanoid"]
 
@@ -347,15 +356,19 @@ def test_hyperparams_file(preset):
     anq_arguments = set(inspect.signature(ANQ).parameters)
     for env_id, entry in entries.items():
         assert {"n_timesteps", "policy"} <= set(entry), env_id
-        unknown = set(entry) - anq_arguments - ZOO_KEYS
+        unknown = set(entry) - anq_arguments - ZOO_KEYS - PLUGIN_KEYS
         assert not unknown, f"{env_id}: not ANQ arguments: {unknown}"
     if preset == "paper":  # every task with the paper's settings, which are the ANQ defaults
         defaults = {name: p.default for name, p in inspect.signature(ANQ).parameters.items()}
+        memory_defaults = {name: p.default for name, p in inspect.signature(KeyValueMemory).parameters.items()}
         for env_id, entry in entries.items():
-            for name in ("learning_rate", "batch_size", "buffer_size", "hnsw_m", "ef_search", "train_freq",
-                         "n_neighbors", "gradient_steps", "noise_std", "gamma"):
+            for name in ("learning_rate", "batch_size", "buffer_size", "train_freq", "n_neighbors", "gradient_steps",
+                         "gamma"):
                 assert entry.get(name, defaults[name]) == defaults[name], (env_id, name)
-            assert set(entry) <= {"n_timesteps", "policy", "env_wrapper"} | set(defaults), env_id
+            for name, value in eval(entry.get("replay_buffer_kwargs", "{}")).items():  # the zoo evaluates the string too
+                assert value == memory_defaults[name], (env_id, name)
+            assert entry.get("noise_std", DEFAULT_SIGMA) == DEFAULT_SIGMA, env_id
+            assert set(entry) <= {"n_timesteps", "policy", "env_wrapper", "noise_std"} | set(defaults), env_id
         for task in ("Hopper", "Walker2d", "HalfCheetah", "Ant"):
             assert entries[f"{task}-v4"]["n_timesteps"] == entries[f"{task}-v5"]["n_timesteps"] == 1e7  # paper budget
 

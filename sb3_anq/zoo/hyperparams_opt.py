@@ -46,11 +46,15 @@ def sample_anq_params(
         "ef_search": trial.suggest_int("ef_search", max(4, n_neighbors), 64, log=True),
     }
     trial.set_user_attr("gamma", 1.0 - params["one_minus_gamma"])
-    return convert_anq_params(params)
+    return convert_anq_params(params, n_actions)
 
 
-def convert_anq_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
-    """Turn the sampled values (``trial.params``) into ANQ constructor arguments."""
+def convert_anq_params(sampled_params: dict[str, Any], n_actions: int | None = None) -> dict[str, Any]:
+    """
+    Turn the sampled values (``trial.params``) into ANQ constructor arguments. ``noise_std`` becomes
+    ANQ's Gaussian ``action_noise`` given ``n_actions``; without it (the zoo's ``--trial-id``) it stays
+    a zoo key, which the zoo registration turns into that noise.
+    """
     hyperparams = dict(sampled_params)
     if "one_minus_gamma" in hyperparams:
         hyperparams["gamma"] = 1.0 - float(hyperparams.pop("one_minus_gamma"))
@@ -58,7 +62,14 @@ def convert_anq_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
         policy_kwargs = dict(hyperparams.get("policy_kwargs") or {})
         policy_kwargs["embedding_dim"] = int(hyperparams.pop("embedding_dim"))
         hyperparams["policy_kwargs"] = policy_kwargs
-    for name in ("n_neighbors", "train_freq", "ef_search"):
+    for name in ("n_neighbors", "train_freq"):
         if name in hyperparams:
             hyperparams[name] = int(hyperparams[name])
+    if "ef_search" in hyperparams:  # a memory setting
+        hyperparams["replay_buffer_kwargs"] = {**(hyperparams.get("replay_buffer_kwargs") or {}),
+                                               "ef_search": int(hyperparams.pop("ef_search"))}
+    if n_actions is not None and "noise_std" in hyperparams:
+        from sb3_anq.common.noise import gaussian_noise
+
+        hyperparams["action_noise"] = gaussian_noise(int(n_actions), float(hyperparams.pop("noise_std")))
     return hyperparams

@@ -36,12 +36,15 @@ def _patch_experiment_manager(manager: type) -> None:
     - without ``-conf``, read this project's ``hyperparams/anq.yml`` (the zoo only looks inside its
       own package); ``-conf paper`` (a preset name, see ``sb3_anq.zoo.PRESETS``) reads ``anq_paper.yml``;
     - give each Optuna trial the run's budget as the user attribute ``n_timesteps``, so that the
-      sampler keeps ``train_freq`` small enough for several learning phases to happen.
+      sampler keeps ``train_freq`` small enough for several learning phases to happen;
+    - read the entries' ``noise_std`` (and ``noise_std_final``) without ``noise_type`` as ANQ's own
+      Gaussian noise (:func:`zoo_action_noise`); with ``noise_type`` the zoo builds its own noise.
     """
     if getattr(manager, "_sb3_anq_patched", False):
         return
     original_init = manager.__init__
     original_objective = manager.objective
+    original_noise = manager._preprocess_action_noise
     init_signature = inspect.signature(original_init)
 
     @functools.wraps(original_init)
@@ -61,6 +64,34 @@ def _patch_experiment_manager(manager: type) -> None:
             trial.set_user_attr("n_timesteps", int(self.n_timesteps))
         return original_objective(self, trial)
 
+    @functools.wraps(original_noise)
+    def _preprocess_action_noise(self: Any, hyperparams: dict[str, Any], saved_hyperparams: dict[str, Any], env: Any) -> dict[str, Any]:
+        if self.algo == ALGO_NAME:
+            hyperparams = zoo_action_noise(hyperparams, int(env.action_space.shape[0]))
+        return original_noise(self, hyperparams, saved_hyperparams, env)
+
     manager.__init__ = __init__
     manager.objective = objective
+    manager._preprocess_action_noise = _preprocess_action_noise
     manager._sb3_anq_patched = True
+
+
+def zoo_action_noise(hyperparams: dict[str, Any], action_dim: int) -> dict[str, Any]:
+    """
+    A zoo entry's noise keys as ANQ's ``action_noise``. Without ``noise_type``: ``noise_std`` is sigma
+    of ANQ's Gaussian noise in scaled action units (default 0.1) and ``noise_std_final`` (if not None)
+    the sigma it decays to over the budget, drawn from ANQ's own noise stream. With ``noise_type``
+    the zoo builds its noise from ``noise_std`` itself; ``noise_std_final`` cannot schedule it.
+    """
+    from sb3_anq.common.noise import DEFAULT_SIGMA, gaussian_noise
+
+    hyperparams = dict(hyperparams)
+    final = hyperparams.pop("noise_std_final", None)
+    if hyperparams.get("noise_type") is not None:
+        if final is not None:
+            raise ValueError("noise_std_final decays ANQ's own Gaussian noise; it cannot schedule the zoo's noise_type "
+                             f"{hyperparams['noise_type']!r} noise. Drop one of them (e.g. -params noise_std_final:None).")
+        return hyperparams
+    if "noise_std" in hyperparams or final is not None:
+        hyperparams["action_noise"] = gaussian_noise(action_dim, float(hyperparams.pop("noise_std", DEFAULT_SIGMA)), final)
+    return hyperparams
