@@ -14,19 +14,20 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_anq.anq.checks import check_policy, check_spaces
+from sb3_anq.anq.acting import ActingRule
+from sb3_anq.anq.checks import check_hyperparameters, check_policy, check_spaces, warn_if_no_phase_can_run
 from sb3_anq.anq.policies import ANQPolicy, contrastive_loss
 from sb3_anq.common import save_util
 from sb3_anq.common.buffers import ANQMemory
 from sb3_anq.common.memory import sorted_positions
-from sb3_anq.common.noise import GaussianActionNoise, gaussian_noise
-from sb3_anq.common.q_iteration import LOWER_BOUNDS, QIterationResult, episode_returns, iterate_q
+from sb3_anq.common.noise import step_noise_schedule, with_noise_stream
+from sb3_anq.common.q_iteration import QIterationResult, episode_returns, iterate_q
 from sb3_anq.common.sim_state import SimStateReader
 from sb3_anq.common.utils import release_free_heap
 
@@ -37,27 +38,12 @@ class ANQ(OffPolicyAlgorithm):
     """
     Approximate Nearest-Neighbor Q Learning (ANQ), a white-box, memory-based algorithm for
     continuous control: "ANQ: Approximate Nearest-Neighbor Q Learning" (NeurIPS 2023 submission).
-    There is no actor network; the policy is its memory of past transitions. Algorithm 1:
+    There is no actor network; the policy is its memory of past transitions. Algorithm 1: at each
+    env step the policy's acting rule (:mod:`sb3_anq.anq.acting`; the paper's: the stored action of
+    the nearest row with the highest q, eq. 8-10) acts and the transition is APPENDed; every
+    ``train_freq`` steps a learning phase (``train``) runs Algorithm 1's steps, one method each.
 
-    - acting (``collect_rollouts``): embed s_t with the Sim-Encoder, SEARCH the ``n_neighbors``
-      nearest stored rows, take the stored action of the one with the highest q, add Gaussian
-      noise (eq. 8-10), APPEND the transition. The policy's acting rule
-      (``policy_kwargs=dict(acting_rule=...)``, :mod:`sb3_anq.anq.acting`) makes the choice: the
-      paper's by default, or the best stored episodes' (``"elite"``, not in the paper);
-    - every ``train_freq`` steps, a learning phase (``train``), each step a method:
-      1. ``_update_encoder``: contrastive learning on (s_t, s_t+1) pairs (eq. 4);
-      2. ``_embed``: re-embed every row, then INDEX; 3. ``_search_successors``: SEARCH the
-      neighbours of every row's s_t+1 once; 4. ``_evaluate_policy``: iterate ``q = r + gamma *
-      mean(q[neighbours])`` over all rows until the largest change is below ``q_tolerance``
-      (eq. 6-7), then UPDATE the q column; 5. the acting rule's ``refresh`` (the elite's choice).
-
-    New rows start their first policy evaluation from the discounted return of their episode: any
-    start converges to the same fixed point (a gamma-contraction), a close one in fewer sweeps.
-
-    The defaults are the paper's settings (section 4.1) where it gives them: learning rate 3e-4,
-    batch 512, Adam, memory of 500,000 rows, HNSW M=16 and ef=10 (the memory's defaults), learning
-    every 40,000 env steps, 10 neighbours. Where it is silent the choice is documented below and in
-    docs/hyperparameters.md.
+    The defaults are the paper's settings (section 4.1); where it is silent, see docs/hyperparameters.md.
 
     :param policy: the policy (``"MlpPolicy"``, i.e. :class:`ANQPolicy`)
     :param env: the environment (Box observation and action spaces)
@@ -71,11 +57,9 @@ class ANQ(OffPolicyAlgorithm):
         tuple ``(n, "episode")`` counts episodes instead
     :param gradient_steps: Sim-Encoder minibatches per learning phase (paper: not stated; 100)
     :param n_neighbors: neighbours retrieved per action choice and per value estimate (paper 10)
-    :param action_noise: the exploration noise, an SB3 ``ActionNoise`` in scaled action units
-        ([-1, 1]). None: the paper's N(0, 0.1) (sigma not stated there), drawn from ANQ's own noise
-        stream. ``sb3_anq.common.noise.DecayingGaussianActionNoise`` decays sigma linearly over the
-        ``learn()`` budget (not in the paper); a ``GaussianActionNoise`` given without a generator
-        draws from ANQ's noise stream
+    :param action_noise: the exploration noise, an SB3 ``ActionNoise`` in scaled action units. None: the
+        paper's N(0, 0.1) from ANQ's own noise stream; ``sb3_anq.common.noise``'s Gaussian noises given
+        no generator draw from that stream, and ``DecayingGaussianActionNoise`` decays over ``learn()``
     :param q_tolerance: stop the Q iteration when the largest change of a sweep is below this (> 0)
     :param max_q_iterations: at most this many sweeps per learning phase
     :param q_lower_bound: ``"none"`` (paper: eq. 7 alone) or ``"trajectory"``: each sweep takes
@@ -83,14 +67,13 @@ class ANQ(OffPolicyAlgorithm):
         (GEM/MFEC-style; not in the paper)
     :param normalize_observations: standardise the Sim-Encoder's inputs with the memory's mean and
         std at each learning phase (not in the paper: False; redundant with ``VecNormalize``)
-    :param store_sim_state: keep the MuJoCo state (qpos, qvel) of s_t in every row, so that retrieved
-        states can be rendered (``sb3_anq.explain``). None: for MuJoCo envs in a DummyVecEnv (free)
-        but not through SubprocVecEnv (a pipe round trip per step); True: both; False: never
+    :param store_sim_state: keep the MuJoCo state (qpos, qvel) of s_t in every row to render retrieved states
+        (``sb3_anq.explain``). None: in a DummyVecEnv (free), not through SubprocVecEnv; True: both; False: never
     :param replay_buffer_class: the memory class (default :class:`ANQMemory`)
-    :param replay_buffer_kwargs: arguments of the memory: the HNSW index's ``hnsw_m`` (graph degree,
-        paper 16), ``ef_search`` (paper "ef" 10) and ``ef_construction`` (not stated; 16)
+    :param replay_buffer_kwargs: arguments of the memory: its HNSW index's ``hnsw_m`` (paper 16),
+        ``ef_search`` (paper "ef" 10) and ``ef_construction`` (not stated; 16)
     :param policy_kwargs: arguments of the policy: the Sim-Encoder's (``net_arch``, ``embedding_dim``,
-        ``temperature``, ...) and the acting rule (``acting_rule``, ``acting_rule_kwargs``)
+        ``temperature``, ...) and the acting rule's (``acting_rule``, ``acting_rule_kwargs``)
     :param stats_window_size: episodes averaged in the rollout logs
     :param tensorboard_log: tensorboard log folder (None: no tensorboard)
     :param verbose: 0 none, 1 info, 2 debug
@@ -160,29 +143,6 @@ class ANQ(OffPolicyAlgorithm):
         if _init_setup_model:
             self._setup_model()
 
-    def _check_hyperparameters(self) -> None:
-        freq = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else self.train_freq
-        freq = freq[0] if isinstance(freq, tuple) else freq
-        checks = [
-            (int(self.n_neighbors) >= 1, f"n_neighbors must be at least 1, got {self.n_neighbors}."),
-            (int(self.batch_size) >= 1, f"batch_size must be at least 1, got {self.batch_size}."),
-            (int(self.buffer_size) >= int(self.batch_size), f"buffer_size ({self.buffer_size}) must be at least batch_size ({self.batch_size})."),
-            (int(self.n_neighbors) <= int(self.buffer_size),
-             f"n_neighbors ({self.n_neighbors}) cannot exceed the memory size buffer_size ({self.buffer_size})."),
-            (0.0 <= float(self.gamma) < 1.0, f"gamma must lie in [0, 1), got {self.gamma}."),
-            (self.action_noise is None or isinstance(self.action_noise, ActionNoise),
-             f"action_noise must be an SB3 ActionNoise or None (the paper's Gaussian noise), got {self.action_noise!r}."),
-            (float(self.q_tolerance) > 0.0, f"q_tolerance must be > 0, got {self.q_tolerance}."),
-            (int(self.max_q_iterations) >= 1, f"max_q_iterations must be at least 1, got {self.max_q_iterations}."),
-            (int(self.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {self.gradient_steps}."),
-            (self.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {self.q_lower_bound!r}."),
-            (int(self.learning_starts) >= 0, f"learning_starts must be >= 0, got {self.learning_starts}."),
-            (int(freq) >= 1, f"train_freq must be at least 1, got {freq}."),
-        ]
-        for passed, message in checks:
-            if not passed:
-                raise ValueError(message)
-
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
         # Checked here, before SB3 wraps the env (e.g. transposes images) and asserts on its spaces:
@@ -191,16 +151,13 @@ class ANQ(OffPolicyAlgorithm):
         return OffPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
 
     def _setup_model(self) -> None:
-        self._check_hyperparameters()
+        check_hyperparameters(self)
         self.replay_buffer_kwargs = dict(self.replay_buffer_kwargs or {})
         if "sim_state_dim" not in self.replay_buffer_kwargs:  # a loaded model keeps its saved width
             self.replay_buffer_kwargs["sim_state_dim"] = SimStateReader.width(self.env, self.store_sim_state)
         self.policy_kwargs = {**self.policy_kwargs, "n_neighbors": int(self.n_neighbors)}
         super()._setup_model()
-        if self.action_noise is None:
-            self.action_noise = gaussian_noise(int(np.prod(self.action_space.shape)), rng=self._noise_rng)  # type: ignore[arg-type]
-        elif isinstance(self.action_noise, GaussianActionNoise) and self.action_noise.rng is None:
-            self.action_noise = self.action_noise.with_generator(self._noise_rng)
+        self.action_noise = with_noise_stream(self.action_noise, int(np.prod(self.action_space.shape)), self._noise_rng)  # type: ignore[arg-type]
         self._attach()
 
     def _attach(self) -> None:
@@ -214,9 +171,8 @@ class ANQ(OffPolicyAlgorithm):
 
     def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
         """
-        SB3's ``set_parameters``: the Sim-Encoder's weights and its optimiser only. ANQ's policy is its
-        memory (and its acting rule's state): to copy a trained agent use ``save``/``load``, or
-        ``load_replay_buffer`` for the memory (acting needs a learning phase after it, or a loaded index).
+        SB3's ``set_parameters``: the Sim-Encoder's weights and optimiser only (so ``get_parameters`` too).
+        ANQ's policy is its memory and its acting rule's state: copy an agent with ``save``/``load``.
         """
         super().set_parameters(load_path_or_dict, exact_match, device)
         if len(self.replay_buffer) == 0 and self.num_timesteps == 0:
@@ -227,19 +183,16 @@ class ANQ(OffPolicyAlgorithm):
             )
 
     @property
-    def memory(self) -> ANQMemory:
-        """The key-value memory (the same object as ``replay_buffer``)."""
+    def memory(self) -> ANQMemory:  # the same object as replay_buffer
         return self.replay_buffer
 
     @property
-    def acting_rule(self) -> Any:
-        """The policy's acting rule (``policy.acting_rule``)."""
+    def acting_rule(self) -> ActingRule:  # the policy's (policy.acting_rule)
         return self.policy.acting_rule
 
     # ------------------------------------------------------------------ collecting (acting, APPEND)
-    def _sample_action(
-        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _sample_action(self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+                       ) -> tuple[np.ndarray, np.ndarray]:
         if self.num_timesteps < learning_starts or not self.replay_buffer.is_indexed:
             scaled = self.policy.random_actions(n_envs)
         else:
@@ -252,15 +205,8 @@ class ANQ(OffPolicyAlgorithm):
             self._last_sim_states = reader.read_or_nan(self.replay_buffer.sim_state_dim)
         return self.policy.unscale_action(scaled), scaled
 
-    def _store_transition(
-        self,
-        replay_buffer: ReplayBuffer,
-        buffer_action: np.ndarray,
-        new_obs: np.ndarray | dict[str, np.ndarray],
-        reward: np.ndarray,
-        dones: np.ndarray,
-        infos: list[dict[str, Any]],
-    ) -> None:
+    def _store_transition(self, replay_buffer: ReplayBuffer, buffer_action: np.ndarray, new_obs: np.ndarray | dict[str, np.ndarray],
+                          reward: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> None:
         # The memory keeps the unnormalised observations and rewards (as SB3's buffers do).
         vec_normalize = self._vec_normalize_env
         if vec_normalize is not None:
@@ -277,22 +223,15 @@ class ANQ(OffPolicyAlgorithm):
             self._last_original_obs = new_obs_
 
     # ------------------------------------------------------------------ the learning loop (Algorithm 1)
-    def learn(
-        self: SelfANQ,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "ANQ",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfANQ:
+    def learn(self: SelfANQ, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 4,
+              tb_log_name: str = "ANQ", reset_num_timesteps: bool = True, progress_bar: bool = False) -> SelfANQ:
         total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         self._attach()  # _setup_learn may have vectorised the action noise
         callback.on_training_start(locals(), globals())
         assert self.env is not None and isinstance(self.train_freq, TrainFreq)
         per_step = self.train_freq.unit == TrainFrequencyUnit.STEP
         if per_step and not self.replay_buffer.is_indexed:
-            self._warn_if_no_phase_can_run(total_timesteps)
+            warn_if_no_phase_can_run(self, total_timesteps)
         while self.num_timesteps < total_timesteps:
             train_freq = self.train_freq
             if per_step:
@@ -314,21 +253,6 @@ class ANQ(OffPolicyAlgorithm):
                 self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)
         callback.on_training_end()
         return self
-
-    def _warn_if_no_phase_can_run(self, total_timesteps: int) -> None:
-        """A budget that ends before the first learning phase leaves a policy that acts at random: say so."""
-        n_envs = self.env.num_envs  # type: ignore[union-attr]
-        per_env = -(-(total_timesteps - self.num_timesteps) // n_envs)
-        until_phase = self.train_freq.frequency - self._steps_since_learning  # type: ignore[union-attr]
-        first = max(until_phase, (self.learning_starts - self.num_timesteps) // n_envs + 1)
-        if per_env < first:
-            warnings.warn(
-                f"learn() will run no learning phase: the budget ends at {total_timesteps} env steps, but the first "
-                f"phase comes after {self.num_timesteps + first * n_envs} (train_freq={self.train_freq.frequency} "  # type: ignore[union-attr]
-                f"steps per env, learning_starts={self.learning_starts}). Until a phase has run every action is "
-                "uniformly random, also with deterministic=True. Raise the budget or lower train_freq.",
-                stacklevel=3,
-            )
 
     def _encoder_inputs(self, observations: np.ndarray) -> np.ndarray:
         """Stored (unnormalised) observations as the policy sees them: through VecNormalize if used."""
@@ -357,7 +281,7 @@ class ANQ(OffPolicyAlgorithm):
         with _timed(timings, "q_iteration"):
             result = self._evaluate_policy(keys, rows, neighbor_rows, successors)  # 4.
         refreshed = self.policy.acting_rule.refresh(keys, rows, inputs)  # 5. after policy evaluation
-        self._step_noise_schedule()
+        noise_std = step_noise_schedule(self.action_noise, self._current_progress_remaining)  # a decaying one
         self._n_updates += gradient_steps
         self._n_learning_phases += 1
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -367,6 +291,8 @@ class ANQ(OffPolicyAlgorithm):
                             ("q_max_change", result.max_change), ("q_converged", int(result.converged)),
                             ("memory_size", len(memory)), ("mean_q", float(np.mean(result.q_values))), *refreshed.items()):
             self.logger.record(f"train/{name}", value)
+        if noise_std is not None:
+            self.logger.record("train/noise_std", noise_std)
         for name, seconds in timings.items():
             self.logger.record(f"time/learn_{name}_s", seconds)
         release_free_heap()
@@ -390,10 +316,8 @@ class ANQ(OffPolicyAlgorithm):
         return losses
 
     def _embed(self, keys: np.ndarray, rows: dict[str, np.ndarray], inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """
-        2. Re-embed every row: e_t, stored for SEARCH (INDEX follows), and e_t+1 for the value of s_t+1.
-        Returns ``(e_t+1, each row's successor position, the position whose s_t is the row's s_t+1 or -1)``.
-        """
+        """2. Re-embed every row: e_t for SEARCH (INDEX follows), e_t+1 for the value of s_t+1 (returned,
+        with each row's successor position and the position whose s_t is the row's s_t+1, or -1)."""
         memory, policy = self.replay_buffer, self.policy
         embeddings = policy.embed(inputs)
         # s_t+1 of a row is mostly s_t of the next row of its episode: reuse that embedding.
@@ -408,12 +332,9 @@ class ANQ(OffPolicyAlgorithm):
 
     def _search_successors(self, keys: np.ndarray, rows: dict[str, np.ndarray], next_embeddings: np.ndarray,
                            next_rows: np.ndarray) -> np.ndarray:
-        """
-        3. SEARCH the ``n_neighbors`` of every s_t+1, once per phase: their positions in ``keys`` (-1: none).
+        """3. SEARCH the ``n_neighbors`` of every s_t+1, once per phase: their positions in ``keys`` (-1: none).
         A terminal s_t+1 has no value (eq. 7 does not bootstrap there): no search. Where s_t+1 is the next
-        row's s_t, the search starts from that row's own node in the graph (about 40% less search time,
-        same recall).
-        """
+        row's s_t, the search starts from that row's node in the graph (about 40% less time, same recall)."""
         bootstraps = ~rows["terminated"]
         neighbor_keys = np.full((len(keys), self.n_neighbors), -1, dtype=np.int64)
         if bootstraps.any():
@@ -437,15 +358,6 @@ class ANQ(OffPolicyAlgorithm):
         self._evaluated_next_key = self.replay_buffer.next_key
         return result
 
-    def _step_noise_schedule(self) -> None:
-        """A noise with a schedule (``set_progress``, e.g. ``DecayingGaussianActionNoise``) follows the learn() budget."""
-        noises = self.action_noise.noises if isinstance(self.action_noise, VectorizedActionNoise) else [self.action_noise]
-        scheduled = [noise for noise in noises if hasattr(noise, "set_progress")]
-        for noise in scheduled:
-            noise.set_progress(self._current_progress_remaining)
-        if scheduled and hasattr(scheduled[0], "sigma"):
-            self.logger.record("train/noise_std", float(np.mean(scheduled[0].sigma)))
-
     # ------------------------------------------------------------------ explaining
     def explain(self, observation: np.ndarray) -> Any:
         """
@@ -459,12 +371,9 @@ class ANQ(OffPolicyAlgorithm):
 
     def forget(self, keys: Any) -> np.ndarray:
         """
-        Remove evidence from the policy: drop the memory rows ``keys`` (or, given a boolean mask over
-        ``memory.live_keys()``, the rows it marks) and re-index, so the next choice no longer sees
-        them (nor does the acting rule). Their q values' influence on other rows goes at the next
-        learning phase.
-
-        :return: the keys dropped
+        Remove evidence from the policy: drop the memory rows ``keys`` (or those a boolean mask over
+        ``memory.live_keys()`` marks) from the memory and the acting rule, so the next choice no longer
+        sees them; their q values' influence on other rows goes at the next learning phase. Returns them.
         """
         return self.policy.forget(keys)
 
@@ -474,17 +383,15 @@ class ANQ(OffPolicyAlgorithm):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []
 
-    def save(
-        self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Any = None, include: Any = None, store_embeddings: bool = False
-    ) -> None:
+    def save(self, path: str | pathlib.Path | io.BufferedIOBase, exclude: Any = None, include: Any = None,
+             store_embeddings: bool = False) -> None:
         """
-        Save the model and its memory in one zip file, each value once (file format 2,
-        ``sb3_anq.common.save_util``, docs/file-format.md). The write is atomic: a crash or a kill during
-        save leaves any previous file intact (a killed save may leave a ``.<name>.tmp-<pid>`` file beside it).
+        Save the model, its memory and its acting rule's state in one zip file (docs/file-format.md),
+        atomically: a crash or a kill during save leaves any previous file intact.
 
-        :param store_embeddings: keep the memory's embeddings in the file (about 100 MB more at 500k rows) instead
-            of computing them again at load, where the Sim-Encoder gives them bit for bit only on the
-            same kind of device and torch build: for a model to be loaded on another device (CPU, GPU)
+        :param store_embeddings: keep the memory's embeddings in the file (about 100 MB more at 500k rows)
+            instead of computing them again at load, which gives them bit for bit only on the same kind of
+            device and torch build: for a model to be loaded on another device (CPU, GPU)
         """
         buffer = io.BytesIO()
         # What the acting rule learnt (e.g. the elite) is no tensor, so not in the policy's state dict:

@@ -1,12 +1,20 @@
-"""Checks that an env's spaces and a policy name are ones ANQ can take, with what to do instead."""
+"""Checks of what ANQ is given (its arguments, the env's spaces, a policy name), each error saying what to do."""
 
 from __future__ import annotations
 
-from typing import Any
+import warnings
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.type_aliases import TrainFreq
+
+from sb3_anq.common.q_iteration import LOWER_BOUNDS
+
+if TYPE_CHECKING:
+    from sb3_anq.anq.anq import ANQ
 
 
 def check_policy(policy: Any, aliases: dict[str, Any]) -> None:
@@ -46,3 +54,42 @@ def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) ->
         )
 
 
+def check_hyperparameters(model: ANQ) -> None:
+    """Raise a ``ValueError`` naming the first of ANQ's arguments whose value it cannot take."""
+    freq = model.train_freq.frequency if isinstance(model.train_freq, TrainFreq) else model.train_freq
+    freq = freq[0] if isinstance(freq, tuple) else freq
+    checks = [
+        (int(model.n_neighbors) >= 1, f"n_neighbors must be at least 1, got {model.n_neighbors}."),
+        (int(model.batch_size) >= 1, f"batch_size must be at least 1, got {model.batch_size}."),
+        (int(model.buffer_size) >= int(model.batch_size), f"buffer_size ({model.buffer_size}) must be at least batch_size ({model.batch_size})."),
+        (int(model.n_neighbors) <= int(model.buffer_size),
+         f"n_neighbors ({model.n_neighbors}) cannot exceed the memory size buffer_size ({model.buffer_size})."),
+        (0.0 <= float(model.gamma) < 1.0, f"gamma must lie in [0, 1), got {model.gamma}."),
+        (model.action_noise is None or isinstance(model.action_noise, ActionNoise),
+         f"action_noise must be an SB3 ActionNoise or None (the paper's Gaussian noise), got {model.action_noise!r}."),
+        (float(model.q_tolerance) > 0.0, f"q_tolerance must be > 0, got {model.q_tolerance}."),
+        (int(model.max_q_iterations) >= 1, f"max_q_iterations must be at least 1, got {model.max_q_iterations}."),
+        (int(model.gradient_steps) >= 0, f"gradient_steps must be >= 0, got {model.gradient_steps}."),
+        (model.q_lower_bound in LOWER_BOUNDS, f"q_lower_bound must be one of {LOWER_BOUNDS}, got {model.q_lower_bound!r}."),
+        (int(model.learning_starts) >= 0, f"learning_starts must be >= 0, got {model.learning_starts}."),
+        (int(freq) >= 1, f"train_freq must be at least 1, got {freq}."),
+    ]
+    for passed, message in checks:
+        if not passed:
+            raise ValueError(message)
+
+
+def warn_if_no_phase_can_run(model: ANQ, total_timesteps: int) -> None:
+    """A budget that ends before the first learning phase leaves a policy that acts at random: say so."""
+    n_envs = model.env.num_envs  # type: ignore[union-attr]
+    per_env = -(-(total_timesteps - model.num_timesteps) // n_envs)
+    until_phase = model.train_freq.frequency - model._steps_since_learning  # type: ignore[union-attr]
+    first = max(until_phase, (model.learning_starts - model.num_timesteps) // n_envs + 1)
+    if per_env < first:
+        warnings.warn(
+            f"learn() will run no learning phase: the budget ends at {total_timesteps} env steps, but the first "
+            f"phase comes after {model.num_timesteps + first * n_envs} (train_freq={model.train_freq.frequency} "  # type: ignore[union-attr]
+            f"steps per env, learning_starts={model.learning_starts}). Until a phase has run every action is "
+            "uniformly random, also with deterministic=True. Raise the budget or lower train_freq.",
+            stacklevel=3,
+        )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, VectorizedActionNoise
 
 #: The paper's noise (sigma of eq. 10, in scaled action units [-1, 1]; the paper does not state it).
 DEFAULT_SIGMA = 0.1
@@ -86,3 +86,21 @@ def gaussian_noise(action_dim: int, sigma: float = DEFAULT_SIGMA, final_sigma: f
     if final_sigma is None:
         return GaussianActionNoise(mu, scale, rng)
     return DecayingGaussianActionNoise(mu, scale, final_sigma, rng)
+
+
+def with_noise_stream(noise: ActionNoise | None, action_dim: int, rng: np.random.Generator) -> ActionNoise:
+    """ANQ's noise: the paper's N(0, 0.1) from ``rng`` when none is given; a Gaussian one without a generator draws from ``rng``."""
+    if noise is None:
+        return gaussian_noise(action_dim, rng=rng)
+    if isinstance(noise, GaussianActionNoise) and noise.rng is None:
+        return noise.with_generator(rng)
+    return noise
+
+
+def step_noise_schedule(noise: ActionNoise | None, progress_remaining: float) -> float | None:
+    """Set the progress of a noise with a schedule (``set_progress``; each env's copy): its mean sigma, or None."""
+    noises = noise.noises if isinstance(noise, VectorizedActionNoise) else [noise]
+    scheduled = [each for each in noises if hasattr(each, "set_progress")]
+    for each in scheduled:
+        each.set_progress(progress_remaining)
+    return float(np.mean(scheduled[0].sigma)) if scheduled and hasattr(scheduled[0], "sigma") else None
