@@ -137,9 +137,8 @@ class ANQ(OffPolicyAlgorithm):
         self._evaluated_next_key = 0  # rows with a key from here on have not been evaluated yet
         # ANQ's own random streams (the noise of eq. 10, the encoder's minibatches, the acting rule's
         # draws), never numpy's global state: saved with the model, so resumption is exact.
-        noise_seed, sample_seed, rule_seed = np.random.SeedSequence(seed).spawn(3)
-        self._noise_rng, self._sample_rng = np.random.default_rng(noise_seed), np.random.default_rng(sample_seed)
-        self._rule_rng = np.random.default_rng(rule_seed)
+        streams = np.random.SeedSequence(seed).spawn(3)
+        self._noise_rng, self._sample_rng, self._rule_rng = (np.random.default_rng(stream) for stream in streams)
         if _init_setup_model:
             self._setup_model()
 
@@ -176,11 +175,9 @@ class ANQ(OffPolicyAlgorithm):
         """
         super().set_parameters(load_path_or_dict, exact_match, device)
         if len(self.replay_buffer) == 0 and self.num_timesteps == 0:
-            warnings.warn(
-                "set_parameters copied the Sim-Encoder's weights only: ANQ's policy is its memory, and this model's "
-                "memory is empty, so it acts at random. Use ANQ.load(path) for the whole agent, or load_replay_buffer.",
-                stacklevel=2,
-            )
+            warnings.warn("set_parameters copied the Sim-Encoder's weights only: ANQ's policy is its memory, and this "
+                          "model's memory is empty, so it acts at random. Use ANQ.load(path) for the whole agent, or "
+                          "load_replay_buffer.", stacklevel=2)
 
     @property
     def memory(self) -> ANQMemory:  # the same object as replay_buffer
@@ -361,9 +358,9 @@ class ANQ(OffPolicyAlgorithm):
     # ------------------------------------------------------------------ explaining
     def explain(self, observation: np.ndarray) -> Any:
         """
-        Why does the deterministic policy take its action in ``observation``? An
-        :class:`~sb3_anq.explain.Explanation` (a list for a batch): the action, exactly
-        ``predict(observation, deterministic=True)``, and the rows it came from, with how they combine.
+        Why does the deterministic policy take its action in ``observation``? An :class:`~sb3_anq.explain.Explanation`
+        (a list for a batch): the action, exactly ``predict(observation, deterministic=True)``, the rows it came
+        from and how they combine.
         """
         from sb3_anq.explain.explanation import explain
 
