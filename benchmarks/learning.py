@@ -30,7 +30,7 @@ from sb3_anq import ANQ
 # at 70k; it is left out.)
 PRESETS: dict[str, dict[str, Any]] = {
     "small": dict(buffer_size=100_000, train_freq=2_000, gradient_steps=50, batch_size=512, n_neighbors=10,
-                  noise_std=0.1, gamma=0.99),
+                  gamma=0.99),  # and the paper's noise, sigma 0.1 (ANQ's default action_noise)
     "paper": dict(),  # the class defaults are the paper's settings
 }
 
@@ -96,7 +96,7 @@ def main() -> None:
     parser.add_argument("--eval-freq", type=int, default=10_000)
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--target", type=float, default=None, help="return to reach (reported per seed)")
-    parser.add_argument("--params", type=json.loads, default={}, help='JSON overrides, e.g. \'{"noise_std": 0.2}\'')
+    parser.add_argument("--params", type=json.loads, default={}, help='JSON overrides, e.g. \'{"n_neighbors": 5}\'')
     parser.add_argument("--threads", type=int, default=1, help="threads for FAISS and torch (0: their defaults)")
     parser.add_argument("--json-out", default=None, help="also write the raw results here")
     args = parser.parse_args()

@@ -216,7 +216,7 @@ def main() -> None:
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
     settings = {"defaults": {}}
     if args.paper_settings:
-        settings["efConstruction 40"] = dict(ef_construction=40)
+        settings["efConstruction 40"] = dict(replay_buffer_kwargs=dict(ef_construction=40))
     for size in args.sizes:
         for label, kwargs in settings.items():
             r = learning_phase(args.env, size, args.gradient_steps, **kwargs)
