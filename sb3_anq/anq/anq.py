@@ -514,7 +514,8 @@ class ANQ(OffPolicyAlgorithm):
         """
         Save the model and its memory in one zip file, each value once (file format 2,
         ``sb3_anq.common.save_util``, docs/file-format.md). The write is atomic: a crash or a kill during
-        save leaves any previous file intact (a killed save may leave a ``.<name>.tmp-<pid>`` file beside it).
+        save leaves any previous file intact (a killed save leaves a ``.<name>.tmp-<pid>`` file beside it,
+        removed by the next save of the same path). A failed write (a full disk) is an ``OSError`` naming the path.
 
         :param store_embeddings: keep the memory's embeddings in the file (about 100 MB more at 500k rows) instead
             of computing them again at load, where the Sim-Encoder gives them bit for bit only on the
@@ -537,9 +538,10 @@ class ANQ(OffPolicyAlgorithm):
         **kwargs: Any,
     ) -> SelfANQ:
         """
-        Load a model saved by :meth:`save`, memory included. A file that is truncated, damaged (every
-        zip member's CRC-32 and the memory's SHA-256 are checked), not an ANQ file, of another format
-        version, or given with an env whose spaces differ raises a ``ValueError`` naming the file.
+        Load a model saved by :meth:`save`, memory included. A file that cannot be loaded (truncated,
+        damaged, not an ANQ file, of another format version, or given with an env whose spaces differ)
+        raises one ``ValueError`` naming the file and the member at fault. The checksums catch
+        accidents, not tampering, and SB3's members are pickled: load only files from a trusted source.
 
         Resuming (same env object, ``force_reset=False``, then ``learn(m, reset_num_timesteps=False)``)
         continues bit for bit on the CPU: docs/design.md, "Saving and resuming", says what is in the file.
@@ -552,13 +554,9 @@ class ANQ(OffPolicyAlgorithm):
             with th.random.fork_rng(devices=[]):
                 model = super().load(io.BytesIO(raw), env=env, device=device, custom_objects=custom_objects,
                                      print_system_info=print_system_info, force_reset=force_reset, **kwargs)
-        except (KeyError, ValueError, RuntimeError) as error:  # e.g. an env whose spaces differ
+        except Exception as error:  # e.g. an env whose spaces differ; the members were checked before
             raise ValueError(f"cannot load {path}: {error}") from error
-        save_util.refuse_removed_settings(model.__dict__, path)
-        try:
-            save_util.memory_from_bytes(model.replay_buffer, memory_bytes, model.policy.embed)
-        except (KeyError, ValueError, OSError) as error:
-            raise ValueError(f"cannot load {path}: its memory does not fit this model: {error}") from error
+        save_util.load_memory(model.replay_buffer, memory_bytes, model.policy.embed, path)
         model._attach_memory()
         save_util.set_rng_state(state, model.action_space)
         return model

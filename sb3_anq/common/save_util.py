@@ -3,12 +3,16 @@
 The file is SB3's save file (``data``, ``policy.pth``, ...) with three more members:
 
 - ``anq_memory.npz``: the memory, each value once (``encode_memory``: the rows, q values, the HNSW
-  graph; the embeddings are computed again at load), a zip of deflated ``.npy`` arrays;
+  graph; the embeddings are computed again at load), a zip of ``.npy`` arrays, most of them deflated;
 - ``anq_memory.sha256``: its SHA-256, checked at load;
 - ``anq_state.json``: the file format version and the action space's RNG state.
 
-(Not ``*.pth``: SB3 reads those as torch state dicts.) The layout, what is derived and how it is
-checked: docs/file-format.md.
+(Not ``*.pth``: SB3 reads those as torch state dicts.) One format is read: ``FILE_FORMAT_VERSION``.
+The checks at load (``read_anq_members``, ``load_memory``) turn every file that cannot be loaded
+into one ``ValueError`` naming the file and the member at fault, and inflate nothing past the size a
+memory of the model's ``buffer_size`` can need. They catch accidents (a truncated copy, a flipped
+bit), not tampering: whoever edits a file can recompute its checksums, and SB3's members are pickled,
+so a model file must come from a trusted source. The layout and the checks: docs/file-format.md.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import concurrent.futures
 import hashlib
 import io
 import json
+import math
 import os
 import pathlib
 import struct
@@ -28,6 +33,7 @@ from typing import Any
 
 import faiss
 import numpy as np
+import torch as th
 from gymnasium import spaces
 
 from sb3_anq.common.hnsw import HNSWIndex
@@ -36,32 +42,22 @@ from sb3_anq.common.memory import MEMORY_FORMAT_VERSION, KeyValueMemory, episode
 MEMORY_MEMBER = "anq_memory.npz"
 CHECKSUM_MEMBER = "anq_memory.sha256"
 STATE_MEMBER = "anq_state.json"
-#: 2: the memory stores each value once (``encode_memory``), deflated. 1 (sb3-anq 0.1, 0.2): the memory's
-#: ``state_dict`` whole (every column, the embeddings and the serialised index), uncompressed. Both load.
+#: The one format this version writes and reads (docs/file-format.md).
 FILE_FORMAT_VERSION = 2
-READABLE_FORMAT_VERSIONS = (1, 2)
 #: zlib level of the memory's deflated arrays: their size is about the same at any level, 1 is the fastest.
 COMPRESS_LEVEL = 1
 #: Threads deflating (at save) and inflating (at load) the memory's arrays.
 COMPRESS_THREADS = 2
-#: ``format_version`` of the memory's arrays in file format 2 (``encode_memory``); in format 1 they are the
-#: memory's ``state_dict`` (``MEMORY_FORMAT_VERSION`` 1).
+#: ``format_version`` of the memory's arrays (``encode_memory``), the first array of ``anq_memory.npz``.
 MEMORY_LAYOUT_VERSION = 2
 #: Rows the save re-embeds to check that the Sim-Encoder gives the stored embeddings again (spread
 #: over the memory; more than ``NUMPY_MAX_BATCH``, so through the same torch path as the load's).
 EMBEDDING_CHECK_ROWS = 8192
-
-#: Settings of sb3-anq 0.1 (ANQ arguments) that measured no gain and were removed in 0.2 (docs/results.md, "Removed
-#: levers"), with the value that means "off". A model saved with one of them on cannot be loaded.
-REMOVED_SETTINGS = {
-    "q_aggregation": "mean",
-    "min_similarity": None,
-    "unknown_value": "ignore",
-    "neighbor_weighting": "uniform",
-    "online_writes": False,
-    "softmax_temperature": None,
-    "search_from_successor": True,
-}
+#: The most a member of SB3's that the zip compressed may inflate to (ANQ.save and SB3 store every
+#: member as it is, so only a re-zipped or crafted file has one): far above any Sim-Encoder's weights.
+SB3_MEMBER_MAX_BYTES = 256 * 2**20
+#: The members a model file cannot do without.
+REQUIRED_MEMBERS = ("data", "policy.pth", "policy.optimizer.pth", MEMORY_MEMBER, CHECKSUM_MEMBER, STATE_MEMBER)
 
 #: The Sim-Encoder as the memory sees it: observations in, embeddings out.
 Embed = Callable[[np.ndarray], np.ndarray]
@@ -71,10 +67,9 @@ _DAMAGED = "(truncated or corrupted?); it cannot be loaded: use an earlier copy 
 
 def memory_to_bytes(memory: KeyValueMemory | None, embed: Embed | None = None) -> bytes:
     """
-    The memory in file format 2 (``encode_memory``) as a zip of ``.npy`` arrays, deflated
-    (``<name>.npy.zlib``) but for the low bytes of floats (``<name>_low_bytes.npy``): in threads,
-    which zlib lets run at once, not by zipfile, which would deflate one member after the other.
-    Empty for no memory.
+    The memory (``encode_memory``) as a zip of ``.npy`` arrays, deflated (``<name>.npy.zlib``) but for
+    the low bytes of floats (``<name>_low_bytes.npy``): in threads, which zlib lets run at once, not by
+    zipfile, which would deflate one member after the other. Empty for no memory.
     """
     if memory is None:
         return b""
@@ -90,22 +85,102 @@ def memory_to_bytes(memory: KeyValueMemory | None, embed: Embed | None = None) -
     return buffer.getvalue()
 
 
-def read_memory_arrays(data: bytes) -> dict[str, np.ndarray]:
-    """The arrays of ``memory_to_bytes``'s image (or of a format-1 file's ``.npz``), by name."""
-    with zipfile.ZipFile(io.BytesIO(data)) as npz:
-        members = {name: npz.read(name) for name in npz.namelist()}
+def read_memory_arrays(data: bytes, limits: Callable[[str], int] | None = None) -> dict[str, np.ndarray]:
+    """
+    The arrays of ``memory_to_bytes``'s image, by name. ``limits(name)`` is the most bytes the array
+    ``name`` may hold (``memory_limits``): one larger is refused from its ``.npy`` header, before it
+    is inflated, and none inflates past the size its header declares. A ``ValueError`` names the array.
+    """
+    try:
+        npz = zipfile.ZipFile(io.BytesIO(data))
+    except Exception:  # zipfile raises several types on a damaged directory; any of them means the same
+        raise ValueError("it is not a zip of arrays") from None
+    with npz:
+        infos = npz.infolist()
+        _refuse_repeated_names(infos)
+        for info in infos:
+            if info.compress_type != zipfile.ZIP_STORED or info.file_size != info.compress_size:
+                raise ValueError(f"its array {info.filename} is compressed by the zip or declares another size than it holds")
+        try:
+            members = {info.filename: npz.read(info) for info in infos}
+        except Exception as error:
+            raise ValueError(f"it is not a readable zip of arrays ({type(error).__name__}: {error})") from None
     with concurrent.futures.ThreadPoolExecutor(COMPRESS_THREADS) as pool:
-        arrays = pool.map(_read_npy, members.keys(), members.values())
+        arrays = pool.map(lambda name, image: _read_npy(name, image, limits), members.keys(), members.values())
         return {name.removesuffix(".zlib").removesuffix(".npy"): array for name, array in zip(members, arrays)}
 
 
 def memory_from_bytes(memory: KeyValueMemory, data: bytes, embed: Embed | None = None) -> None:
-    """Restore the memory from ``memory_to_bytes``'s image, or from a format-1 file's (the ``state_dict`` whole)."""
-    arrays = read_memory_arrays(data)
-    if int(arrays["format_version"]) == MEMORY_LAYOUT_VERSION:
+    """
+    Restore the (new, empty) memory from ``memory_to_bytes``'s image. Whatever does not fit, from a
+    damaged array to one larger than ``memory`` can hold, is a ``ValueError`` that says what.
+    """
+    arrays = read_memory_arrays(data, memory_limits(memory, embed))
+    version = arrays.get("format_version")
+    if version is None or version.shape != () or int(version) != MEMORY_LAYOUT_VERSION:
+        raise ValueError(f"its arrays are of layout {version!r}; file format {FILE_FORMAT_VERSION} has layout {MEMORY_LAYOUT_VERSION}")
+    try:
         memory.load_state_dict(*decode_memory(arrays, embed))
-    else:
-        memory.load_state_dict(arrays)
+    except ValueError:
+        raise
+    except KeyError as error:
+        raise ValueError(f"it lacks the array {error}") from None
+    except Exception as error:  # numpy's and FAISS's errors on arrays of the wrong shape or type
+        raise ValueError(f"its arrays do not fit together ({type(error).__name__}: {error})") from None
+
+
+def load_memory(memory: KeyValueMemory, data: bytes, embed: Embed | None, path: Any) -> None:
+    """``memory_from_bytes`` for ``ANQ.load``: a failure is a ``ValueError`` naming the file and the member."""
+    try:
+        memory_from_bytes(memory, data, embed)
+    except ValueError as error:
+        raise ValueError(f"cannot load {path}: its memory ({MEMORY_MEMBER}) does not fit this model: {error}") from None
+
+
+def memory_limits(memory: KeyValueMemory, embed: Embed | None = None) -> Callable[[str], int]:
+    """
+    The most bytes each array of ``encode_memory`` may hold in a file loaded into ``memory`` (empty):
+    what a memory of its capacity, observation, action and simulator-state widths and HNSW ``M``
+    needs, so that no member inflates past what the model itself holds. The embedding width is
+    ``embed``'s (up to ``_MAX_WIDTH`` without it).
+    """
+    state = memory.state_dict(serialize_index=False)
+    capacity, m = int(state["capacity"]), int(state["hnsw"][0])
+    obs = int(np.prod(state["obs_shape"], dtype=np.int64))
+    sims = state["sim_states"].shape[1] if "sim_states" in state else max(64, 4 * obs)
+    width = _MAX_WIDTH if embed is None else int(np.shape(embed(np.zeros((1, *state["obs_shape"]), np.float32)))[-1])
+    # FAISS's HNSW draws a node's level with probability exp(-level ln M); it stops at 1e-9.
+    slots = m * (2 + math.ceil(-math.log(1e-9) / math.log(max(m, 2))))
+    row_bytes = {"observations": 4 * obs, "next_observations": 4 * obs, "actions": 4 * int(state["action_dim"]),
+                 "rewards": 4, "q_values": 4, "embeddings": 4 * width, "index_vectors": 4 * width,
+                 "sim_states_xor_observation": 4 * sims, "index_neighbor_ids": 4 * slots,
+                 "index_neighbor_kinds": slots, "index_neighbor_ranks": 8 * slots}
+
+    def limit(name: str) -> int:
+        column = name.removesuffix("_high_bytes").removesuffix(_STORED_SUFFIX)
+        if column in row_bytes:
+            return capacity * row_bytes[column]
+        if name in _ROW_ARRAYS:
+            return capacity * 8
+        if name in _SMALL_ARRAYS:
+            return _SMALL_ARRAY_BYTES
+        raise ValueError(f"it holds an array {name!r} that file format {FILE_FORMAT_VERSION} does not have")
+
+    return limit
+
+
+#: Arrays of at most one 8-byte value a row; the others of ``encode_memory`` are one value or one a column or env.
+_ROW_ARRAYS = ("terminated", "truncated", "episode_ids", "episode_steps", "env_indices", "has_embedding", "keys_steps",
+               "index_keys_steps", "timesteps_steps", "next_observation_derived", "index_vector_from_row",
+               "index_levels", "index_list_lengths")
+_SMALL_ARRAYS = ("format_version", "capacity", "obs_shape", "action_dim", "n_envs", "next_key", "next_episode_id",
+                 "added_timesteps", "hnsw", "env_episode_ids", "env_episode_steps", "sim_state_observation_column",
+                 "embedding_dim", "index_entry", "index_build", "embeddings_crc32")
+_SMALL_ARRAY_BYTES = 2**20
+#: The widest embedding ``memory_limits`` admits when it is not told the Sim-Encoder's.
+_MAX_WIDTH = 4096
+#: The most an ``.npy`` header may take (numpy's own reading limit).
+_NPY_HEADER_MAX = 10_000
 
 
 def _npy(array: np.ndarray, deflate: bool) -> bytes:
@@ -122,14 +197,38 @@ def _npy(array: np.ndarray, deflate: bool) -> bytes:
     return deflate.compress(member.getbuffer()) + deflate.flush()
 
 
-def _read_npy(name: str, data: bytes) -> np.ndarray:
+def _read_npy(name: str, data: bytes, limits: Callable[[str], int] | None) -> np.ndarray:
+    """
+    The array of the member ``name``: its ``.npy`` header first (inflated alone, where deflated), then
+    its data, inflated to the size the header declares and no further, once that size is within
+    ``limits``. A ``ValueError`` names the member.
+    """
+    limit = None if limits is None else limits(name.removesuffix(".zlib").removesuffix(".npy"))
+    inflate = zlib.decompressobj() if name.endswith(".zlib") else None
     try:
-        if name.endswith(".zlib"):
-            data = zlib.decompress(data)
-        return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
-    except zlib.error as error:
-        raise ValueError(f"the memory's member {name} does not inflate: {error}") from None
-
+        head = data[:_NPY_HEADER_MAX] if inflate is None else inflate.decompress(data, _NPY_HEADER_MAX)
+        header = io.BytesIO(head)
+        version = np.lib.format.read_magic(header)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(header)
+        if dtype.hasobject or min(shape, default=0) < 0:
+            raise ValueError(f"its header declares a shape {shape} of {dtype}")
+        array_bytes = math.prod(shape) * dtype.itemsize
+        if limit is not None and array_bytes > limit:
+            raise ValueError(f"its header declares {array_bytes:,} bytes, more than the {limit:,} a memory of this "
+                             "model's size can hold (a damaged file, or one saved with a larger buffer_size: load "
+                             "it with a buffer_size at least as large as when it was saved)")
+        size = header.tell() + array_bytes
+        image = data
+        if inflate is not None:
+            image = head + inflate.decompress(inflate.unconsumed_tail, max(size - len(head), 0) + 1)
+            if not inflate.eof or inflate.unconsumed_tail or inflate.unused_data:
+                raise ValueError(f"it inflates past the {size:,} bytes its header declares, or is cut short")
+        if len(image) != size:
+            raise ValueError(f"it holds {len(image):,} bytes where its header declares {size:,}")
+        return np.lib.format.read_array(io.BytesIO(image), allow_pickle=False)
+    except (ValueError, zlib.error, EOFError) as error:
+        raise ValueError(f"its array {name}: {error}") from None
 
 def add_anq_members(
     sb3_zip: io.BytesIO, memory: KeyValueMemory | None, action_space: spaces.Space, embed: Embed | None = None
@@ -148,7 +247,9 @@ def write_atomically(path: str | pathlib.Path | io.BufferedIOBase, data: bytes) 
     """
     Write ``data`` to ``path`` (``.zip`` added where it has no suffix, as SB3 does) so that a crash
     or a kill leaves any previous file intact: a temporary file beside it (``.<name>.tmp-<pid>``)
-    is filled and fsynced, then renamed over ``path``. A file object is written as it is.
+    is filled and fsynced, then renamed over ``path``. Temporary files of ``path`` that processes no
+    longer running left (killed during a save) are removed first. A failed write (a full disk) is an
+    ``OSError`` naming ``path``, and leaves no temporary file. A file object is written as it is.
     """
     if isinstance(path, io.BufferedIOBase):
         path.write(data)
@@ -157,6 +258,7 @@ def write_atomically(path: str | pathlib.Path | io.BufferedIOBase, data: bytes) 
     if path.suffix == "":
         path = path.with_suffix(".zip")
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporary_files(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as file:
@@ -165,9 +267,41 @@ def write_atomically(path: str | pathlib.Path | io.BufferedIOBase, data: bytes) 
             os.fsync(file.fileno())
         os.replace(tmp, path)
         _fsync_directory(path.parent)  # the rename itself survives a power cut too
+    except OSError as error:
+        if error.filename is not None or error.errno is None:
+            raise
+        # Python's own errors name the file (``open``); a failed write or fsync does not.
+        raise OSError(error.errno, error.strerror, str(path)) from error
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def remove_stale_temporary_files(path: pathlib.Path) -> list[pathlib.Path]:
+    """
+    Remove the temporary files of ``path`` (``.<name>.tmp-<pid>``) whose process is not running: left
+    by a save that was killed. Those of running processes (another save of the same path) stay.
+    """
+    removed = []
+    for tmp in path.parent.glob(f".{path.name}.tmp-*"):
+        pid = tmp.name.rpartition("-")[2]
+        if pid.isdigit() and int(pid) != os.getpid() and not _is_running(int(pid)):
+            try:
+                tmp.unlink()
+                removed.append(tmp)
+            except FileNotFoundError:  # removed meanwhile by another save of the same path
+                pass
+    return removed
+
+
+def _is_running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):  # another user's process, or a platform without signal 0: keep its file
+        return True
+    return True
 
 
 def read_model_file(path: str | pathlib.Path | io.BufferedIOBase) -> bytes:
@@ -184,9 +318,12 @@ def read_model_file(path: str | pathlib.Path | io.BufferedIOBase) -> bytes:
 
 def read_anq_members(raw: bytes, path: Any) -> tuple[bytes, dict[str, Any]]:
     """
-    ANQ's members of a model file, once the file is known to be whole: every member passes its
-    zip CRC-32, the format version is this one's and the memory matches its SHA-256. Any failure
-    is a ``ValueError`` that names the file and what is wrong with it.
+    ANQ's members of a model file (the memory's bytes, ANQ's state), once the whole file is known to
+    load: a zip whose every member is there once, passes its CRC-32 and inflates to no more than it
+    may; this format's version and an RNG state that fits; the memory matching its SHA-256; SB3's
+    ``data`` JSON and its ``.pth`` members torch files that load with ``weights_only``. Any failure
+    is one ``ValueError`` naming the file and the member. These checks catch accidents, not
+    tampering (docs/file-format.md): a model file must come from a trusted source.
     """
     if not _ends_with_its_directory(raw):
         raise ValueError(f"{path} is not an ANQ model file: not a readable zip archive {_DAMAGED}")
@@ -195,32 +332,114 @@ def read_anq_members(raw: bytes, path: Any) -> tuple[bytes, dict[str, Any]]:
     except Exception:  # zipfile raises several types on a damaged directory; any of them means the same
         raise ValueError(f"{path} is not an ANQ model file: not a readable zip archive {_DAMAGED}") from None
     with archive:
-        missing = {MEMORY_MEMBER, CHECKSUM_MEMBER, STATE_MEMBER, "data"} - set(archive.namelist())
+        infos = archive.infolist()
+        try:
+            _refuse_repeated_names(infos)
+        except ValueError as error:
+            raise ValueError(f"{path} is corrupted: {error} {_DAMAGED}") from None
+        missing = sorted(set(REQUIRED_MEMBERS) - {info.filename for info in infos})
         if missing:
             raise ValueError(
-                f"{path} is not an ANQ model file: it lacks {sorted(missing)} (a model of another algorithm, "
-                "one saved by something other than ANQ.save, or a damaged file). Load it with the class that saved it."
+                f"{path} is not an ANQ model file: it lacks {missing} (a model of another algorithm, one saved "
+                "by something other than ANQ.save, or a damaged file). Load it with the class that saved it."
             )
-        try:
-            bad_member = archive.testzip()  # reads every member: a flipped byte anywhere fails its CRC
-            memory_bytes = archive.read(MEMORY_MEMBER)
-            checksum = archive.read(CHECKSUM_MEMBER).decode().strip()
-            state = json.loads(archive.read(STATE_MEMBER).decode())
-        except Exception as error:  # zlib, zipfile, unicode, json: a damaged member can raise any of them
-            raise ValueError(f"{path} is corrupted ({type(error).__name__}: {error}) {_DAMAGED}") from None
-    if bad_member is not None:
-        raise ValueError(f"{path} is corrupted: its member {bad_member!r} fails its CRC check {_DAMAGED}")
-    if not isinstance(state, dict):
-        raise ValueError(f"{path} is corrupted: {STATE_MEMBER} does not hold a JSON object {_DAMAGED}")
-    version = state.get("format_version")
-    if version not in READABLE_FORMAT_VERSIONS:
-        raise ValueError(
-            f"{path} was written in ANQ file format {version!r}; this sb3-anq reads formats "
-            f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))}. Load it with the sb3-anq version that saved it."
-        )
+        members = {info.filename: _read_member(archive, info, path) for info in infos}
+    state = _parse_member(path, STATE_MEMBER, members[STATE_MEMBER], _check_state)
+    memory_bytes = members[MEMORY_MEMBER]
+    checksum = _parse_member(path, CHECKSUM_MEMBER, members[CHECKSUM_MEMBER], lambda text: text.strip())
     if hashlib.sha256(memory_bytes).hexdigest() != checksum:
-        raise ValueError(f"{path} is corrupted: the memory does not match its SHA-256 checksum {_DAMAGED}")
+        raise ValueError(f"{path} is corrupted: its member {MEMORY_MEMBER} does not match its SHA-256 checksum "
+                         f"({CHECKSUM_MEMBER}) {_DAMAGED}")
+    _parse_member(path, "data", members["data"], _check_data)
+    for name in members:
+        if name.endswith(".pth"):
+            _check_torch_member(path, name, members[name])
     return memory_bytes, state
+
+
+def _refuse_repeated_names(infos: list[zipfile.ZipInfo]) -> None:
+    names = [info.filename for info in infos]
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:
+        raise ValueError(f"its member {repeated[0]!r} appears {names.count(repeated[0])} times")
+
+
+def _read_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo, path: Any) -> bytes:
+    """
+    The member's bytes, checked against its CRC-32. A stored member (all of ANQ.save's) holds what it
+    declares, so its size is bounded by the file's; a compressed one (a re-zipped or crafted file) is
+    refused before it is inflated if it declares more than ``SB3_MEMBER_MAX_BYTES``, and zipfile
+    inflates none past its declared size.
+    """
+    where = f"{path} is corrupted: its member {info.filename!r}"
+    if info.compress_type == zipfile.ZIP_STORED and info.file_size != info.compress_size:
+        raise ValueError(f"{where} declares {info.file_size:,} bytes but holds {info.compress_size:,} {_DAMAGED}")
+    if info.compress_type != zipfile.ZIP_STORED and info.filename == MEMORY_MEMBER:
+        raise ValueError(f"{where} is compressed by the zip: ANQ.save stores it as it is (its arrays are deflated) {_DAMAGED}")
+    if info.compress_type != zipfile.ZIP_STORED and info.file_size > SB3_MEMBER_MAX_BYTES:
+        raise ValueError(f"{where} declares {info.file_size:,} bytes inflated, more than {SB3_MEMBER_MAX_BYTES:,} {_DAMAGED}")
+    try:
+        with archive.open(info) as member:
+            data = member.read(info.file_size + 1)
+    except Exception as error:  # zlib, zipfile (a bad CRC-32), EOFError on a cut stream: a damaged member
+        raise ValueError(f"{where} does not read ({type(error).__name__}: {error or 'cut short'}) {_DAMAGED}") from None
+    if len(data) != info.file_size:
+        raise ValueError(f"{where} holds {len(data):,} bytes where it declares {info.file_size:,} {_DAMAGED}")
+    return data
+
+
+class FormatVersionError(ValueError):
+    """A whole file of another format version."""
+
+
+def _parse_member(path: Any, name: str, data: bytes, parse: Callable[[str], Any]) -> Any:
+    """``parse`` of the member's UTF-8 text; any failure a ``ValueError`` naming the file and the member."""
+    try:
+        return parse(data.decode("utf-8"))
+    except FormatVersionError as error:
+        raise ValueError(f"{path}: {error}") from None
+    except Exception as error:  # unicode, json, a value of the wrong type: a damaged member
+        raise ValueError(f"{path} is corrupted: its member {name!r} does not parse ({type(error).__name__}: {error}) {_DAMAGED}") from None
+
+
+def _check_state(text: str) -> dict[str, Any]:
+    state = json.loads(text)
+    if not isinstance(state, dict):
+        raise ValueError("not a JSON object")
+    version = state.get("format_version")
+    if type(version) is not int or version != FILE_FORMAT_VERSION:
+        raise FormatVersionError(
+            f"it is written in ANQ file format {version!r} ({STATE_MEMBER}); this sb3-anq reads format "
+            f"{FILE_FORMAT_VERSION} only. Load it with the sb3-anq version that saved it."
+        )
+    rng = state.get("action_space_rng")
+    if rng is not None:  # it fits a generator of its kind, or the load would fail only after the model is built
+        generator = getattr(np.random, rng["bit_generator"]) if rng["bit_generator"] in _BIT_GENERATORS else None
+        if generator is None:
+            raise ValueError(f"an RNG state of unknown kind {rng['bit_generator']!r}")
+        generator().state = rng
+    return state
+
+
+_BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
+
+
+def _check_data(text: str) -> None:
+    data = json.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError("not a JSON object")
+
+
+def _check_torch_member(path: Any, name: str, data: bytes) -> None:
+    """
+    A ``.pth`` member loads as SB3 will load it (``weights_only``). Torch's own message on a damaged
+    one advises loading it without ``weights_only``, which would run whatever it holds: it is not shown.
+    """
+    try:
+        th.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as error:
+        raise ValueError(f"{path} is corrupted: its member {name!r} is not a torch file that loads ({type(error).__name__}) "
+                         f"{_DAMAGED}") from None
 
 
 def _ends_with_its_directory(raw: bytes) -> bool:
@@ -253,27 +472,12 @@ def _fsync_directory(directory: pathlib.Path) -> None:
         os.close(fd)
 
 
-def refuse_removed_settings(attributes: dict[str, Any], path: Any) -> None:
-    """
-    A model of sb3-anq 0.1 loads unless it used a setting removed since (one not at its "off" value
-    in ``REMOVED_SETTINGS``): then a ``ValueError`` names them. The removed attributes are dropped.
-    """
-    used = {name: attributes[name] for name in REMOVED_SETTINGS if attributes.get(name, REMOVED_SETTINGS[name]) != REMOVED_SETTINGS[name]}
-    if used:
-        raise ValueError(
-            f"cannot load {path}: it was written by an older sb3-anq (0.1) with settings removed since "
-            f"because they measured no gain: {used}. Load it with sb3-anq 0.1 (docs/results.md, 'Removed levers')."
-        )
-    for name in (*REMOVED_SETTINGS, "kernel_delta"):  # kernel_delta: inert unless neighbor_weighting was on
-        attributes.pop(name, None)
-
-
 # ---------------------------------------------------------------------- RNG states
 def rng_state(action_space: spaces.Space) -> dict[str, Any]:
     """
     The action space's RNG state (the uniform random actions), as JSON. ANQ's own generators are
     attributes of the model, saved by SB3 with the rest; numpy's and torch's global states are the
-    user's and are neither saved nor restored (files of sb3-anq 0.1 carry them: they are ignored).
+    user's and are neither saved nor restored.
     """
     space_rng = getattr(action_space, "_np_random", None)
     return {"action_space_rng": None if space_rng is None else json.loads(json.dumps(space_rng.bit_generator.state, default=int))}
@@ -282,7 +486,6 @@ def rng_state(action_space: spaces.Space) -> dict[str, Any]:
 def set_rng_state(state: dict[str, Any], action_space: spaces.Space) -> None:
     if state.get("action_space_rng") is not None:
         action_space.np_random.bit_generator.state = state["action_space_rng"]
-
 
 # ---------------------------------------------------------------------- file format 2: the memory
 # Each value once: what can be derived again at load bit for bit is left out.
@@ -306,7 +509,7 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
     - s_t+1 only where it is not s_t of the next row of its episode (``next_observation_derived``);
     - the simulator states XOR the observation columns they repeat;
     - the embeddings, or, where ``embed`` (the Sim-Encoder) gives them again on a sample of
-      ``EMBEDDING_CHECK_ROWS`` rows, only their SHA-256 (checked when they are computed at load);
+      ``EMBEDDING_CHECK_ROWS`` rows, only their CRC-32 (checked when they are computed at load);
     - the HNSW graph (``_encode_neighbors``), over the embeddings and the vectors of the rows no longer
       stored (``index_vectors``).
     """
@@ -582,6 +785,6 @@ def _xor_columns(sim_states: np.ndarray, observations: np.ndarray, columns: np.n
 
 def _checksum(array: np.ndarray) -> int:
     """CRC-32 of the array's bytes: it says whether the embeddings computed at load are the saved ones
-    (a check of float rounding, not of tampering: the SHA-256 of the whole memory is that), 8x faster
+    (a check of float rounding: the SHA-256 of the whole memory is the check against damage), 8x faster
     than a SHA-256 over 128 MB."""
     return zlib.crc32(np.ascontiguousarray(array).data)
