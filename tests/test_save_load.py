@@ -1,6 +1,7 @@
 """Saving and loading, in the shape of SB3's tests/test_save_load.py: save, load and continue, with
-and without an env; the replay buffer (the memory) on its own; atomic writes; every damaged,
-foreign or older file refused with a clear error or loaded whole; bit-exact resumption."""
+and without an env; the replay buffer (the memory) on its own; atomic writes; damaged, foreign or
+other-version files refused with a clear error or loaded whole (the crafted-file corpus, bombs, a full
+disk: ``test_bad_files.py``); bit-exact resumption."""
 
 import hashlib
 import io
@@ -199,13 +200,14 @@ def test_save_is_atomic_when_killed_mid_write(tmp_path):
         child.stdout.close()
     assert child.returncode == -signal.SIGKILL
     # The previous file is untouched and loads; the half-written temporary file is left beside it,
-    # hidden, and neither load nor the next save trips over it.
+    # hidden, until the next save of the same path removes it (its process is gone).
     assert hashlib.sha256(path.read_bytes()).hexdigest() == first_hash
     loaded = ANQ.load(path)
     assert loaded.num_timesteps == int(first_timesteps) == len(loaded.memory)
+    assert len(list(tmp_path.glob(".anq.zip.tmp-*"))) == 1
     loaded.save(path)
     assert ANQ.load(path).num_timesteps == int(first_timesteps)
-    assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["anq.zip"]
+    assert [p.name for p in tmp_path.iterdir()] == ["anq.zip"]
 
 
 def test_failed_save_leaves_the_previous_file_and_no_temporary_file(saved, tmp_path, monkeypatch):
@@ -217,7 +219,7 @@ def test_failed_save_leaves_the_previous_file_and_no_temporary_file(saved, tmp_p
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr("sb3_anq.common.save_util.os.fsync", disk_full)
-    with pytest.raises(OSError, match="No space left"):
+    with pytest.raises(OSError, match=r"No space left on device: '.*anq.zip'"):
         model.save(path)
     assert path.read_bytes() == original.read_bytes()
     assert [p.name for p in tmp_path.iterdir()] == ["anq.zip"]
@@ -291,7 +293,7 @@ def test_load_rejects_other_format_versions(saved, tmp_path):
     np.savez(buffer, **{**memory, "format_version": np.array(7)})
     data = buffer.getvalue()
     _rewrite(path, tmp_path / "m7.zip", **{MEMORY_MEMBER: data, CHECKSUM_MEMBER: hashlib.sha256(data).hexdigest()})
-    with pytest.raises(ValueError, match=r"m7.zip: its memory \(anq_memory.npz\) does not fit this model: its arrays are of layout array\(7\)"):
+    with pytest.raises(ValueError, match=r"m7.zip: its memory \(anq_memory.npz\) is damaged or does not fit this model: its arrays are of layout 7; file format 2 has layout 2"):
         ANQ.load(tmp_path / "m7.zip")
 
 
@@ -306,7 +308,7 @@ def test_load_rejects_an_env_whose_spaces_differ(saved):
         ANQ.load(path, env=rescaled)
     with pytest.raises(ValueError, match="Box action space"):
         ANQ.load(path, env=SpacesEnv(spaces.Box(-1, 1, (3,), np.float32), spaces.Discrete(2)))
-    with pytest.raises(ValueError, match=r"its memory \(anq_memory.npz\) does not fit this model.*buffer_size at least as large"):
+    with pytest.raises(ValueError, match=r"its memory \(anq_memory.npz\) is damaged or does not fit this model.*buffer_size at least as large"):
         ANQ.load(path, buffer_size=100)
 
 

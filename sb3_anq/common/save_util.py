@@ -117,8 +117,9 @@ def memory_from_bytes(memory: KeyValueMemory, data: bytes, embed: Embed | None =
     """
     arrays = read_memory_arrays(data, memory_limits(memory, embed))
     version = arrays.get("format_version")
-    if version is None or version.shape != () or int(version) != MEMORY_LAYOUT_VERSION:
-        raise ValueError(f"its arrays are of layout {version!r}; file format {FILE_FORMAT_VERSION} has layout {MEMORY_LAYOUT_VERSION}")
+    if version is None or version.shape != () or version.dtype.kind not in "iu" or int(version) != MEMORY_LAYOUT_VERSION:
+        found = "none" if version is None else int(version) if version.shape == () and version.dtype.kind in "iu" else version.shape
+        raise ValueError(f"its arrays are of layout {found}; file format {FILE_FORMAT_VERSION} has layout {MEMORY_LAYOUT_VERSION}")
     try:
         memory.load_state_dict(*decode_memory(arrays, embed))
     except ValueError:
@@ -134,7 +135,7 @@ def load_memory(memory: KeyValueMemory, data: bytes, embed: Embed | None, path: 
     try:
         memory_from_bytes(memory, data, embed)
     except ValueError as error:
-        raise ValueError(f"cannot load {path}: its memory ({MEMORY_MEMBER}) does not fit this model: {error}") from None
+        raise ValueError(f"cannot load {path}: its memory ({MEMORY_MEMBER}) is damaged or does not fit this model: {error}") from None
 
 
 def memory_limits(memory: KeyValueMemory, embed: Embed | None = None) -> Callable[[str], int]:
@@ -428,6 +429,9 @@ def _check_data(text: str) -> None:
     data = json.loads(text)
     if not isinstance(data, dict):
         raise ValueError("not a JSON object")
+    missing = [name for name in ("policy_class", "observation_space", "action_space") if name not in data]
+    if missing:
+        raise ValueError(f"it lacks {missing}")
 
 
 def _check_torch_member(path: Any, name: str, data: bytes) -> None:
@@ -554,8 +558,60 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
         yield "embeddings_crc32", np.array(digest.result())
 
 
+#: The shape of each array of ``encode_memory``: numbers, or names of sizes the arrays define (``_sizes``).
+_SHAPES: dict[str, tuple[int | str, ...]] = {
+    **{name: () for name in ("format_version", "capacity", "action_dim", "n_envs", "next_key", "next_episode_id",
+                             "added_timesteps", "embedding_dim", "embeddings_crc32")},
+    "obs_shape": ("obs_dims",), "hnsw": (3,), "env_episode_ids": ("n_envs",), "env_episode_steps": ("n_envs",),
+    **{name: ("rows",) for name in (*_ROW_COLUMNS, "keys_steps", "timesteps_steps", "next_observation_derived")},
+    **{name: ("index_rows",) for name in ("index_keys_steps", "index_vector_from_row", "index_levels", "index_list_lengths")},
+    "index_entry": (2,), "index_build": (2,), "index_neighbor_ids": (4, 1, "ids"), "index_neighbor_kinds": ("kinds",),
+    "index_neighbor_ranks": ("ranks",), "sim_states_xor_observation": ("rows", "sims"), "sim_state_observation_column": ("sims",),
+    **{f"{name}{part}": (width, columns, rows) for name, columns, rows in (
+        ("observations", "obs", "rows"), ("actions", "action_dim", "rows"), ("rewards", 1, "rows"), ("q_values", 1, "rows"),
+        ("next_observations", "obs", "unlinked"), ("embeddings", "embedding_dim", "embedded"),
+        ("index_vectors", "embedding_dim", "unindexed")) for part, width in (("_high_bytes", 1), (_STORED_SUFFIX, 3))},
+}
+_BOOLEAN = ("terminated", "truncated", "has_embedding", "next_observation_derived", "index_vector_from_row")
+
+
+def check_arrays(arrays: dict[str, np.ndarray]) -> None:
+    """
+    That ``encode_memory``'s arrays fit together, before they are decoded: each of its kind (byte
+    planes bytes, flags booleans, the rest integers) and shape (``_SHAPES``: the rows of every column
+    alike, the planes as wide as the observation, action and embedding). A ``ValueError`` names the
+    first that does not. Values are not checked beyond that: a file edited with care loads.
+    """
+    for name, array in arrays.items():
+        if name not in _SHAPES:
+            raise ValueError(f"it holds an array {name!r} that file format {FILE_FORMAT_VERSION} does not have")
+        kind = "b" if name in _BOOLEAN else "u" if name.endswith(("_bytes", "neighbor_kinds", "neighbor_ids")) else "iu"
+        if array.dtype.kind not in kind or (kind == "u" and array.dtype != np.uint8):
+            raise ValueError(f"its array {name} is of type {array.dtype}")
+    sizes: dict[str, int] = {}
+    for name in ("action_dim", "n_envs", "embedding_dim"):
+        if name in arrays and arrays[name].shape == ():
+            sizes[name] = int(arrays[name])
+    if "obs_shape" in arrays and arrays["obs_shape"].ndim == 1:
+        sizes["obs"] = int(np.prod(arrays["obs_shape"], dtype=np.int64))
+    for name, size, flags in (("unlinked", "rows", "next_observation_derived"), ("embedded", "rows", "has_embedding"),
+                              ("unindexed", "index_rows", "index_vector_from_row")):
+        if flags in arrays and arrays[flags].ndim == 1:
+            selected = int(arrays[flags].sum())
+            sizes[name] = len(arrays[flags]) - selected if name != "embedded" else selected
+    for name, array in arrays.items():
+        wanted = _SHAPES[name]
+        bound = tuple(sizes.setdefault(d, array.shape[i]) if isinstance(d, str) and i < array.ndim else d
+                      for i, d in enumerate(wanted))
+        if array.shape != bound:
+            raise ValueError(f"its array {name} has shape {array.shape}, where the others make it {bound}")
+    if "rows" in sizes and "capacity" in arrays and sizes["rows"] > int(arrays["capacity"]):
+        raise ValueError(f"it holds {sizes['rows']} rows, more than its capacity {int(arrays['capacity'])}")
+
+
 def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> tuple[dict[str, np.ndarray], HNSWIndex | None]:
-    """The memory's ``state_dict`` and its index again, from ``encode_memory``'s arrays."""
+    """The memory's ``state_dict`` and its index again, from ``encode_memory``'s arrays (``check_arrays``)."""
+    check_arrays(arrays)
     state = {name: arrays[name] for name in (*_OTHERS, *_ROW_COLUMNS)}
     state["format_version"] = np.array(MEMORY_FORMAT_VERSION)
     state.update({name: np.cumsum(arrays[f"{name}_steps"], dtype=np.int64) for name in _COUNTING_COLUMNS})
