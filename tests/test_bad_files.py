@@ -319,3 +319,19 @@ def test_the_next_save_removes_temporary_files_of_killed_saves(saved, tmp_path):
     finally:
         alive.kill()
         alive.wait()
+
+
+def test_the_checksums_catch_accidents_not_edits(saved, tmp_path):
+    """A reward's sign edited in the memory, its SHA-256 recomputed: the file loads with the edit. The
+    checks are against damage; a model file must come from a trusted source (docs/file-format.md)."""
+    model, path = saved
+    members = members_of(path.read_bytes())
+    arrays = members_of(dict(members)[MEMORY_MEMBER])
+    name = "rewards_high_bytes.npy.zlib"
+    planes = np.lib.format.read_array(io.BytesIO(zlib.decompress(dict(arrays)[name])))
+    planes[0, 0, 0] ^= 0x80  # the sign bit of the oldest row's reward
+    edited = tmp_path / "edited.zip"
+    edited.write_bytes(zip_of(with_memory(members, [(n, zlib.compress(npy(planes)) if n == name else d) for n, d in arrays])))
+    loaded = ANQ.load(edited)
+    oldest = model.memory.live_keys()[:1]
+    assert loaded.memory.get(oldest)["reward"] == -model.memory.get(oldest)["reward"]

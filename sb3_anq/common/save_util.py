@@ -650,7 +650,7 @@ def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> 
             "here, so the policy may differ from the saved one in rare choices, and resumed training is "
             "not bit-exact. The rest of the memory is as saved. To move a model between devices exactly, "
             "save it with ANQ.save(path, store_embeddings=True).",
-            stacklevel=4,
+            stacklevel=5,  # ANQ.load, load_memory, memory_from_bytes: the user's call
         )
     return state, index
 
