@@ -221,15 +221,17 @@ def _read_npy(name: str, data: bytes, limits: Callable[[str], int] | None) -> np
                              "it with a buffer_size at least as large as when it was saved)")
         size = header.tell() + array_bytes
         image = data
-        if inflate is not None:
-            image = head + inflate.decompress(inflate.unconsumed_tail, max(size - len(head), 0) + 1)
+        if inflate is not None:  # again from the start, in one piece: no copy joining the header to the rest
+            inflate = zlib.decompressobj()
+            image = inflate.decompress(data, size + 1)
             if not inflate.eof or inflate.unconsumed_tail or inflate.unused_data:
                 raise ValueError(f"it inflates past the {size:,} bytes its header declares, or is cut short")
         if len(image) != size:
             raise ValueError(f"it holds {len(image):,} bytes where its header declares {size:,}")
         return np.lib.format.read_array(io.BytesIO(image), allow_pickle=False)
-    except (ValueError, zlib.error, EOFError) as error:
+    except (ValueError, TypeError, zlib.error, EOFError, struct.error) as error:  # numpy's header parsing, zlib
         raise ValueError(f"its array {name}: {error}") from None
+
 
 def add_anq_members(
     sb3_zip: io.BytesIO, memory: KeyValueMemory | None, action_space: spaces.Space, embed: Embed | None = None
@@ -650,7 +652,7 @@ def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> 
             "here, so the policy may differ from the saved one in rare choices, and resumed training is "
             "not bit-exact. The rest of the memory is as saved. To move a model between devices exactly, "
             "save it with ANQ.save(path, store_embeddings=True).",
-            stacklevel=5,  # ANQ.load, load_memory, memory_from_bytes: the user's call
+            stacklevel=5,  # past memory_from_bytes, load_memory and ANQ.load: the user's call
         )
     return state, index
 
