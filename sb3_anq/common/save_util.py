@@ -207,7 +207,8 @@ def _read_npy(name: str, data: bytes, limits: Callable[[str], int] | None) -> np
     limit = None if limits is None else limits(name.removesuffix(".zlib").removesuffix(".npy"))
     inflate = zlib.decompressobj() if name.endswith(".zlib") else None
     try:
-        head = data[:_NPY_HEADER_MAX] if inflate is None else inflate.decompress(data, _NPY_HEADER_MAX)
+        # the header deflates to no more than itself and a block's few bytes: only the file's start is read
+        head = data[:_NPY_HEADER_MAX] if inflate is None else inflate.decompress(data[: _NPY_HEADER_MAX + 64], _NPY_HEADER_MAX)
         header = io.BytesIO(head)
         version = np.lib.format.read_magic(header)
         read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
