@@ -22,6 +22,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import time
 import zipfile
 
 import numpy as np
@@ -51,9 +52,13 @@ def skip_or_fail(reason: str) -> None:
     pytest.skip(reason)
 
 
+#: The tree these tests belong to: the zoo's processes import sb3_anq from it, as this process does.
+SOURCE_ROOT = str(pathlib.Path(__file__).resolve().parents[1])
+
+
 def zoo_env(**extra: str) -> dict[str, str]:
     env = {key: value for key, value in os.environ.items() if key != "PYTHONPATH"}
-    return {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **extra}
+    return {**env, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": SOURCE_ROOT, **extra}
 
 
 def run(command: list[str], cwd: pathlib.Path, timeout: float = 240, env: dict[str, str] | None = None
@@ -114,6 +119,9 @@ def test_train_writes_the_zoo_layout(hopper_run):
     assert evaluations["results"].shape == (3, 2)
     assert glob.glob(str(workdir / "tb" / "Hopper-v4" / "ANQ_1" / "events.out.tfevents.*"))
     assert "1,500/1,500" in result.stdout + result.stderr  # --progress
+    # The run ends with its verdict: an evaluation on --eval-episodes episodes and the task's reference.
+    assert "ANQ on Hopper-v4 after 1,500 steps" in result.stdout
+    assert "over 2 deterministic episodes (gymnasium counts Hopper-v4 solved at 3800" in result.stdout
 
 
 def test_enjoy_plays_the_trained_agent(hopper_run):
@@ -152,6 +160,37 @@ def test_continue_training(hopper_run):
     first = ANQ.load(workdir / "logs" / "anq" / "Hopper-v4_1" / "Hopper-v4.zip")
     keys = first.memory.live_keys()
     assert np.array_equal(continued.memory.get(keys)["observation"], first.memory.get(keys)["observation"])
+
+
+def test_resume_from_a_checkpoint_gets_that_checkpoints_memory(tmp_path):
+    # --save-replay-buffer writes the run's final memory (1,200 rows) beside the checkpoints.
+    zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "1200", "--seed", "0", "--eval-episodes", "0",
+        "--save-freq", "500", "--save-replay-buffer", "-params", *TINY, cwd=tmp_path)
+    first = tmp_path / "logs" / "anq" / "Pendulum-v1_1"
+    assert (first / "replay_buffer.pkl").is_file() and not list(first.glob(".replay_buffer.tmp-*"))  # atomic write
+
+    def resume(model: str, steps: int) -> tuple[str, ANQ]:
+        result = zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", str(steps), "--seed", "1",
+                     "--eval-episodes", "0", "-i", str(first / model), "-params", *TINY, cwd=tmp_path)
+        latest = max((tmp_path / "logs" / "anq").glob("Pendulum-v1_*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
+        return result.stdout + result.stderr, ANQ.load(latest / "Pendulum-v1.zip")
+
+    # The checkpoint at step 500 holds 499 rows: the final pickle is refused, with why.
+    output, resumed = resume("rl_model_500_steps.zip", 300)
+    assert "ignored" in output and "replay_buffer.pkl: it holds 1200 rows" in output and "499" in output
+    checkpoint = ANQ.load(first / "rl_model_500_steps.zip")
+    assert len(resumed.memory) == 499 + 300
+    keys = checkpoint.memory.live_keys()
+    assert np.array_equal(resumed.memory.get(keys)["observation"], checkpoint.memory.get(keys)["observation"])
+    # The final model and its own pickle agree.
+    output, resumed = resume("Pendulum-v1.zip", 100)
+    assert "holds the same 1200 rows" in output and len(resumed.memory) == 1300
+    # A pickle cut short (a kill while the zoo wrote it, before this plugin wrote it atomically): one warning.
+    pickle_path = first / "replay_buffer.pkl"
+    pickle_path.write_bytes(pickle_path.read_bytes()[:1000])
+    output, resumed = resume("rl_model_500_steps.zip", 100)
+    assert f"ignored {pickle_path}: it cannot be read" in output and "Traceback" not in output
+    assert len(resumed.memory) == 599
 
 
 def test_console_script(tmp_path):
@@ -271,6 +310,115 @@ def test_distributed_tuning_postgresql(tmp_path, postgres_url):
     study = optuna.load_study(study_name="anq-pendulum", storage=postgres_url)
     check_trials(study.trials, 2)
     assert {trial.number for trial in study.trials} == {0, 1}
+
+
+# A heartbeat every second, dead after 4 s without one: a killed worker's trial is noticed quickly.
+FAST_HEARTBEAT = {"SB3_ANQ_HEARTBEAT_INTERVAL": "1", "SB3_ANQ_HEARTBEAT_GRACE": "4"}
+
+
+def kill_mid_trial_then_restart(storage: str, open_storage, cwd: pathlib.Path) -> subprocess.CompletedProcess:
+    """
+    Start a worker on a one-trial study, SIGKILL it while its trial runs (after its first heartbeat),
+    then run the same command again; return the restarted worker's result.
+    """
+    command = [sys.executable, "-m", *tuning_command("--max-total-trials", "1", "--storage", storage,
+                                                     "--study-name", "anq-kill")]
+    worker = subprocess.Popen(command, cwd=cwd, env=zoo_env(**FAST_HEARTBEAT), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    try:
+        while True:
+            assert worker.poll() is None, "the worker ended before it could be killed mid-trial"
+            assert time.monotonic() < deadline, "the worker started no trial in 240 s"
+            try:
+                trials = optuna.load_study(study_name="anq-kill", storage=open_storage()).trials
+            except KeyError:  # no study yet
+                trials = []
+            if any(trial.state == optuna.trial.TrialState.RUNNING for trial in trials):
+                break
+            time.sleep(0.2)
+        time.sleep(1.5)  # past the first heartbeat, into the trial's learning
+    finally:
+        worker.kill()
+        worker.wait()
+    study = optuna.load_study(study_name="anq-kill", storage=open_storage())
+    assert [trial.state for trial in study.trials] == [optuna.trial.TrialState.RUNNING]  # the zombie
+    return run(command, cwd, env=zoo_env(**FAST_HEARTBEAT), timeout=300)
+
+
+def check_killed_trial_was_retried(study: optuna.Study) -> None:
+    """One finished trial, the killed one failed, and the finished one ran the killed one's parameters."""
+    states = [trial.state for trial in study.trials]
+    assert states[0] == optuna.trial.TrialState.FAIL and optuna.trial.TrialState.RUNNING not in states, states
+    finished = [trial for trial in study.trials if trial.state in (optuna.trial.TrialState.COMPLETE,
+                                                                    optuna.trial.TrialState.PRUNED)]
+    assert len(finished) == 1
+    assert finished[0].system_attrs["failed_trial"] == 0 and finished[0].params == study.trials[0].params
+
+
+def test_a_killed_worker_leaves_no_zombie_trial_journal_file(tmp_path):
+    storage = str(tmp_path / "optuna" / "anq-kill.log")
+
+    def journal():
+        return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
+
+    (tmp_path / "optuna").mkdir()
+    os.symlink(storage, storage + ".lock")  # as if a writer had been killed holding the journal's lock
+    started = time.monotonic()
+    result = kill_mid_trial_then_restart(storage, journal, tmp_path)
+    assert "taking longer than 10.0 seconds to acquire the lock" not in result.stderr, "the stale lock cost > 10 s"
+    assert not os.path.lexists(storage + ".lock")
+    check_killed_trial_was_retried(optuna.load_study(study_name="anq-kill", storage=journal()))
+    assert time.monotonic() - started < 400
+
+
+def test_a_killed_worker_leaves_no_zombie_trial_postgresql(tmp_path, postgres_url):
+    optuna.create_study(study_name="anq-kill", storage=postgres_url, direction="maximize")
+    kill_mid_trial_then_restart(postgres_url, lambda: postgres_url, tmp_path)
+    check_killed_trial_was_retried(optuna.load_study(study_name="anq-kill", storage=postgres_url))
+
+
+def test_journal_heartbeat_staleness(tmp_path):
+    """A running trial is stale when its worker is gone from this host, or silent past the grace period."""
+    from sb3_anq.zoo import tuning
+
+    storage = tuning.make_storage(str(tmp_path / "study.log"))
+    study = optuna.create_study(storage=storage)
+    trial = study.ask()
+    storage.record_heartbeat(trial._trial_id)
+    assert storage._get_stale_trial_ids(study._study_id) == []  # this process: alive
+    beat = dict(study.trials[0].system_attrs[tuning.HEARTBEAT_KEY])
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    storage.set_trial_system_attr(trial._trial_id, tuning.HEARTBEAT_KEY, {**beat, "pid": int(dead.stdout)})
+    assert storage._get_stale_trial_ids(study._study_id) == [trial._trial_id]  # its process is gone
+    elsewhere = {**beat, "host": "another-host", "time": time.time() - 10}
+    storage.set_trial_system_attr(trial._trial_id, tuning.HEARTBEAT_KEY, elsewhere)
+    assert storage._get_stale_trial_ids(study._study_id) == []  # another host, within the grace period
+    storage.set_trial_system_attr(trial._trial_id, tuning.HEARTBEAT_KEY, {**elsewhere, "time": time.time() - 1000})
+    assert storage._get_stale_trial_ids(study._study_id) == [trial._trial_id]  # silent too long
+    # A retried trial carries the record of the trial it retries: that record is not its heartbeat.
+    retry = study.ask()
+    storage.set_trial_system_attr(retry._trial_id, tuning.HEARTBEAT_KEY, {**beat, "pid": int(dead.stdout)})
+    assert retry._trial_id not in storage._get_stale_trial_ids(study._study_id)
+
+
+def test_a_study_full_of_running_trials_waits_for_their_heartbeat(tmp_path, monkeypatch, capsys):
+    """Before the zoo counts trials against --max-total-trials, a silent running trial gets its grace period."""
+    from sb3_anq.zoo import tuning
+
+    for name, value in FAST_HEARTBEAT.items():
+        monkeypatch.setenv(name, value)
+    storage = tuning.make_storage(str(tmp_path / "study.log"))
+    study = optuna.create_study(storage=storage)
+    trial = study.ask()
+    beat = {"trial_id": trial._trial_id, "time": time.time() - 2, "host": "another-host", "pid": 1, "start": None}
+    storage.set_trial_system_attr(trial._trial_id, tuning.HEARTBEAT_KEY, beat)  # last seen 2 s ago
+    started = time.monotonic()
+    tuning.recover_stale_trials(study, max_total_trials=1)
+    assert 1 < time.monotonic() - started < 8  # failed once 4 s had passed without a heartbeat
+    assert "waiting up to 5 s" in capsys.readouterr().err
+    assert [t.state for t in study.trials] == [optuna.trial.TrialState.FAIL, optuna.trial.TrialState.WAITING]
+    assert study.trials[1].params == study.trials[0].params and study.trials[1].system_attrs["failed_trial"] == 0
 
 
 # ---------------------------------------------------------------------------------------- the hook

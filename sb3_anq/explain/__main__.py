@@ -13,60 +13,61 @@ exp id 0 meaning the latest run; the run's ``{env}/config.yml``, ``args.yml`` an
 
 from __future__ import annotations
 
+import argparse
 import os
+import pathlib
+import sys
+from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports a renderer: offscreen, no display
+from sb3_anq.common.rendering import use_offscreen_gl
 
-import argparse  # noqa: E402
-import glob  # noqa: E402
-import pathlib  # noqa: E402
-import sys  # noqa: E402
-from typing import Any  # noqa: E402
+use_offscreen_gl()  # before anything imports a renderer
 
 #: Algorithms this report can explain (their policy is a memory).
 ALGOS = ("anq",)
 
 
-def get_latest_run_id(log_path: str, env_name: str) -> int:
-    """The largest N of the ``{env_name}_N`` folders in ``log_path`` (0 if none): rl_zoo3's rule."""
-    max_run_id = 0
-    for path in glob.glob(os.path.join(log_path, env_name + "_[0-9]*")):
-        run_id = path.split("_")[-1]
-        path_without_run_id = path[: -len(run_id) - 1]
-        if path_without_run_id.endswith(env_name) and run_id.isdigit() and int(run_id) > max_run_id:
-            max_run_id = int(run_id)
-    return max_run_id
+class UsageError(Exception):
+    """A problem with what was asked (a missing run, file or a mismatched env): one line, no traceback."""
 
 
-def get_model_path(
-    exp_id: int,
-    folder: str,
-    algo: str,
-    env_name: str,
-    load_best: bool = False,
-    load_checkpoint: str | None = None,
-    load_last_checkpoint: bool = False,
-) -> tuple[str, str]:
-    """``(model_path, log_path)`` of a zoo run, as rl_zoo3's enjoy finds them; clear errors otherwise."""
-    if exp_id == 0:
-        exp_id = get_latest_run_id(os.path.join(folder, algo), env_name)
-    log_path = os.path.join(folder, algo, f"{env_name}_{exp_id}") if exp_id > 0 else os.path.join(folder, algo)
-    if not os.path.isdir(log_path):
-        raise FileNotFoundError(f"no run folder {log_path} (expected {folder}/{algo}/{env_name}_N from the zoo's train).")
-    if load_best:
-        model_path = os.path.join(log_path, "best_model.zip")
-    elif load_checkpoint is not None:
-        model_path = os.path.join(log_path, f"rl_model_{load_checkpoint}_steps.zip")
-    elif load_last_checkpoint:
-        checkpoints = glob.glob(os.path.join(log_path, "rl_model_*_steps.zip"))
-        if not checkpoints:
-            raise FileNotFoundError(f"no checkpoint rl_model_*_steps.zip in {log_path}.")
-        model_path = max(checkpoints, key=lambda path: int(path.split("_")[-2]))
-    else:
-        model_path = os.path.join(log_path, f"{env_name}.zip")
-    if not os.path.isfile(model_path):
-        raise FileNotFoundError(f"no model for {algo} on {env_name}: {model_path} does not exist.")
+def find_zoo_model(args: argparse.Namespace) -> tuple[str, str]:
+    """``(model_path, log_path)`` of a zoo run, found by rl_zoo3's own ``get_model_path`` (as its enjoy does)."""
+    try:
+        from huggingface_sb3 import EnvironmentName
+        from rl_zoo3.utils import get_latest_run_id, get_model_path
+    except ImportError:
+        raise UsageError("finding a run in the zoo's log folder needs rl_zoo3 (pip install 'sb3-anq[zoo]'); "
+                         "or pass the model file with --model.") from None
+    env_name = EnvironmentName(args.env)
+    algo_folder = os.path.join(args.folder, args.algo)
+    if args.exp_id == 0 and get_latest_run_id(algo_folder, env_name) == 0:
+        raise UsageError(f"no run of {args.algo} on {args.env} in {algo_folder}: expected {algo_folder}/{env_name}_N, "
+                         f"as `python -m rl_zoo3.train --algo {args.algo} --env {args.env}` writes (or pass -f, --model).")
+    try:
+        _, model_path, log_path = get_model_path(args.exp_id, args.folder, args.algo, env_name, args.load_best,
+                                                 args.load_checkpoint, args.load_last_checkpoint)
+    except (AssertionError, ValueError) as error:  # the zoo's messages name the folder or file
+        raise UsageError(str(error)) from None
     return model_path, log_path
+
+
+def check_env_fits(model: Any, env_id: str, env_kwargs: dict[str, Any], model_path: str) -> None:
+    """The env must have the spaces the model was trained on; say which differ and what to do."""
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id, **env_kwargs)
+    except gym.error.Error as error:
+        raise UsageError(f"cannot make the env {env_id!r}: {error}") from None
+    try:
+        for name in ("observation_space", "action_space"):
+            theirs, ours = getattr(env, name), getattr(model, name)
+            if theirs.shape != ours.shape or type(theirs) is not type(ours):
+                raise UsageError(f"{model_path} was trained on an env with {name.replace('_', ' ')} {ours}, but {env_id} "
+                                 f"has {theirs}: pass the --env it was trained on.")
+    finally:
+        env.close()
 
 
 def saved_env_settings(stats_path: str) -> tuple[dict[str, Any], dict[str, Any], str | None]:
@@ -78,7 +79,7 @@ def saved_env_settings(stats_path: str) -> tuple[dict[str, Any], dict[str, Any],
         try:
             import yaml
         except ImportError:
-            raise SystemExit(f"{stats_path} holds the zoo's config.yml/args.yml: reading them needs pyyaml (pip install 'sb3-anq[zoo]').") from None
+            raise UsageError(f"{stats_path} holds the zoo's config.yml/args.yml: reading them needs pyyaml (pip install 'sb3-anq[zoo]').") from None
         if os.path.isfile(config):
             with open(config) as file:
                 hyperparams = yaml.load(file, Loader=yaml.UnsafeLoader) or {}
@@ -95,7 +96,7 @@ def saved_env_settings(stats_path: str) -> tuple[dict[str, Any], dict[str, Any],
     normalize_path = os.path.join(stats_path, "vecnormalize.pkl")
     wants_normalize = bool(hyperparams.get("normalize", False)) if hyperparams else os.path.isfile(normalize_path)
     if wants_normalize and not os.path.isfile(normalize_path):
-        raise FileNotFoundError(f"the run was trained with VecNormalize but {normalize_path} is missing.")
+        raise UsageError(f"the run was trained with VecNormalize but {normalize_path} is missing.")
     return hyperparams, env_kwargs, normalize_path if wants_normalize else None
 
 
@@ -107,7 +108,7 @@ def parse_env_kwargs(pairs: list[str]) -> dict[str, Any]:
     for pair in pairs:
         name, sep, value = pair.partition(":")
         if not sep or not name:
-            raise SystemExit(f"--env-kwargs takes NAME:VALUE pairs, got {pair!r}.")
+            raise UsageError(f"--env-kwargs takes NAME:VALUE pairs, got {pair!r}.")
         try:
             kwargs[name] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
@@ -115,15 +116,25 @@ def parse_env_kwargs(pairs: list[str]) -> dict[str, Any]:
     return kwargs
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The module docstring as written, and each option's default where it has one worth showing."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "%(default)" not in text and action.default not in (None, False, [], argparse.SUPPRESS) and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m sb3_anq.explain", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m sb3_anq.explain", description=__doc__, formatter_class=_HelpFormatter)
     parser.add_argument("--env", required=True, help="environment id, e.g. Hopper-v4")
-    parser.add_argument("--algo", default="anq", choices=ALGOS)
+    parser.add_argument("--algo", default="anq", choices=ALGOS, help="the zoo's --algo of the run")
     parser.add_argument("-f", "--folder", default="logs", help="the zoo's log folder")
     parser.add_argument("--exp-id", type=int, default=0, help="run N of {env}_N (0: the latest)")
     parser.add_argument("--load-best", action="store_true", help="load best_model.zip")
     parser.add_argument("--load-checkpoint", type=str, default=None, help="load rl_model_{N}_steps.zip")
-    parser.add_argument("--load-last-checkpoint", action="store_true")
+    parser.add_argument("--load-last-checkpoint", action="store_true", help="load the run's latest rl_model_*_steps.zip")
     parser.add_argument("--model", default=None, help="a model file instead of the zoo folder")
     parser.add_argument("--vecnormalize", default=None, help="VecNormalize statistics (.pkl) for --model")
     parser.add_argument("-o", "--output", default=None, help="the HTML file (default: explain_{env}.html beside the model)")
@@ -134,8 +145,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="write the interactive viewer (every step, neighbours' episodes, what-if-forgotten) instead of the static report")
     parser.add_argument("--n-samples", type=int, default=6, help="static report: steps of the episode shown in detail")
     parser.add_argument("--top", type=int, default=3, help="retrieved states shown per step")
-    parser.add_argument("--max-steps", type=int, default=1000)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-steps", type=int, default=1000, help="steps of the episode at most")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episode's env reset")
     parser.add_argument("--width", type=int, default=None, help="frame width in px (default: 240 static, 128 interactive)")
     parser.add_argument("--height", type=int, default=None, help="frame height in px (default: as --width)")
     parser.add_argument("--context", type=int, default=10, help="interactive: rows of a neighbour's episode shown each side of it")
@@ -145,12 +156,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="interactive: precompute it at this many evenly spaced steps (default: every step, "
                              "or as many evenly spaced steps as fit in about a minute of forget calls)")
     parser.add_argument("--no-render", action="store_true", help="show observation vectors instead of frames")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="torch device of the Sim-Encoder")
     return parser.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> pathlib.Path:
     args = parse_args(argv)
+    try:
+        return explain(args)
+    except UsageError as error:
+        raise SystemExit(f"python -m sb3_anq.explain: error: {error}") from None
+
+
+def explain(args: argparse.Namespace) -> pathlib.Path:
+    """Write the report or the viewer that ``args`` ask for."""
     import warnings
 
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # gymnasium's "-v4 is out of date"
@@ -174,9 +193,7 @@ def main(argv: list[str] | None = None) -> pathlib.Path:
                     normalize_path = candidate
                     break
     else:
-        model_path, log_path = get_model_path(
-            args.exp_id, args.folder, args.algo, args.env, args.load_best, args.load_checkpoint, args.load_last_checkpoint
-        )
+        model_path, log_path = find_zoo_model(args)
         hyperparams, env_kwargs, normalize_path = saved_env_settings(os.path.join(log_path, args.env))
         if args.vecnormalize is not None:
             normalize_path = args.vecnormalize
@@ -187,11 +204,15 @@ def main(argv: list[str] | None = None) -> pathlib.Path:
         try:
             from rl_zoo3.utils import get_wrapper_class
         except ImportError:
-            raise SystemExit("the run's config.yml names an env_wrapper: applying it needs rl_zoo3 (pip install 'sb3-anq[zoo]').") from None
+            raise UsageError("the run's config.yml names an env_wrapper: applying it needs rl_zoo3 (pip install 'sb3-anq[zoo]').") from None
         env_wrapper = get_wrapper_class(hyperparams)
 
     print(f"Loading {model_path}", file=sys.stderr)
-    model = ANQ.load(model_path, device=args.device)
+    try:
+        model = ANQ.load(model_path, device=args.device)
+    except (OSError, ValueError) as error:  # a missing, damaged or foreign file: ANQ.load names it
+        raise UsageError(str(error)) from None
+    check_env_fits(model, args.env, env_kwargs, model_path)
     vec_normalize = None
     if normalize_path is not None:
         print(f"Loading VecNormalize statistics {normalize_path}", file=sys.stderr)

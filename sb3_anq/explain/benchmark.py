@@ -9,11 +9,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 import time
 import warnings
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from sb3_anq.common.rendering import use_offscreen_gl
+
+use_offscreen_gl()
 
 import numpy as np  # noqa: E402
 from stable_baselines3.common.env_util import make_vec_env  # noqa: E402

@@ -11,10 +11,9 @@ Every image is inlined as a base64 PNG: the HTML file is the whole report.
 
 from __future__ import annotations
 
-import os
+from sb3_anq.common.rendering import lower_offscreen_quality, use_offscreen_gl
 
-# gymnasium reads it when its first renderer is made; with it unset it tries GLFW, which needs a display.
-os.environ.setdefault("MUJOCO_GL", "egl")
+use_offscreen_gl()  # gymnasium reads MUJOCO_GL when its first renderer is made
 
 import base64  # noqa: E402
 import html  # noqa: E402
@@ -40,11 +39,6 @@ if TYPE_CHECKING:
 
     from sb3_anq.anq.anq import ANQ
 
-#: Render quality of the report's frames: MuJoCo's default 4096 shadow map and 4x multisampling
-#: cost ~4x the time of these on a CPU (software) renderer, for no visible gain at this size.
-SHADOW_SIZE = 1024
-OFFSCREEN_SAMPLES = 0
-
 CHOSEN_COLOUR = "#d62728"
 OTHER_COLOUR = "#1f77b4"
 
@@ -67,9 +61,7 @@ def make_render_env(env_id: str, width: int = 240, height: int = 240, fast: bool
     except TypeError:  # not a MuJoCo env: no width/height arguments
         env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
     if fast and is_mujoco(env.unwrapped):
-        quality = env.unwrapped.model.vis.quality  # read when the renderer is created, at the first render
-        quality.shadowsize = SHADOW_SIZE
-        quality.offsamples = OFFSCREEN_SAMPLES
+        lower_offscreen_quality(env)
     return env
 
 

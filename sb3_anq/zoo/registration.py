@@ -27,6 +27,7 @@ def on_zoo_module(module: ModuleType) -> None:
             converters.setdefault(ALGO_NAME, convert_anq_params)
     elif name == "rl_zoo3.exp_manager":
         _patch_experiment_manager(module.ExperimentManager)
+        _patch_runs(module.ExperimentManager)
 
 
 def _patch_experiment_manager(manager: type) -> None:
@@ -64,3 +65,65 @@ def _patch_experiment_manager(manager: type) -> None:
     manager.__init__ = __init__
     manager.objective = objective
     manager._sb3_anq_patched = True
+
+
+def _patch_runs(manager: type) -> None:
+    """
+    What the zoo does around a run of ANQ, each only for ``--algo anq``:
+
+    - ``-optimize`` with ``--storage``: a storage with a heartbeat, so that the trial of a killed
+      worker is failed and tried again (``sb3_anq.zoo.tuning``);
+    - ``-i model.zip``: the memory of that file, never a ``replay_buffer.pkl`` of another point of
+      the run; ``--save-replay-buffer`` writes the pickle atomically (``sb3_anq.zoo.resume``);
+    - the end of training: an evaluation and a one-line verdict (``sb3_anq.zoo.verdict``).
+    """
+    if getattr(manager, "_sb3_anq_runs_patched", False):
+        return
+    original_optimization = manager.hyperparameters_optimization
+    original_load = manager._load_pretrained_agent
+    original_save = manager.save_trained_model
+    original_learn = manager.learn
+
+    @functools.wraps(original_optimization)
+    def hyperparameters_optimization(self: Any) -> None:
+        if self.algo != ALGO_NAME or self.storage is None:
+            return original_optimization(self)
+        from sb3_anq.zoo.tuning import optimize_with_heartbeat
+
+        return optimize_with_heartbeat(self, original_optimization)
+
+    @functools.wraps(original_load)
+    def _load_pretrained_agent(self: Any, hyperparams: dict[str, Any], env: Any) -> Any:
+        if self.algo != ALGO_NAME:
+            return original_load(self, hyperparams, env)
+        from sb3_anq.zoo.resume import load_pretrained_agent
+
+        return load_pretrained_agent(self, hyperparams, env)
+
+    @functools.wraps(original_save)
+    def save_trained_model(self: Any, model: Any) -> None:
+        if self.algo != ALGO_NAME or not self.save_replay_buffer:
+            return original_save(self, model)
+        from sb3_anq.zoo.resume import save_replay_buffer
+
+        self.save_replay_buffer = False  # the zoo's own write is not atomic
+        try:
+            original_save(self, model)
+        finally:
+            self.save_replay_buffer = True
+        print("Saving replay buffer")
+        save_replay_buffer(model, self.save_path)
+
+    @functools.wraps(original_learn)
+    def learn(self: Any, model: Any) -> None:
+        if self.algo != ALGO_NAME:
+            return original_learn(self, model)
+        from sb3_anq.zoo.verdict import learn_with_verdict
+
+        return learn_with_verdict(self, model, original_learn)
+
+    manager.hyperparameters_optimization = hyperparameters_optimization
+    manager._load_pretrained_agent = _load_pretrained_agent
+    manager.save_trained_model = save_trained_model
+    manager.learn = learn
+    manager._sb3_anq_runs_patched = True

@@ -1,0 +1,187 @@
+"""
+Distributed tuning that survives a killed worker: ``-optimize --storage S --study-name N``.
+
+A worker killed mid-trial (SIGKILL, a lost machine) cannot tell the study that its trial ended, so
+the trial would stay RUNNING forever, and the zoo's ``--max-total-trials`` counts RUNNING trials:
+a restarted worker would stop one trial short. For ``--algo anq`` the zoo's storage is replaced by
+one with a heartbeat:
+
+- a database URL (PostgreSQL, MySQL, SQLite): Optuna's own, ``RDBStorage(url, heartbeat_interval,
+  grace_period, heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback)``;
+- a journal file (``.log``): :class:`HeartbeatJournalStorage`, the same protocol (Optuna's
+  ``BaseHeartbeat``) recorded in the journal itself. A trial whose worker ran on this machine and is
+  gone is stale at once; otherwise when its last heartbeat is older than the grace period.
+
+Optuna fails stale trials at the start of each trial and queues a copy of each (same parameters,
+``WAITING``), which the next free worker runs. A worker also does so before the zoo counts the
+trials, waiting up to the grace period when the study looks full only because of RUNNING trials.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+import warnings
+from typing import Any, Callable
+
+import optuna
+from optuna.storages import BaseStorage, JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
+from optuna.storages._heartbeat import BaseHeartbeat
+from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
+from optuna.trial import FrozenTrial, TrialState
+
+#: Seconds between two heartbeats of a running trial (environment: SB3_ANQ_HEARTBEAT_INTERVAL).
+HEARTBEAT_INTERVAL = 20
+#: Seconds without a heartbeat after which a running trial counts as dead (SB3_ANQ_HEARTBEAT_GRACE).
+GRACE_PERIOD = 60
+#: Times the parameters of a trial whose worker died are tried again.
+MAX_RETRY = 2
+#: Seconds after which a journal lock left by a killed writer is broken (Optuna's default is 30). A
+#: live writer holds it for one append and fsync.
+JOURNAL_LOCK_GRACE_PERIOD = 5
+#: The trial system attribute of a journal trial's heartbeat.
+HEARTBEAT_KEY = "sb3_anq:heartbeat"
+
+
+def heartbeat_settings() -> tuple[int, int]:
+    """``(interval, grace period)`` in seconds: the defaults above or the environment's."""
+    interval = int(os.environ.get("SB3_ANQ_HEARTBEAT_INTERVAL", HEARTBEAT_INTERVAL))
+    grace = int(os.environ.get("SB3_ANQ_HEARTBEAT_GRACE", max(GRACE_PERIOD, 3 * interval)))
+    if interval <= 0 or grace <= interval:
+        raise ValueError(f"SB3_ANQ_HEARTBEAT_INTERVAL ({interval}) must be > 0 and below SB3_ANQ_HEARTBEAT_GRACE ({grace}).")
+    return interval, grace
+
+
+def make_storage(storage: str) -> BaseStorage:
+    """The storage the zoo would open for ``--storage storage``, with a heartbeat and a retry of dead trials."""
+    interval, grace = heartbeat_settings()
+    with warnings.catch_warnings():  # heartbeats and the retry callback are "experimental" in Optuna
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        retry = RetryHeartbeatStaleTrialCallback(max_retry=MAX_RETRY)
+        if storage.endswith(".log"):  # the zoo's rule for a journal file
+            os.makedirs(os.path.dirname(os.path.abspath(storage)), exist_ok=True)
+            lock = JournalFileSymlinkLock(storage, grace_period=JOURNAL_LOCK_GRACE_PERIOD)
+            return HeartbeatJournalStorage(JournalFileBackend(storage, lock_obj=lock), interval, grace, retry)
+        return RDBStorage(storage, heartbeat_interval=interval, grace_period=grace, heartbeat_stale_trial_callback=retry)
+
+
+class HeartbeatJournalStorage(JournalStorage, BaseHeartbeat):
+    """
+    A journal storage with Optuna's heartbeat protocol: each running trial records, every
+    ``heartbeat_interval`` seconds, the time and its worker (host, pid, process start) as the trial
+    system attribute ``sb3_anq:heartbeat``.
+
+    A running trial is stale when its worker ran on this host and that process is gone, or when its
+    last heartbeat (or its start, before the first one) is older than ``grace_period`` seconds.
+    """
+
+    def __init__(self, backend: JournalFileBackend, heartbeat_interval: int, grace_period: int,
+                 stale_trial_callback: Callable[[optuna.Study, FrozenTrial], None] | None = None) -> None:
+        super().__init__(backend)
+        self.heartbeat_interval = heartbeat_interval
+        self.grace_period = grace_period
+        self.stale_trial_callback = stale_trial_callback
+
+    def record_heartbeat(self, trial_id: int) -> None:
+        beat = {"trial_id": trial_id, "time": time.time(), "host": socket.gethostname(), "pid": os.getpid(),
+                "start": process_start(os.getpid())}
+        try:
+            self.set_trial_system_attr(trial_id, HEARTBEAT_KEY, beat)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            pass  # the trial ended (or another worker failed it as stale) between two heartbeats
+
+    def _get_stale_trial_ids(self, study_id: int) -> list[int]:
+        now = time.time()
+        stale = []
+        for trial in self.get_all_trials(study_id, deepcopy=False, states=(TrialState.RUNNING,)):
+            beat = trial.system_attrs.get(HEARTBEAT_KEY)
+            if not isinstance(beat, dict) or beat.get("trial_id") != trial._trial_id:
+                beat = None  # none yet, or the record a retried trial copied from the one it retries
+            if beat is not None and beat.get("host") == socket.gethostname() and not process_alive(beat["pid"], beat.get("start")):
+                stale.append(trial._trial_id)
+                continue
+            last = beat["time"] if beat is not None else trial.datetime_start.timestamp()
+            if now - last > self.grace_period:
+                stale.append(trial._trial_id)
+        return stale
+
+    def get_heartbeat_interval(self) -> int:
+        return self.heartbeat_interval
+
+    def get_heartbeat_stale_trial_callback(self) -> Callable[[optuna.Study, FrozenTrial], None] | None:
+        return self.stale_trial_callback
+
+
+def process_start(pid: int) -> int | None:
+    """The start time of process ``pid`` in clock ticks since boot (Linux), to tell a reused pid apart."""
+    try:
+        with open(f"/proc/{pid}/stat") as file:
+            fields = file.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return int(fields[19]) if fields[0] not in ("Z", "X") else None  # field 22 of proc(5), after pid and comm
+
+
+def process_alive(pid: int, start: int | None) -> bool:
+    """Whether process ``pid`` (started at ``start``, if known) still runs on this host; zombies do not."""
+    if os.path.isdir("/proc"):
+        now_start = process_start(pid)
+        return now_start is not None and (start is None or now_start == start)
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def recover_stale_trials(study: optuna.Study, max_total_trials: int | None) -> None:
+    """
+    Fail the study's stale trials (queueing their retries) before the zoo counts finished and
+    running trials against ``--max-total-trials``. When running trials alone make the study look
+    full, wait up to the grace period for them to send a heartbeat or to go stale.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)
+        if max_total_trials is None:
+            return
+        interval, grace = heartbeat_settings()
+        counted = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
+        deadline = time.monotonic() + grace + interval
+        announced = False
+        while time.monotonic() < deadline:
+            running = study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+            if not running or len(study.get_trials(deepcopy=False, states=counted)) < max_total_trials:
+                return
+            if not announced:
+                print(f"{len(running)} running trial(s) fill the study to --max-total-trials {max_total_trials}: "
+                      f"waiting up to {grace + interval} s to see whether their workers are alive (heartbeat)",
+                      file=sys.stderr)
+                announced = True
+            time.sleep(min(interval, 2.0))
+            optuna.storages.fail_stale_trials(study)
+
+
+def optimize_with_heartbeat(manager: Any, original: Callable[[Any], None]) -> None:
+    """
+    Run the zoo's ``hyperparameters_optimization`` with :func:`make_storage`'s storage in place of
+    the one it opens, and :func:`recover_stale_trials` right after it opens the study.
+    """
+    storage = make_storage(manager.storage)
+    zoo_create_study = optuna.create_study
+
+    def create_study(*args: Any, **kwargs: Any) -> optuna.Study:
+        kwargs["storage"] = storage
+        study = zoo_create_study(*args, **kwargs)
+        recover_stale_trials(study, manager.max_total_trials)
+        return study
+
+    optuna.create_study = create_study  # the zoo calls optuna.create_study once, in this call
+    try:
+        original(manager)
+    finally:
+        optuna.create_study = zoo_create_study

@@ -1,0 +1,67 @@
+"""
+The line a zoo training run of ANQ ends with: did it learn?
+
+After ``python -m rl_zoo3.train --algo anq ...`` has trained (and before it saves), the agent is
+evaluated on ``--eval-episodes`` episodes (the zoo's option, 5 by default; 0 skips this) of a fresh
+evaluation env, deterministic as the zoo's own evaluations are (except on Atari and MiniGrid), and one line
+gives the mean return beside what a good return is on that task: gymnasium's ``reward_threshold``
+(the return at which gymnasium counts the task solved) and the episode's step limit.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+def task_reference(env_id: str) -> str:
+    """What a good return is on ``env_id``, from its gymnasium registration."""
+    try:
+        spec = gym.spec(env_id)
+    except gym.error.Error:
+        return "no gymnasium registration to compare with"
+    parts = []
+    if spec.reward_threshold is not None:
+        parts.append(f"gymnasium counts {env_id} solved at {spec.reward_threshold:g}")
+    else:
+        parts.append("gymnasium sets no solved return for this task")
+    if spec.max_episode_steps is not None:
+        parts.append(f"an episode lasts at most {spec.max_episode_steps} steps")
+    return "; ".join(parts)
+
+
+def verdict(env_id: str, n_timesteps: int, seconds: float, returns: np.ndarray, deterministic: bool) -> str:
+    """The one line: steps, speed, the mean return over the evaluation episodes, and the task's reference."""
+    mode = "deterministic" if deterministic else "stochastic"
+    return (f"ANQ on {env_id} after {n_timesteps:,} steps ({seconds:.0f} s, {n_timesteps / max(seconds, 1e-9):.0f} steps/s): "
+            f"mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} over {len(returns)} {mode} episodes "
+            f"({task_reference(env_id)})")
+
+
+def learn_with_verdict(manager: Any, model: Any, original_learn: Any) -> None:
+    """The zoo's ``learn``, then the evaluation and its line (skipped with ``--eval-episodes 0``)."""
+    start = time.perf_counter()
+    original_learn(manager, model)
+    seconds = time.perf_counter() - start
+    if manager.n_eval_episodes <= 0:
+        return
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import sync_envs_normalization
+
+    print(f"Evaluating the trained agent on {manager.n_eval_episodes} episodes (--eval-episodes; 0 skips this)")
+    eval_env = manager.create_envs(manager.n_eval_envs, eval_env=True, no_log=True)
+    try:
+        if model.get_vec_normalize_env() is not None:
+            sync_envs_normalization(model.get_env(), eval_env)  # the training statistics, as EvalCallback does
+        returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=manager.n_eval_episodes,
+                                     deterministic=manager.deterministic_eval, return_episode_rewards=True)
+    except KeyboardInterrupt:  # the zoo saves the model after an interrupt: let it
+        print("Evaluation interrupted")
+        return
+    finally:
+        eval_env.close()
+    print(verdict(manager.env_name.gym_id, int(model.num_timesteps), seconds, np.asarray(returns),
+                  manager.deterministic_eval))
