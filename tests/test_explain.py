@@ -17,7 +17,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_anq import ANQ
 from sb3_anq.explain import Explanation, explain, fidelity, write_report
-from sb3_anq.explain.__main__ import get_latest_run_id, main
+from sb3_anq.explain.__main__ import main
 
 ENV_ID = "InvertedPendulum-v4"  # its observation is concat(qpos, qvel): the stored sim state must equal s_t
 
@@ -243,6 +243,8 @@ def test_cli_finds_the_latest_zoo_run_and_vec_normalize(saved_agent, tmp_path, c
     stats = VecNormalize(make_vec_env(ENV_ID, n_envs=1), norm_obs=False)  # identity statistics
     (latest / ENV_ID).mkdir()
     stats.save(str(latest / ENV_ID / "vecnormalize.pkl"))
+    from rl_zoo3.utils import get_latest_run_id
+
     assert get_latest_run_id(str(tmp_path / "logs" / "anq"), ENV_ID) == 3
     out = main(["--algo", "anq", "--env", ENV_ID, "-f", str(tmp_path / "logs"), "--n-samples", "2", "--top", "1", "--no-render"])
     assert out == latest / f"explain_{ENV_ID}.html"
@@ -252,7 +254,7 @@ def test_cli_finds_the_latest_zoo_run_and_vec_normalize(saved_agent, tmp_path, c
     _images(text)
     assert text.count('<img class="obs" alt="observation vector (now)"') == 2 and "no frame" not in text  # --no-render: plots on the cards
     assert "VecNormalize</th><td>yes" in text
-    with pytest.raises(FileNotFoundError, match="best_model.zip"):
+    with pytest.raises(SystemExit, match="best_model.zip"):
         main(["--env", ENV_ID, "-f", str(tmp_path / "logs"), "--load-best"])
     direct = main(["--model", str(path), "--env", ENV_ID, "-o", str(tmp_path / "direct.html"), "--n-samples", "1", "--top", "1"])
     assert direct.exists()

@@ -121,7 +121,8 @@ def test_train_writes_the_zoo_layout(hopper_run):
     assert "1,500/1,500" in result.stdout + result.stderr  # --progress
     # The run ends with its verdict: an evaluation on --eval-episodes episodes and the task's reference.
     assert "ANQ on Hopper-v4 after 1,500 steps" in result.stdout
-    assert "over 2 deterministic episodes (gymnasium counts Hopper-v4 solved at 3800" in result.stdout
+    assert "over 2 deterministic episodes (a random policy: " in result.stdout
+    assert "gymnasium counts Hopper-v4 solved at 3800; an episode lasts at most 1000 steps)" in result.stdout
 
 
 def test_enjoy_plays_the_trained_agent(hopper_run):
@@ -252,18 +253,19 @@ def test_distributed_tuning_journal_file(tmp_path):
     journal = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
     study = optuna.load_study(study_name="anq-pendulum", storage=journal)
     check_trials(study.trials, 2)
-    # Train with a trial's parameters (the zoo's --trial-id goes through HYPERPARAMS_CONVERTER; it
-    # ignores --trial-id 0, hence trial 1).
-    zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "500", "--eval-freq", "-1",
-        "--storage", storage, "--study-name", "anq-pendulum", "--trial-id", "1",
-        "-params", "buffer_size:5000", "gradient_steps:5", "batch_size:64", cwd=tmp_path)
-    # (-optimize also made run folders, one per worker: the trained model is in the latest.)
-    runs = sorted((tmp_path / "logs" / "anq").glob("Pendulum-v1_*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
-    model = ANQ.load(runs[-1] / "Pendulum-v1.zip")
-    trial = study.trials[1].params
-    assert model.n_neighbors == trial["n_neighbors"] and model.ef_search == trial["ef_search"]
-    assert model.gamma == pytest.approx(1 - trial["one_minus_gamma"])
-    assert model.policy.embedding_dim == trial["embedding_dim"]
+    # Train with a trial's parameters (the zoo's --trial-id goes through HYPERPARAMS_CONVERTER). The zoo
+    # itself ignores --trial-id 0 (`if ... and self.trial_id:`); for ANQ the plugin loads it too.
+    for trial_id in (0, 1):
+        zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "500", "--eval-freq", "-1",
+            "--eval-episodes", "0", "--storage", storage, "--study-name", "anq-pendulum", "--trial-id", str(trial_id),
+            "-params", "buffer_size:5000", "gradient_steps:5", "batch_size:64", cwd=tmp_path)
+        # (-optimize also made run folders, one per worker: the trained model is in the latest.)
+        runs = sorted((tmp_path / "logs" / "anq").glob("Pendulum-v1_*"), key=lambda p: int(p.name.rsplit("_", 1)[1]))
+        model = ANQ.load(runs[-1] / "Pendulum-v1.zip")
+        trial = study.trials[trial_id].params
+        assert model.n_neighbors == trial["n_neighbors"] and model.ef_search == trial["ef_search"]
+        assert model.gamma == pytest.approx(1 - trial["one_minus_gamma"])
+        assert model.policy.embedding_dim == trial["embedding_dim"]
 
 
 @pytest.fixture(scope="module")

@@ -121,7 +121,8 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if "%(default)" not in text and action.default not in (None, False, [], argparse.SUPPRESS) and action.option_strings:
+        shown = not (action.default is None or action.default is False or action.default == [] or action.default == argparse.SUPPRESS)
+        if "%(default)" not in text and shown and action.option_strings:
             text += " (default: %(default)s)"
         return text
 

@@ -75,7 +75,8 @@ def _patch_runs(manager: type) -> None:
       worker is failed and tried again (``sb3_anq.zoo.tuning``);
     - ``-i model.zip``: the memory of that file, never a ``replay_buffer.pkl`` of another point of
       the run; ``--save-replay-buffer`` writes the pickle atomically (``sb3_anq.zoo.resume``);
-    - the end of training: an evaluation and a one-line verdict (``sb3_anq.zoo.verdict``).
+    - the end of training: an evaluation and a one-line verdict (``sb3_anq.zoo.verdict``);
+    - ``--trial-id 0`` loads trial 0's parameters (the zoo skips them: ``if ... and self.trial_id:``).
     """
     if getattr(manager, "_sb3_anq_runs_patched", False):
         return
@@ -83,6 +84,7 @@ def _patch_runs(manager: type) -> None:
     original_load = manager._load_pretrained_agent
     original_save = manager.save_trained_model
     original_learn = manager.learn
+    original_read = manager.read_hyperparameters
 
     @functools.wraps(original_optimization)
     def hyperparameters_optimization(self: Any) -> None:
@@ -122,7 +124,21 @@ def _patch_runs(manager: type) -> None:
 
         return learn_with_verdict(self, model, original_learn)
 
+    @functools.wraps(original_read)
+    def read_hyperparameters(self: Any) -> Any:
+        if self.algo != ALGO_NAME or self.trial_id != 0 or not (self.storage and self.study_name):
+            return original_read(self)
+        # Trial 0's parameters where the zoo would put a trial's: over the yml, under -params.
+        print("Loading from Optuna study... (trial 0)")
+        custom = self.custom_hyperparams
+        self.custom_hyperparams = {**self.load_trial(self.storage, self.study_name, 0), **(custom or {})}
+        try:
+            return original_read(self)
+        finally:
+            self.custom_hyperparams = custom
+
     manager.hyperparameters_optimization = hyperparameters_optimization
+    manager.read_hyperparameters = read_hyperparameters
     manager._load_pretrained_agent = _load_pretrained_agent
     manager.save_trained_model = save_trained_model
     manager.learn = learn

@@ -4,8 +4,9 @@ The line a zoo training run of ANQ ends with: did it learn?
 After ``python -m rl_zoo3.train --algo anq ...`` has trained (and before it saves), the agent is
 evaluated on ``--eval-episodes`` episodes (the zoo's option, 5 by default; 0 skips this) of a fresh
 evaluation env, deterministic as the zoo's own evaluations are (except on Atari and MiniGrid), and one line
-gives the mean return beside what a good return is on that task: gymnasium's ``reward_threshold``
-(the return at which gymnasium counts the task solved) and the episode's step limit.
+gives the mean return beside what a return means on that task: a uniformly random policy's over as
+many episodes, gymnasium's ``reward_threshold`` (the return at which gymnasium counts the task
+solved) and the episode's step limit.
 """
 
 from __future__ import annotations
@@ -33,12 +34,25 @@ def task_reference(env_id: str) -> str:
     return "; ".join(parts)
 
 
-def verdict(env_id: str, n_timesteps: int, seconds: float, returns: np.ndarray, deterministic: bool) -> str:
-    """The one line: steps, speed, the mean return over the evaluation episodes, and the task's reference."""
+class RandomPolicy:
+    """Uniformly random actions, with ``predict``'s signature (for ``evaluate_policy``)."""
+
+    def __init__(self, action_space: gym.spaces.Space, seed: int | None = None):
+        self.action_space = action_space
+        self.action_space.seed(seed)
+
+    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
+                deterministic: bool = False) -> tuple[np.ndarray, None]:
+        return np.stack([self.action_space.sample() for _ in range(len(observation))]), None
+
+
+def verdict(env_id: str, n_timesteps: int, seconds: float, returns: np.ndarray, random_returns: np.ndarray,
+            deterministic: bool) -> str:
+    """The one line: steps, speed, the mean return over the evaluation episodes, and what it means on the task."""
     mode = "deterministic" if deterministic else "stochastic"
     return (f"ANQ on {env_id} after {n_timesteps:,} steps ({seconds:.0f} s, {n_timesteps / max(seconds, 1e-9):.0f} steps/s): "
             f"mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} over {len(returns)} {mode} episodes "
-            f"({task_reference(env_id)})")
+            f"(a random policy: {np.mean(random_returns):.1f}; {task_reference(env_id)})")
 
 
 def learn_with_verdict(manager: Any, model: Any, original_learn: Any) -> None:
@@ -58,10 +72,12 @@ def learn_with_verdict(manager: Any, model: Any, original_learn: Any) -> None:
             sync_envs_normalization(model.get_env(), eval_env)  # the training statistics, as EvalCallback does
         returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=manager.n_eval_episodes,
                                      deterministic=manager.deterministic_eval, return_episode_rewards=True)
+        random_returns, _ = evaluate_policy(RandomPolicy(eval_env.action_space, manager.seed), eval_env,  # type: ignore[arg-type]
+                                            n_eval_episodes=manager.n_eval_episodes, return_episode_rewards=True)
     except KeyboardInterrupt:  # the zoo saves the model after an interrupt: let it
         print("Evaluation interrupted")
         return
     finally:
         eval_env.close()
     print(verdict(manager.env_name.gym_id, int(model.num_timesteps), seconds, np.asarray(returns),
-                  manager.deterministic_eval))
+                  np.asarray(random_returns), manager.deterministic_eval))
