@@ -380,6 +380,7 @@ def test_a_killed_worker_leaves_no_zombie_trial_postgresql(tmp_path, postgres_ur
     check_killed_trial_was_retried(optuna.load_study(study_name="anq-kill", storage=postgres_url))
 
 
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
 def test_journal_heartbeat_staleness(tmp_path):
     """A running trial is stale when its worker is gone from this host, or silent past the grace period."""
     from sb3_anq.zoo import tuning
@@ -404,6 +405,7 @@ def test_journal_heartbeat_staleness(tmp_path):
     assert retry._trial_id not in storage._get_stale_trial_ids(study._study_id)
 
 
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
 def test_a_study_full_of_running_trials_waits_for_their_heartbeat(tmp_path, monkeypatch, capsys):
     """Before the zoo counts trials against --max-total-trials, a silent running trial gets its grace period."""
     from sb3_anq.zoo import tuning
