@@ -99,7 +99,8 @@ class HeartbeatJournalStorage(JournalStorage, BaseHeartbeat):
             beat = trial.system_attrs.get(HEARTBEAT_KEY)
             if not isinstance(beat, dict) or beat.get("trial_id") != trial._trial_id:
                 beat = None  # none yet, or the record a retried trial copied from the one it retries
-            if beat is not None and beat.get("host") == socket.gethostname() and not process_alive(beat["pid"], beat.get("start")):
+            here = beat is not None and beat.get("host") == socket.gethostname()
+            if here and not process_alive(beat["pid"], beat.get("start")):
                 stale.append(trial._trial_id)
                 continue
             last = beat["time"] if beat is not None else trial.datetime_start.timestamp()
