@@ -6,6 +6,9 @@ RL Zoo and Optuna support: ``python -m rl_zoo3.train --algo anq ...`` after a pl
 - ``registration.py``: what is registered (``ALGOS``, the Optuna sampler and converter, the
   default ``hyperparams/anq.yml``).
 - ``hyperparams_opt.py``: the ANQ search space for ``-optimize``.
+- ``tuning.py``: distributed tuning with a heartbeat, so that a killed worker's trial is retried.
+- ``resume.py``: ``-i model.zip`` resumes from that file's memory, never a stale ``replay_buffer.pkl``.
+- ``verdict.py``: the evaluation and the one line a training run ends with.
 - ``wrappers.py``: faster offscreen MuJoCo rendering for ``rl_zoo3.record_video``.
 
 This module imports neither torch nor the zoo.
