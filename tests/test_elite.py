@@ -96,6 +96,14 @@ def test_elite_settings_are_checked():
             ANQ("MlpPolicy", env, **{**TINY, **elite(**{name: value})})
     with pytest.raises(ValueError, match="acting_rule must be one of"):
         ANQ("MlpPolicy", env, **{**TINY, "policy_kwargs": {"acting_rule": "best"}})
+    with pytest.raises(ValueError, match="cannot import it"):
+        ANQ("MlpPolicy", env, **{**TINY, "policy_kwargs": {"acting_rule": "sb3_anq.anq.acting.NoSuchRule"}})
+
+
+def test_a_rule_is_named_by_its_import_path():
+    """A zoo entry's policy_kwargs string names a rule of its own by its import path."""
+    model = ANQ("MlpPolicy", "Pendulum-v1", **{**TINY, "policy_kwargs": {"acting_rule": "sb3_anq.anq.acting.EliteRule"}})
+    assert type(model.acting_rule) is EliteRule
 
 
 def test_the_regression_over_elite_rows_is_an_exact_combination_of_stored_actions(elite_model):

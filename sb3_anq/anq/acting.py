@@ -12,6 +12,7 @@ that acts. A new rule subclasses :class:`ActingRule` and is passed as
 from __future__ import annotations
 
 import functools
+import importlib
 import warnings
 from collections.abc import Callable
 from typing import Any, ClassVar, NamedTuple
@@ -343,7 +344,17 @@ ACTING_RULES: dict[str, type[ActingRule]] = {"best_q": BestQ, "elite": EliteRule
 
 
 def rule_class(acting_rule: str | type[ActingRule]) -> type[ActingRule]:
-    """The class of ``acting_rule`` (a name of :data:`ACTING_RULES` or an :class:`ActingRule` subclass)."""
+    """
+    The class of ``acting_rule``: a name of :data:`ACTING_RULES`, an :class:`ActingRule` subclass, or
+    its import path ``"package.module.Class"`` (how a zoo entry's ``policy_kwargs`` string names a rule
+    of its own, as the zoo's ``env_wrapper`` names a wrapper).
+    """
+    if isinstance(acting_rule, str) and acting_rule not in ACTING_RULES and "." in acting_rule:
+        module_name, _, class_name = acting_rule.rpartition(".")
+        try:
+            acting_rule = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError) as error:
+            raise ValueError(f"acting_rule {acting_rule!r}: cannot import it ({error}).") from None
     if isinstance(acting_rule, str):
         if acting_rule not in ACTING_RULES:
             raise ValueError(f"acting_rule must be one of {sorted(ACTING_RULES)} or an ActingRule subclass, got {acting_rule!r}.")
