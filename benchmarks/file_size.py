@@ -43,7 +43,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from benchmarks.speed import _quiet_logger
 from sb3_anq import ANQ
 from sb3_anq.common import save_util
-from sb3_anq.common.hnsw import HNSWIndex
+from sb3_anq.memory import HNSWIndex
 
 LOAD = """
 import json, sys, time, warnings

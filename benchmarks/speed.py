@@ -170,7 +170,7 @@ def single_query_latency(env_id: str, n_rows: int, n_queries: int = 2000, seed: 
     return {
         "memory.search (HNSW), unit-norm query as the policy passes it": median_us(lambda q: memory.search(q, k, normalized=True)),
         "memory.search (HNSW), normalising a copy of the query": median_us(lambda q: memory.search(q, k)),
-        "faiss index.search (HNSW)": median_us(lambda q: memory._index.faiss_index.search(q, k)),
+        "faiss index.search (HNSW)": median_us(lambda q: memory.hnsw_index.faiss_index.search(q, k)),
         "exact flat search": median_us(lambda q: flat.search(q, k)),
         "policy.predict (embed + search + argmax)": median_us(lambda q: model.predict(rows["observation"][0], deterministic=True)),
     }

@@ -19,8 +19,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sb3_anq.common.buffers import ANQMemory
-from sb3_anq.common.q_iteration import episode_returns
+from sb3_anq.memory import ANQMemory
+from sb3_anq.memory import episode_returns
 
 
 class Calibration(NamedTuple):

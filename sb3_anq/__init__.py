@@ -1,7 +1,7 @@
 """sb3-anq: ANQ (Approximate Nearest-Neighbor Q Learning) for Stable-Baselines3."""
 
 from sb3_anq.anq import ANQ, ANQPolicy, MlpPolicy, SimEncoder
-from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.memory import ANQMemory
 
 __version__ = "0.2.0"
 

@@ -6,7 +6,7 @@ from conftest import TINY
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_anq import ANQ
-from sb3_anq.common.memory import KeyValueMemory
+from sb3_anq.memory import KeyValueMemory
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from sb3_anq.common.buffers import ANQMemory
-from sb3_anq.common.hnsw import HNSWIndex
+from sb3_anq.memory import ANQMemory
+from sb3_anq.memory import HNSWIndex
 from sb3_anq.common.save_util import (
     _decode_neighbors,
     _encode_neighbors,
@@ -265,4 +265,4 @@ def test_search_finds_k_live_neighbours_even_when_k_exceeds_ef_search():
         entries = keys[rng.integers(0, 3_000, 200)]
         found = memory.search(embeddings[entries - keys[0]], k, entry_keys=entries)[0]
         assert (found >= 0).all(), k
-    assert memory._index.faiss_index.hnsw.efSearch == 4  # restored after the wider searches
+    assert memory.hnsw_index.faiss_index.hnsw.efSearch == 4  # restored after the wider searches

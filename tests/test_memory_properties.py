@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 
-from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.memory import ANQMemory
 from sb3_anq.common.save_util import memory_from_bytes, memory_to_bytes
 
 OBS = spaces.Box(-np.inf, np.inf, (2,), np.float32)

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from sb3_anq.common.q_iteration import episode_returns, iterate_q
+from sb3_anq.common.q_iteration import iterate_q
+from sb3_anq.memory import episode_returns
 
 
 def chain(n, terminal_last=True):
@@ -69,7 +70,7 @@ def test_episode_returns():
 
 
 def test_trajectory_terms_match_a_loop():
-    from sb3_anq.common.q_iteration import trajectory_terms
+    from sb3_anq.memory import trajectory_terms
 
     rng = np.random.default_rng(3)
     # three chains: 0->1->2->3 (end 3), 4->5 (end 5), 6 alone; then a long chain 7..106

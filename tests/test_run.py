@@ -150,7 +150,7 @@ def test_trajectory_bound_and_noise_decay_in_a_run():
     assert np.allclose(model.action_noise._sigma, 0.0, atol=1e-6)
     assert model.policy.action_noise is model.action_noise
     # every q is at least its row's own-trajectory return bootstrapped by the chain end's q
-    from sb3_anq.common.q_iteration import trajectory_terms
+    from sb3_anq.memory import trajectory_terms
 
     memory = model.memory
     keys = memory.live_keys()

@@ -9,7 +9,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from sb3_anq import ANQ
 from sb3_anq.anq.policies import NUMPY_MAX_BATCH, SimEncoder
-from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.memory import ANQMemory
 
 
 
@@ -158,7 +158,7 @@ def test_search_never_returns_rows_overwritten_since_the_index(forget_one):
 
 
 def test_sorted_positions_equals_searchsorted():
-    from sb3_anq.common.memory import sorted_positions
+    from sb3_anq.memory import sorted_positions
 
     rng = np.random.default_rng(0)
     contiguous = np.arange(1000, 6000, dtype=np.int64)

@@ -4,7 +4,7 @@ import numpy as np
 from gymnasium import spaces
 
 from benchmarks.value_calibration import calibration, report
-from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.memory import ANQMemory
 
 OBS = spaces.Box(-10, 10, (3,), np.float32)
 ACT = spaces.Box(-1, 1, (2,), np.float32)

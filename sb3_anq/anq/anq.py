@@ -20,11 +20,10 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.policies import ANQPolicy, EliteEpisodes, GaussianActionNoise, check_spaces, contrastive_loss
 from sb3_anq.common import save_util
-from sb3_anq.common.buffers import ANQMemory
-from sb3_anq.common.memory import sorted_positions
-from sb3_anq.common.q_iteration import LOWER_BOUNDS, episode_returns, iterate_q
+from sb3_anq.common.q_iteration import LOWER_BOUNDS, iterate_q
 from sb3_anq.common.sim_state import SimStateReader
 from sb3_anq.common.utils import release_free_heap
+from sb3_anq.memory import ANQMemory, episode_returns, sorted_positions
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
 

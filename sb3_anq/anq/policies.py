@@ -18,7 +18,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
-from sb3_anq.common.memory import KeyValueMemory
+from sb3_anq.memory import KeyValueMemory
 
 
 #: Batches up to this size are embedded with the numpy forward on the CPU, larger ones with torch.

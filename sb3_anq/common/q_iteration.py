@@ -6,6 +6,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sb3_anq.memory.episodes import trajectory_terms
+
 LOWER_BOUNDS = ("none", "trajectory")
 
 
@@ -44,7 +46,7 @@ def iterate_q(
         at the last stored row (``KeyValueMemory.successor_positions``). Given, each sweep also takes the
         trajectory lower bound: ``q = max(r + gamma * v, G)`` with ``G`` the discounted return along
         the row's own stored trajectory to its last stored row, bootstrapped there by that row's q
-        (see ``trajectory_terms``). Not given: the paper's eq. (7) alone.
+        (``sb3_anq.memory.episodes.trajectory_terms``). Not given: the paper's eq. (7) alone.
     """
     # float32 halves the memory traffic of the gather that dominates each sweep; its rounding
     # (about 1e-7 of |q|) is far below any useful tolerance.
@@ -76,67 +78,3 @@ def iterate_q(
         if max_change < tolerance:
             break
     return QIterationResult(q, n_iterations, max_change, bool(max_change < tolerance))
-
-
-def trajectory_terms(successors: np.ndarray, rewards: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """
-    For every row t, along the chain of its stored successors to the last stored row E of the chain:
-    ``partial[t] = sum_{i=t}^{E-1} gamma**(i-t) r_i``, ``discount[t] = gamma**(E-t)`` and ``end[t] = E``,
-    so that ``G_t = partial[t] + discount[t] * q[E]`` is the discounted return of what actually followed
-    row t, bootstrapped at the chain's end by q (E's own q is ``r_E`` where E terminated: then G is
-    the Monte-Carlo return). A row that ends its chain has ``end[t] == t`` and no bound.
-
-    Pointer doubling: ``log2`` of the longest chain vectorised steps, not one per step.
-    """
-    n = len(successors)
-    succ = np.asarray(successors, dtype=np.int64)
-    has_next = succ >= 0
-    end = np.where(has_next, succ, np.arange(n))
-    partial = np.where(has_next, np.asarray(rewards, dtype=np.float64), 0.0)
-    discount = np.where(has_next, float(gamma), 1.0)
-    while n:
-        moving = end[end] != end
-        if not moving.any():
-            break
-        nxt = end[moving]
-        partial[moving] = partial[moving] + discount[moving] * partial[nxt]
-        discount[moving] = discount[moving] * discount[nxt]
-        end[moving] = end[nxt]
-    return partial.astype(np.float32), discount.astype(np.float32), end
-
-
-def episode_returns(
-    episode_ids: np.ndarray,
-    episode_steps: np.ndarray,
-    rewards: np.ndarray,
-    terminated: np.ndarray,
-    gamma: float,
-) -> np.ndarray:
-    """
-    Discounted return from each row to the last stored row of its episode, without bootstrap
-    (a Monte-Carlo lower-bound-like sample of q under the behaviour policy). Vectorised over rows:
-    one numpy step per position-from-the-end, so the cost grows with the episode length, not the
-    number of rows.
-    """
-    n = len(rewards)
-    returns = np.zeros(n, dtype=np.float64)
-    if n == 0:
-        return returns.astype(np.float32)
-    order = np.lexsort((episode_steps, episode_ids))
-    ep = np.asarray(episode_ids)[order]
-    r = np.asarray(rewards, dtype=np.float64)[order]
-    term = np.asarray(terminated, dtype=bool)[order]
-    # Position of each row's episode end in the sorted order, and how many rows follow it.
-    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
-    ends = np.r_[starts[1:], n] - 1
-    end_of_row = np.repeat(ends, np.diff(np.r_[starts, n]))
-    remaining = end_of_row - np.arange(n)
-    # A successor row continues the return only if the step was not terminal.
-    g = r.copy()
-    by_level = np.argsort(remaining, kind="stable")
-    level_bounds = np.searchsorted(remaining[by_level], np.arange(1, remaining.max() + 2))
-    for level in range(1, int(remaining.max()) + 1):
-        rows = by_level[level_bounds[level - 1] : level_bounds[level]]
-        g[rows] = r[rows] + gamma * (~term[rows]) * g[rows + 1]
-    returns[order] = g
-    return returns.astype(np.float32)

@@ -30,8 +30,7 @@ import faiss
 import numpy as np
 from gymnasium import spaces
 
-from sb3_anq.common.hnsw import HNSWIndex
-from sb3_anq.common.memory import MEMORY_FORMAT_VERSION, KeyValueMemory, episode_successors
+from sb3_anq.memory import MEMORY_FORMAT_VERSION, EpisodeChains, HNSWIndex, KeyValueMemory
 
 MEMORY_MEMBER = "anq_memory.npz"
 CHECKSUM_MEMBER = "anq_memory.sha256"
@@ -319,7 +318,7 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
     yield from ((f"{name}_steps", np.diff(state[name], prepend=0)) for name in _COUNTING_COLUMNS)
     yield from ((name, state[name]) for name in (*_OTHERS, *_ROW_COLUMNS))
     observations = state["observations"]
-    derived = _next_state_rows(state) >= 0
+    derived = EpisodeChains(state["episode_ids"], state["episode_steps"]).next_state_rows(observations, state["next_observations"]) >= 0
     yield "next_observation_derived", derived
     yield from _float_planes("next_observations", state["next_observations"][~derived])
     if "sim_states" in state:  # mostly the observation again (MuJoCo's qpos, qvel)
@@ -361,7 +360,7 @@ def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> 
     state["actions"] = _float_column(arrays, "actions", (int(arrays["action_dim"]),))
     state["rewards"], state["q_values"] = _float_column(arrays, "rewards", ()), _float_column(arrays, "q_values", ())
     derived = np.asarray(arrays["next_observation_derived"], dtype=bool)
-    successors = episode_successors(arrays["episode_ids"], arrays["episode_steps"])
+    successors = EpisodeChains(arrays["episode_ids"], arrays["episode_steps"]).successors
     if len(derived) != len(observations) or (successors[derived] < 0).any():
         raise ValueError("saved memory is inconsistent: an s_t+1 is left to a next row of its episode that it does not hold.")
     state["next_observations"] = next_observations = np.empty_like(observations)
@@ -531,15 +530,6 @@ def _from_planes(planes: np.ndarray, shape: tuple[int, ...], dtype: Any = np.flo
     if planes.ndim != 3 or planes.shape[0] != np.dtype(dtype).itemsize:
         raise ValueError(f"saved memory is inconsistent: byte planes of shape {planes.shape}.")
     return np.ascontiguousarray(planes.transpose(2, 1, 0)).view(dtype).reshape(planes.shape[2], *shape)
-
-
-def _next_state_rows(state: dict[str, np.ndarray]) -> np.ndarray:
-    """For each row, the row whose s_t is its s_t+1 bit for bit (the next of its episode), or -1."""
-    successors = episode_successors(state["episode_ids"], state["episode_steps"])
-    found = successors >= 0
-    same = _flat(state["next_observations"][found]).view(np.uint32) == _flat(state["observations"][successors[found]]).view(np.uint32)
-    found[found] = same.all(axis=1)
-    return np.where(found, successors, -1)
 
 
 def _reproduces(embed: Embed, observations: np.ndarray, embeddings: np.ndarray) -> bool:

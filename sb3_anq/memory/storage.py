@@ -1,15 +1,16 @@
 """The explainable memory module of ANQ (paper section 3.2, Table 1).
 
 A key-value database of transitions ``{k, e_t, s_t, a_t, r_t, s_t+1, q_t}`` with the paper's six
-operations: ``append``, ``trim``, ``get``, ``update``, ``search`` and ``index``, and the few named
-reads the policy and the learning phase need (``q_of``, ``action_of``, ``sample_keys``,
-``successor_positions``). Storage is a set of preallocated numpy columns used as a ring buffer; the
-keys are a global row counter, so the key of a row never changes while the row is kept. Which slot
-holds a key is this module's business alone: callers speak in keys.
+operations: ``append``, ``trim``, ``get``, ``update``, ``search`` and ``index``, ``forget`` (drop
+chosen rows), and the few named reads the policy and the learning phase need (``q_of``,
+``action_of``, ``sample_keys``, ``successor_positions``, ``best_episodes``). Storage is a set of
+preallocated numpy columns used as a ring buffer; the keys are a global row counter, so the key of
+a row never changes while the row is kept. Which slot holds a key is this module's business alone:
+callers speak in keys. The episode chains are ``episodes``', the search index ``index``'s.
 
 It knows nothing of torch or of the training loop: embeddings come in as arrays, the q values are
-computed elsewhere (``q_iteration``) and written back with ``update``. SB3's replay-buffer API is an
-adapter on top (``sb3_anq.common.buffers.ANQMemory``).
+computed elsewhere (``sb3_anq.common.q_iteration``) and written back with ``update``. SB3's
+replay-buffer API is an adapter on top (``sb3_anq.memory.buffer.ANQMemory``).
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ from typing import Any
 import faiss
 import numpy as np
 
-from sb3_anq.common.hnsw import HNSWIndex
+from sb3_anq.memory import episodes
+from sb3_anq.memory.episodes import EpisodeChains
+from sb3_anq.memory.index import HNSWIndex, RowIndex
 
 #: Columns returned by :meth:`KeyValueMemory.get` (besides ``key``).
 ROW_FIELDS = (
@@ -64,29 +67,6 @@ class NonFiniteError(ValueError):
     def __init__(self, field: str, rows: list[int]):
         super().__init__(f"append refused: {field} of row(s) {rows} is NaN or infinite; nothing was written.")
         self.field, self.rows = field, rows
-
-
-def sorted_positions(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    """
-    ``np.searchsorted(sorted_keys, keys)`` for keys that occur in ``sorted_keys`` (unique, ascending):
-    plain arithmetic when ``sorted_keys`` is a run of consecutive integers (the usual case: no row
-    forgotten), which costs 1/20 of the binary search for the millions of neighbour keys of a phase.
-    """
-    keys = np.asarray(keys, dtype=np.int64)
-    n = len(sorted_keys)
-    if n and int(sorted_keys[-1]) - int(sorted_keys[0]) + 1 == n:
-        return keys - int(sorted_keys[0])
-    return np.searchsorted(sorted_keys, keys)
-
-
-def episode_successors(episode_ids: np.ndarray, episode_steps: np.ndarray) -> np.ndarray:
-    """For each row, the position of the row with the same episode id and the next step, or -1."""
-    order = np.lexsort((episode_steps, episode_ids))
-    episodes, steps = episode_ids[order], episode_steps[order]
-    follows = (episodes[1:] == episodes[:-1]) & (steps[1:] == steps[:-1] + 1)
-    successors = np.full(len(episode_ids), -1, dtype=np.int64)
-    successors[order[:-1][follows]] = order[1:][follows]
-    return successors
 
 
 class KeyValueMemory:
@@ -160,10 +140,7 @@ class KeyValueMemory:
         self._env_episode_steps = np.zeros(self.n_envs, dtype=np.int64)
         self._next_episode_id = self.n_envs
         self._added_timesteps = 0
-        self._set_index(None)
-        # Whether trim/forget removed rows the index may still return (overwritten rows are caught
-        # by their key alone: it falls below oldest_slot_key).
-        self._rows_dropped_since_index = False
+        self._index = RowIndex()
 
     def __len__(self) -> int:
         return self.n_live
@@ -174,20 +151,17 @@ class KeyValueMemory:
     @property
     def hnsw_index(self) -> HNSWIndex | None:
         """The search index built by the last ``index()`` (over the rows ``index_keys``), or None."""
-        return self._index
+        return self._index.hnsw
+
+    @property
+    def index_keys(self) -> np.ndarray:
+        """The key of each id of ``hnsw_index`` (sorted): the rows indexed by the last ``index()``."""
+        return self._index.keys
 
     @property
     def is_indexed(self) -> bool:
         """Whether ``search`` has an index to search (``index()`` was called on a non-empty memory)."""
-        return self._searchable
-
-    def _set_index(self, index: HNSWIndex | None, keys: np.ndarray | None = None) -> None:
-        self._index = index
-        self._searchable = index is not None and index.ntotal > 0  # kept: SWIG attribute reads cost microseconds
-        self.index_keys = np.zeros(0, dtype=np.int64) if keys is None else keys
-        n_keys = len(self.index_keys)
-        self._first_index_key = int(self.index_keys[0]) if n_keys else 0
-        self._index_keys_contiguous = n_keys == 0 or int(self.index_keys[-1]) - self._first_index_key + 1 == n_keys
+        return self._index.searchable
 
     @property
     def oldest_slot_key(self) -> int:
@@ -240,29 +214,29 @@ class KeyValueMemory:
         draw = np.random.randint(0, len(keys), size=batch_size) if rng is None else rng.integers(0, len(keys), size=batch_size)
         return keys[draw]
 
-    def next_state_positions(self, keys: np.ndarray, successors: np.ndarray | None = None) -> np.ndarray:
-        """
-        For each of ``keys`` (live, sorted), the position in ``keys`` of the row whose s_t is this
-        row's s_t+1 (the next row of its episode, checked equal, not assumed), or -1: the learning
-        phase reuses that row's embedding and starts the search of s_t+1 from its graph node.
-        ``successors``: ``successor_positions(keys)``, when the caller has it already.
-        """
-        if successors is None:
-            successors = self.successor_positions(keys)
+    def episode_chains(self, keys: np.ndarray) -> EpisodeChains:
+        """The episode chains of the rows ``keys`` (live): positions in ``keys``."""
         slots = np.asarray(keys, dtype=np.int64) % self.capacity
-        found = successors >= 0
-        found[found] = (self.next_observations[slots[found]] == self.observations[slots[successors[found]]]).all(
-            axis=tuple(range(1, self.observations.ndim))
-        )
-        return np.where(found, successors, -1)
+        return EpisodeChains(self.episode_ids[slots], self.episode_steps[slots])
 
     def successor_positions(self, keys: np.ndarray) -> np.ndarray:
         """
         For each of ``keys`` (live, sorted), the position in ``keys`` of the row that follows it in
         its episode (same episode, next step), or -1 (episode end, or the next row not stored).
         """
+        return self.episode_chains(keys).successors
+
+    def next_state_positions(self, keys: np.ndarray, successors: np.ndarray | None = None) -> np.ndarray:
+        """
+        For each of ``keys`` (live, sorted), the position in ``keys`` of the row whose s_t is this
+        row's s_t+1 (the next row of its episode, checked equal bit for bit, not assumed), or -1:
+        the learning phase reuses that row's embedding and starts the search of s_t+1 from its graph
+        node. ``successors``: ``successor_positions(keys)``, when the caller has it already.
+        """
+        if successors is None:
+            successors = self.successor_positions(keys)
         slots = np.asarray(keys, dtype=np.int64) % self.capacity
-        return episode_successors(self.episode_ids[slots], self.episode_steps[slots])
+        return episodes.next_state_rows(successors, self.observations, self.next_observations, slots)
 
     def best_episodes(self, keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -270,19 +244,13 @@ class KeyValueMemory:
         of their stored rewards): ``(positions in keys of their rows, each row's episode return)``.
         """
         slots = np.asarray(keys, dtype=np.int64) % self.capacity
-        episodes, order = np.unique(self.episode_ids[slots], return_inverse=True)
-        returns = np.bincount(order, weights=self.rewards[slots].astype(np.float64), minlength=len(episodes))
-        finished = np.zeros(len(episodes), dtype=bool)
-        np.logical_or.at(finished, order, self.terminated[slots] | self.truncated[slots])
-        ranked = np.flatnonzero(finished)[np.argsort(-returns[finished], kind="stable")][: int(n)]
-        positions = np.flatnonzero(np.isin(order, ranked))
-        return positions, returns[order[positions]]
+        return episodes.best_episodes(self.episode_ids[slots], self.rewards[slots], self.terminated[slots] | self.truncated[slots], n)
 
     def steps_into_episode(self) -> np.ndarray:
         """For each env, how many steps of its current episode are stored (0: the episode starts now)."""
         return self._env_episode_steps.copy()
 
-    # ------------------------------------------------------------------ the six operations
+    # ------------------------------------------------------------------ the six operations, and forget
     def append(
         self,
         observations: np.ndarray,
@@ -317,7 +285,44 @@ class KeyValueMemory:
         envs = (np.arange(n) % self.n_envs) if env_indices is None else np.asarray(env_indices, dtype=np.int64).reshape(n)
         if n == 0:
             return np.zeros(0, dtype=np.int64)
-        if n == 1:  # one env: the checks below in Python scalars (append runs once per env step)
+        self._check_rows(obs, next_obs, acts, rews, envs)
+        steps = self._added_timesteps + np.arange(1, n + 1) if timesteps is None else np.asarray(timesteps, dtype=np.int64).reshape(n)
+        sims = 0.0 if sim_states is None or self.sim_states is None else np.asarray(sim_states, dtype=np.float32).reshape(n, self.sim_state_dim)
+        keys = np.arange(self.next_key, self.next_key + n, dtype=np.int64)
+        start = self.next_key % self.capacity
+        # A slice where the rows do not wrap around the ring (almost always): cheaper than fancy indexing.
+        slots: slice | np.ndarray = slice(start, start + n) if start + n <= self.capacity else keys % self.capacity
+        # Rows overwritten here are the oldest ones: this is TRIM at capacity.
+        if self.next_key + n > self.capacity:  # not `self.full`: a batch that fills the ring also wraps
+            self.n_live -= int(np.count_nonzero(self.alive[slots]))
+        self.keys[slots] = keys
+        self.alive[slots] = True
+        self.observations[slots] = obs
+        self.next_observations[slots] = next_obs
+        self.actions[slots] = acts
+        self.rewards[slots] = rews
+        self.terminated[slots] = term
+        self.truncated[slots] = trunc & ~term
+        self.q_values[slots] = rews if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(n)
+        self.episode_ids[slots] = self._env_episode_ids[envs]
+        self.episode_steps[slots] = self._env_episode_steps[envs]
+        self.env_indices[slots] = envs
+        self.timesteps[slots] = steps
+        self.has_embedding[slots] = False
+        if self.embeddings is not None:  # none until the next learning phase (not the overwritten row's)
+            self.embeddings[slots] = 0.0
+        if self.sim_states is not None:
+            self.sim_states[slots] = sims
+        self._next_episode_steps(envs, term | trunc)
+        self._added_timesteps = int(steps[0]) if n == 1 else int(steps.max())
+        self.next_key += n
+        self.n_live += n
+        return keys
+
+    def _check_rows(self, obs: np.ndarray, next_obs: np.ndarray, acts: np.ndarray, rews: np.ndarray, envs: np.ndarray) -> None:
+        """``append``'s checks: at most one row per env, within the capacity, every value finite."""
+        n = len(obs)
+        if n == 1:  # one env: the checks in Python scalars (append runs once per env step)
             if not 0 <= int(envs[0]) < self.n_envs:
                 raise ValueError(f"env_indices must lie in [0, {self.n_envs}), got {int(envs[0])}.")
         else:
@@ -332,99 +337,17 @@ class KeyValueMemory:
                 if not np.isfinite(column).all():
                     bad = np.unique(np.nonzero(~np.isfinite(column.reshape(n, -1)))[0])
                     raise NonFiniteError(name, bad.tolist())
-        if timesteps is None:
-            steps = self._added_timesteps + np.arange(1, n + 1)
-        else:
-            steps = np.asarray(timesteps, dtype=np.int64).reshape(n)
-        if sim_states is not None and self.sim_states is not None:
-            sims = np.asarray(sim_states, dtype=np.float32).reshape(n, self.sim_state_dim)
-        else:
-            sims = None
-
         if n > self.capacity:
             raise ValueError(f"append of {n} rows exceeds the capacity {self.capacity}.")
-        if n == 1:
-            return self._append_one(obs, next_obs, acts, rews, term, trunc, int(envs[0]), int(steps[0]), q_values, sims)
-        keys = np.arange(self.next_key, self.next_key + n, dtype=np.int64)
-        start = self.next_key % self.capacity
-        # A slice where the rows do not wrap around the ring (almost always): cheaper than fancy indexing.
-        slots: slice | np.ndarray = slice(start, start + n) if start + n <= self.capacity else keys % self.capacity
-        # Rows overwritten here are the oldest ones: this is TRIM at capacity.
-        if self.next_key + n > self.capacity:  # not `self.full`: a batch that fills the ring also wraps
-            self.n_live -= int(np.count_nonzero(self.alive[slots]))
-        self._write_rows(slots, keys, obs, next_obs, acts, rews, term, trunc & ~term,
-                         rews if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(n),
-                         envs, steps, 0.0 if sims is None else sims)
 
-        # Episode bookkeeping: a finished episode gives its env a fresh episode id.
-        done = term | trunc
+    def _next_episode_steps(self, envs: np.ndarray, done: np.ndarray) -> None:
+        """Episode bookkeeping after rows of ``envs``: a finished episode gives its env a fresh episode id."""
         self._env_episode_steps[envs] += 1
         if done.any():
             finished = envs[done]
             self._env_episode_ids[finished] = self._next_episode_id + np.arange(len(finished))
             self._next_episode_id += len(finished)
             self._env_episode_steps[finished] = 0
-        self._added_timesteps = int(steps[0]) if n == 1 else int(steps.max())
-        self.next_key += n
-        self.n_live += n
-        return keys
-
-    def _write_rows(self, where: Any, keys: Any, obs: Any, next_obs: Any, acts: Any, rews: Any, term: Any,
-                    trunc: Any, q_values: Any, envs: Any, steps: Any, sims: Any) -> None:
-        """The column writes of APPEND, shared by the batch path (``where``: slot array) and the one-row
-        path (``where``: one slot, scalar values)."""
-        self.keys[where] = keys
-        self.alive[where] = True
-        self.observations[where] = obs
-        self.next_observations[where] = next_obs
-        self.actions[where] = acts
-        self.rewards[where] = rews
-        self.terminated[where] = term
-        self.truncated[where] = trunc
-        self.q_values[where] = q_values
-        self.episode_ids[where] = self._env_episode_ids[envs]
-        self.episode_steps[where] = self._env_episode_steps[envs]
-        self.env_indices[where] = envs
-        self.timesteps[where] = steps
-        self.has_embedding[where] = False
-        if self.embeddings is not None:  # none until the next learning phase (not the overwritten row's)
-            self.embeddings[where] = 0.0
-        if self.sim_states is not None:
-            self.sim_states[where] = sims
-
-    def _append_one(
-        self,
-        obs: np.ndarray,
-        next_obs: np.ndarray,
-        acts: np.ndarray,
-        rews: np.ndarray,
-        term: np.ndarray,
-        trunc: np.ndarray,
-        env: int,
-        step: int,
-        q_values: np.ndarray | None,
-        sims: np.ndarray | None,
-    ) -> np.ndarray:
-        """``append`` of one row (one env step of one env), in scalar writes: the same result."""
-        key = self.next_key
-        slot = key % self.capacity
-        if key >= self.capacity and self.alive[slot]:  # TRIM at capacity: the oldest row goes
-            self.n_live -= 1
-        terminated, truncated = bool(term[0]), bool(trunc[0])
-        reward = rews[0]
-        self._write_rows(slot, key, obs[0], next_obs[0], acts[0], reward, terminated, truncated and not terminated,
-                         reward if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(1)[0],
-                         env, step, 0.0 if sims is None else sims[0])
-        if terminated or truncated:  # a finished episode gives its env a fresh episode id
-            self._env_episode_ids[env] = self._next_episode_id
-            self._next_episode_id += 1
-            self._env_episode_steps[env] = 0
-        else:
-            self._env_episode_steps[env] += 1
-        self._added_timesteps = step
-        self.next_key = key + 1
-        self.n_live += 1
-        return np.array([key], dtype=np.int64)
 
     def trim(self, max_rows: int | None = None) -> np.ndarray:
         """
@@ -439,15 +362,14 @@ class KeyValueMemory:
         if excess <= 0:
             return np.zeros(0, dtype=np.int64)
         dropped = self.live_keys()[:excess]
-        self.alive[dropped % self.capacity] = False
-        self.n_live -= len(dropped)
-        self._rows_dropped_since_index = True
+        self._drop(dropped)
         return dropped
 
     def forget(self, keys: Any) -> np.ndarray:
         """
         Drop the rows ``keys`` (all must be live), or, given a boolean mask over ``live_keys()``, the
-        rows it marks, and rebuild the index if one exists. Returns the keys dropped.
+        rows it marks. Returns the keys dropped. The index keeps its graph: searches leave the rows
+        out from now on (as a rebuilt index would not hold them) until the next ``index()`` rebuilds it.
         """
         keys = np.asarray(keys)
         if keys.dtype == bool:
@@ -458,15 +380,16 @@ class KeyValueMemory:
         elif keys.size and not np.issubdtype(keys.dtype, np.integer):
             raise ValueError(f"forget takes integer keys or a boolean mask, got dtype {keys.dtype}.")
         keys = np.unique(keys.astype(np.int64).reshape(-1))
-        if not len(keys):
-            return keys
-        slots = self._slots(keys)
-        self.alive[slots] = False
-        self.n_live -= len(slots)
-        self._rows_dropped_since_index = True
-        if self._index is not None:
-            self.index()
+        if len(keys):
+            self._slots(keys)  # all live, or a KeyError naming those that are not
+            self._drop(keys)
         return keys
+
+    def _drop(self, keys: np.ndarray) -> None:
+        """Rows ``keys`` (live, sorted, unique) leave the memory and every later search."""
+        self.alive[keys % self.capacity] = False
+        self.n_live -= len(keys)
+        self._index.drop(keys)
 
     def get(self, keys: Any, fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
         """
@@ -520,13 +443,12 @@ class KeyValueMemory:
         """
         keys = self.live_keys()
         keys = keys[self.has_embedding[keys % self.capacity]]
-        self._set_index(None)  # the old graph goes first: two at once would double the index's memory
+        self._index = RowIndex()  # the old graph goes first: two at once would double the index's memory
         if len(keys) == 0 or self.embeddings is None:
             return
-        index = HNSWIndex(self.embeddings.shape[1], self.hnsw_m, self.ef_search, self.ef_construction)
-        index.add(self.embeddings[keys % self.capacity])
-        self._set_index(index, keys)
-        self._rows_dropped_since_index = False
+        hnsw = HNSWIndex(self.embeddings.shape[1], self.hnsw_m, self.ef_search, self.ef_construction)
+        hnsw.add(self.embeddings[keys % self.capacity])
+        self._index = RowIndex(hnsw, keys)
 
     def search(
         self, embeddings: np.ndarray, k: int, normalized: bool = False, entry_keys: np.ndarray | None = None
@@ -543,7 +465,7 @@ class KeyValueMemory:
             which saves most of the search's work. Still an approximate search, with a different
             (in practice as good) recall.
         :return: ``(keys, similarities)``, both ``(n, k)``, best first; ``-1`` / ``-inf`` where
-            fewer than ``k`` live rows were found.
+            fewer than ``k`` live rows were found (or rows were overwritten since ``index()``).
         """
         if k < 1:
             raise ValueError(f"k must be at least 1, got {k}.")
@@ -554,58 +476,16 @@ class KeyValueMemory:
         else:
             queries = np.array(embeddings, dtype=np.float32, ndmin=2, copy=True)
             faiss.normalize_L2(queries)
-        n = len(queries)
-        if not self._searchable:
+        index = self._index
+        if not index.searchable:
+            n = len(queries)
             return np.full((n, k), -1, dtype=np.int64), np.full((n, k), -np.inf, dtype=np.float32)
-        assert self._index is not None
         if entry_keys is None:
-            sims, ids = self._index.search(queries, k)
-        else:
-            sims, ids = self._search_from(queries, np.asarray(entry_keys, dtype=np.int64).reshape(n), k)
-        keys = self.index_keys[ids]  # ids of -1 pick the last key here; masked just below
-        if self._rows_dropped_since_index:
-            live = (ids >= 0) & self.contains(keys)
-        else:
-            # Rows overwritten since the index was built are the oldest ones, and index_keys is
-            # sorted: an id is live iff it is at least the number of indexed keys below the oldest
-            # live key (which also rules out FAISS's -1 for "not found").
-            first_live = self._first_live_index_id()
-            lowest = min(ids[0].tolist()) if n == 1 else int(ids.min())  # tolist: cheaper for one row
-            if lowest >= first_live:
-                return keys, sims
-            live = ids >= first_live
-        if not live.all():
-            keys[~live] = -1
-            sims[~live] = -np.inf
-        return keys, sims
-
-    def _first_live_index_id(self) -> int:
-        """Position in ``index_keys`` of the first key not overwritten since ``index()`` (trim and forget aside)."""
-        oldest = self.next_key - self.capacity
-        if oldest <= self._first_index_key:
-            return 0
-        if self._index_keys_contiguous:
-            return oldest - self._first_index_key
-        return int(np.searchsorted(self.index_keys, oldest))
-
-    def _search_from(self, queries: np.ndarray, entry_keys: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """``search`` where ``entry_keys >= 0``: from those rows' nodes; the other queries from the top."""
-        assert self._index is not None and self.embeddings is not None
-        sims = np.empty((len(queries), k), dtype=np.float32)
-        ids = np.empty((len(queries), k), dtype=np.int64)
-        given = entry_keys >= 0
-        if not given.all():
-            sims[~given], ids[~given] = self._index.search(np.ascontiguousarray(queries[~given]), k)
-        if given.any():
-            entry_keys = entry_keys[given]
-            entries = sorted_positions(self.index_keys, entry_keys)  # index_keys is sorted: oldest first
-            inside = (entries >= 0) & (entries < len(self.index_keys))
-            if not (inside.all() and (self.index_keys[np.where(inside, entries, 0)] == entry_keys).all()):
-                raise KeyError("entry_keys must be rows of the index (indexed at the last index()).")
-            sims[given], ids[given] = self._index.search_from(
-                np.ascontiguousarray(queries[given]), entries, self.embeddings[entry_keys % self.capacity], k
-            )
-        return sims, ids
+            return index.search(queries, k, self.next_key - self.capacity)
+        assert self.embeddings is not None
+        embeddings_of = self.embeddings
+        return index.search_from(queries, np.asarray(entry_keys, dtype=np.int64).reshape(len(queries)), k,
+                                 self.next_key - self.capacity, lambda keys: embeddings_of[keys % self.capacity])
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self, serialize_index: bool = True) -> dict[str, np.ndarray]:
@@ -624,18 +504,7 @@ class KeyValueMemory:
             "n_envs": np.array(self.n_envs),
             "next_key": np.array(self.next_key),
             "keys": keys,
-            "observations": self.observations[slots],
-            "next_observations": self.next_observations[slots],
-            "actions": self.actions[slots],
-            "rewards": self.rewards[slots],
-            "terminated": self.terminated[slots],
-            "truncated": self.truncated[slots],
-            "q_values": self.q_values[slots],
-            "episode_ids": self.episode_ids[slots],
-            "episode_steps": self.episode_steps[slots],
-            "env_indices": self.env_indices[slots],
-            "timesteps": self.timesteps[slots],
-            "has_embedding": self.has_embedding[slots],
+            **{name: getattr(self, name)[slots] for name in _ROW_STATE},
             "env_episode_ids": self._env_episode_ids,
             "env_episode_steps": self._env_episode_steps,
             "next_episode_id": np.array(self._next_episode_id),
@@ -647,8 +516,8 @@ class KeyValueMemory:
             state["embeddings"] = self.embeddings[slots]
         if self.sim_states is not None:
             state["sim_states"] = self.sim_states[slots]
-        if self._index is not None and serialize_index:
-            state["faiss_index"] = self._index.serialize()
+        if self.hnsw_index is not None and serialize_index:
+            state["faiss_index"] = self.hnsw_index.serialize()
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray], index: HNSWIndex | None = None) -> None:
@@ -665,69 +534,47 @@ class KeyValueMemory:
                 f"this memory expects {self.obs_shape} and {self.action_dim}."
             )
         keys = np.asarray(state["keys"], dtype=np.int64)
-        next_key = int(state["next_key"])
         if len(keys) and keys[-1] - keys[0] >= self.capacity:
             raise ValueError(
                 f"saved memory spans {keys[-1] - keys[0] + 1} keys, more than this memory's capacity {self.capacity}: "
                 "load it with a buffer_size at least as large as when it was saved."
             )
-        n_envs_saved = int(state["n_envs"])
         self.reset()
         slots = keys % self.capacity
         self.keys[slots] = keys
         self.alive[slots] = True
-        for name in ("observations", "next_observations", "actions", "rewards", "terminated", "truncated",
-                     "q_values", "episode_ids", "episode_steps", "env_indices", "timesteps", "has_embedding"):
+        for name in _ROW_STATE:
             getattr(self, name)[slots] = state[name]
         if "embeddings" in state:
             self.embeddings = np.zeros((self.capacity, state["embeddings"].shape[1]), dtype=np.float32)
-            self.embeddings[slots] = state["embeddings"]
-            self.embeddings[slots[~self.has_embedding[slots]]] = 0.0  # files of 0.2 kept overwritten rows' ones
+            self.embeddings[slots[self.has_embedding[slots]]] = state["embeddings"][self.has_embedding[slots]]
         if self.sim_states is not None and "sim_states" in state:
             self.sim_states[slots] = state["sim_states"]
-        self.next_key = next_key
+        self.next_key = int(state["next_key"])
         self.n_live = len(keys)
-        if n_envs_saved == self.n_envs:
+        self._load_episodes(state)
+        self._added_timesteps = int(state["added_timesteps"])
+        self.hnsw_m, self.ef_search, self.ef_construction = (int(x) for x in state["hnsw"])
+        if "faiss_index" in state:
+            index = HNSWIndex.deserialize(state["faiss_index"], self.ef_search)
+        index_keys = np.asarray(state["index_keys"], dtype=np.int64)
+        # Only live rows were saved: indexed rows no longer stored and not overwritten (their key
+        # not below the oldest slot's) were trimmed or forgotten since the index was built.
+        self._index = RowIndex(index, index_keys, kept=self.contains(index_keys) | (index_keys < self.oldest_slot_key))
+
+    def _load_episodes(self, state: dict[str, np.ndarray]) -> None:
+        """The episode each env is in, from ``state``; with a different number of envs, every env starts a new one."""
+        if int(state["n_envs"]) == self.n_envs:
             self._env_episode_ids = np.array(state["env_episode_ids"], dtype=np.int64)
             self._env_episode_steps = np.array(state["env_episode_steps"], dtype=np.int64)
             self._next_episode_id = int(state["next_episode_id"])
-        else:  # a different number of envs: every env starts a new episode
+        else:
             start = int(state["next_episode_id"])
             self._env_episode_ids = np.arange(start, start + self.n_envs, dtype=np.int64)
             self._env_episode_steps = np.zeros(self.n_envs, dtype=np.int64)
             self._next_episode_id = start + self.n_envs
-        self._added_timesteps = int(state["added_timesteps"])
-        self.hnsw_m, self.ef_search, self.ef_construction = (int(x) for x in state["hnsw"])
-        index_keys = np.asarray(state["index_keys"], dtype=np.int64)
-        # Only live rows were saved: the index may hold rows trimmed or forgotten since it was built.
-        self._rows_dropped_since_index = not self.contains(index_keys).all()
-        if "faiss_index" in state:
-            index = HNSWIndex.deserialize(state["faiss_index"], self.ef_search)
-        if index is not None and index.ntotal != len(index_keys):
-            raise ValueError(f"saved memory is inconsistent: its index holds {index.ntotal} rows but {len(index_keys)} index keys.")
-        self._set_index(index, index_keys)
-
-    def __getstate__(self) -> dict[str, Any]:
-        # The FAISS index is a SWIG object: pickle (SB3's save_replay_buffer) carries it serialised.
-        state = self.__dict__.copy()
-        index = state.pop("_index")
-        state["_serialized_index"] = index.serialize() if index is not None else None
-        return state
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        serialized = state.pop("_serialized_index", None)
-        state.pop("_search_c", None)  # pickles of sb3-anq 0.1 held this
-        for name in ("pos", "full"):  # 0.1's ReplayBuffer attributes, now derived from next_key
-            state.pop(name, None)
-        self.__dict__.update(state)
-        index = HNSWIndex.deserialize(serialized, self.ef_search) if serialized is not None else None
-        self._set_index(index, self.index_keys)
 
 
-def __getattr__(name: str) -> Any:
-    # sb3-anq 0.1 defined ANQMemory here: pickles (SB3's save_replay_buffer) name this module.
-    if name == "ANQMemory":
-        from sb3_anq.common.buffers import ANQMemory
-
-        return ANQMemory
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+#: The row columns of ``state_dict`` besides the keys, the embeddings and the simulator states.
+_ROW_STATE = ("observations", "next_observations", "actions", "rewards", "terminated", "truncated", "q_values",
+              "episode_ids", "episode_steps", "env_indices", "timesteps", "has_embedding")

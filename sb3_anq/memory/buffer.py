@@ -13,12 +13,12 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_anq.common.memory import KeyValueMemory, NonFiniteError
+from sb3_anq.memory.storage import KeyValueMemory, NonFiniteError
 
 
 class ANQMemory(KeyValueMemory, ReplayBuffer):
     """
-    The :class:`~sb3_anq.common.memory.KeyValueMemory` with SB3's replay-buffer constructor, ``add``
+    The :class:`~sb3_anq.memory.storage.KeyValueMemory` with SB3's replay-buffer constructor, ``add``
     and ``sample`` (it subclasses ``ReplayBuffer`` so that SB3's type checks pass, e.g. in
     ``load_replay_buffer``). ANQ itself appends through ``append``.
 
