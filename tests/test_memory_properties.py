@@ -72,9 +72,7 @@ class MemoryMachine(RuleBasedStateMachine):
         keys = data.draw(st.lists(st.sampled_from(list(self.rows)), min_size=1, max_size=3), label="keys")
         self.memory.forget(keys)
         for key in set(keys):
-            self._drop(key)
-        if self.memory._index is not None:  # forget re-indexes an existing index
-            self.indexed = set(self.embedded)
+            self._drop(key)  # the index keeps its graph: searches leave the row out
 
     @precondition(lambda self: self.rows)
     @rule(data=st.data())

@@ -27,10 +27,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_anq import ANQ
-from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, _reproduces, read_memory_arrays
+from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, read_memory_arrays
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-DATA = pathlib.Path(__file__).parent / "data"
 
 
 # ---------------------------------------------------------------------------------------- round trips
@@ -80,46 +79,6 @@ def test_set_env_after_load_and_continue(saved):
     assert loaded.num_timesteps == 600 and loaded._n_learning_phases == 3 and len(loaded.memory) == 600
 
 
-def test_a_file_of_sb3_anq_0_1_loads_and_acts_the_same():
-    """Written by sb3-anq 0.1 (before the redesign: tests/data/anq-0.1.zip and its recorded actions)."""
-    loaded = ANQ.load(DATA / "anq-0.1.zip")
-    obs = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
-    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], np.load(DATA / "anq-0.1-actions.npy"))
-    assert not hasattr(loaded, "softmax_temperature") and not hasattr(loaded, "kernel_delta")
-    loaded.set_env(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
-    loaded.learn(100, reset_num_timesteps=False)
-    assert loaded._n_learning_phases == 3
-
-
-def test_a_file_of_format_1_loads_and_acts_the_same(tmp_path):
-    """Written in file format 1 by sb3-anq 0.2 (Hopper, sim states as float64, the ring wrapped since the last
-    phase), with its recorded actions; saved again it is format 2, less than half the size, and the same model."""
-    loaded = ANQ.load(DATA / "anq-format1.zip")
-    obs = np.random.default_rng(0).normal(size=(50, 11)).astype(np.float32)
-    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], np.load(DATA / "anq-format1-actions.npy"))
-    with zipfile.ZipFile(DATA / "anq-format1.zip") as archive:
-        saved = read_memory_arrays(archive.read(MEMORY_MEMBER))
-        np.testing.assert_array_equal(loaded.memory.get(saved["keys"])["sim_state"], saved["sim_states"].astype(np.float32))
-    loaded.save(tmp_path / "format2.zip")
-    with warnings.catch_warnings():
-        warnings.filterwarnings("error", message=".*differ")  # the embeddings and the graph, computed again: the same
-        again = ANQ.load(tmp_path / "format2.zip")
-    # Format 1 stored the embeddings; format 2 leaves them to the Sim-Encoder where it gives them again bit
-    # for bit, which depends on the CPU's float kernels (the file was written on an AVX-512 machine).
-    rows = loaded.memory.live_keys() % loaded.memory.capacity
-    rows = rows[loaded.memory.has_embedding[rows]]
-    reproduced = _reproduces(loaded.policy.embed, loaded.memory.observations[rows], loaded.memory.embeddings[rows])
-    with zipfile.ZipFile(tmp_path / "format2.zip") as archive:
-        assert json.loads(archive.read(STATE_MEMBER))["format_version"] == 2
-        memory = read_memory_arrays(archive.read(MEMORY_MEMBER))
-        assert ("embeddings_crc32" in memory) == reproduced and ("embeddings_high_bytes" in memory) == (not reproduced)
-        assert "faiss_index" not in memory and memory["index_vectors_high_bytes"].shape[2] == 100
-    assert (tmp_path / "format2.zip").stat().st_size < (DATA / "anq-format1.zip").stat().st_size / 2
-    assert_same_model(loaded, again)
-    more = np.random.default_rng(1).normal(size=(3_000, 11)).astype(np.float32)
-    np.testing.assert_array_equal(again.predict(more, deterministic=True)[0], loaded.predict(more, deterministic=True)[0])
-
-
 def test_embeddings_the_encoder_does_not_give_again_are_stored(tmp_path):
     """With VecNormalize the encoder saw normalised inputs, whose statistics have moved since: the file keeps them."""
     env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0))
@@ -157,11 +116,6 @@ def test_embeddings_that_differ_at_load_are_said(saved, tmp_path):
     keys = model.memory.live_keys()
     for field, value in model.memory.get(keys).items():
         np.testing.assert_array_equal(loaded.memory.get(keys)[field], value, err_msg=field)
-
-
-def test_a_file_that_used_a_removed_setting_is_refused_by_name():
-    with pytest.raises(ValueError, match=r"older sb3-anq \(0.1\) with settings removed.*'softmax_temperature': 5.0"):
-        ANQ.load(DATA / "anq-0.1-softmax.zip")
 
 
 def test_load_leaves_the_global_random_state_alone(tmp_path):

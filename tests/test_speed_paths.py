@@ -139,12 +139,13 @@ def test_terminal_rows_keep_q_equal_reward_without_a_search():
     np.testing.assert_allclose(rows["q"][terminal], rows["reward"][terminal], rtol=1e-6)
 
 
-@pytest.mark.parametrize("forget_one", [False, True])
+@pytest.mark.parametrize("forget_one", ["no", "then_index", "since_index"])
 def test_search_never_returns_rows_overwritten_since_the_index(forget_one):
     memory, keys, embeddings = indexed_memory(n=500)
-    if forget_one:  # index keys with a gap: the non-contiguous path
+    if forget_one != "no":  # then_index: index keys with a gap (the non-contiguous path); since_index: the selector's
         memory.forget(keys[[100]])
-        memory._rows_dropped_since_index = False  # as after the re-index forget does
+        if forget_one == "then_index":
+            memory.index()
     for i in range(120):  # overwrite the 120 oldest rows; the index still holds them
         memory.append(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 1)), [0.0], [False])
     for rows in (embeddings[:50], embeddings[:1], embeddings[300:301]):

@@ -133,4 +133,4 @@ def best_episodes(episode_ids: np.ndarray, rewards: np.ndarray, finished: np.nda
 def _bits(observations: np.ndarray) -> np.ndarray:
     """``(n, -1)`` uint32 view of float32 rows: equality of the bits, not of the values (-0.0 is not 0.0)."""
     flat = np.ascontiguousarray(observations, dtype=np.float32)
-    return flat.reshape(len(flat), -1).view(np.uint32)
+    return flat.reshape(len(flat), int(np.prod(flat.shape[1:]))).view(np.uint32)
