@@ -287,33 +287,48 @@ class KeyValueMemory:
             return np.zeros(0, dtype=np.int64)
         self._check_rows(obs, next_obs, acts, rews, envs)
         steps = self._added_timesteps + np.arange(1, n + 1) if timesteps is None else np.asarray(timesteps, dtype=np.int64).reshape(n)
-        sims = 0.0 if sim_states is None or self.sim_states is None else np.asarray(sim_states, dtype=np.float32).reshape(n, self.sim_state_dim)
+        sims: Any = 0.0 if sim_states is None or self.sim_states is None else np.asarray(sim_states, dtype=np.float32).reshape(n, self.sim_state_dim)
+        q = rews if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(n)
         keys = np.arange(self.next_key, self.next_key + n, dtype=np.int64)
         start = self.next_key % self.capacity
-        # A slice where the rows do not wrap around the ring (almost always): cheaper than fancy indexing.
-        slots: slice | np.ndarray = slice(start, start + n) if start + n <= self.capacity else keys % self.capacity
+        # Where the rows go, and which of the batch: one row (an env step of one env, the usual case)
+        # in scalar writes, several times cheaper than through a slice; else a slice where the rows
+        # do not wrap around the ring (almost always), cheaper than fancy indexing.
+        if n == 1:
+            where: int | slice | np.ndarray = start
+            at: int | slice = 0
+        else:
+            where, at = slice(start, start + n) if start + n <= self.capacity else keys % self.capacity, slice(None)
         # Rows overwritten here are the oldest ones: this is TRIM at capacity.
         if self.next_key + n > self.capacity:  # not `self.full`: a batch that fills the ring also wraps
-            self.n_live -= int(np.count_nonzero(self.alive[slots]))
-        self.keys[slots] = keys
-        self.alive[slots] = True
-        self.observations[slots] = obs
-        self.next_observations[slots] = next_obs
-        self.actions[slots] = acts
-        self.rewards[slots] = rews
-        self.terminated[slots] = term
-        self.truncated[slots] = trunc & ~term
-        self.q_values[slots] = rews if q_values is None else np.asarray(q_values, dtype=np.float32).reshape(n)
-        self.episode_ids[slots] = self._env_episode_ids[envs]
-        self.episode_steps[slots] = self._env_episode_steps[envs]
-        self.env_indices[slots] = envs
-        self.timesteps[slots] = steps
-        self.has_embedding[slots] = False
+            overwritten = self.alive[where]
+            self.n_live -= int(overwritten) if n == 1 else int(np.count_nonzero(overwritten))
+        env = envs[at]
+        self.keys[where] = keys[at]
+        self.alive[where] = True
+        self.observations[where] = obs[at]
+        self.next_observations[where] = next_obs[at]
+        self.actions[where] = acts[at]
+        self.rewards[where] = rews[at]
+        self.terminated[where] = term[at]
+        self.truncated[where] = trunc[at] > term[at]  # truncated and not terminated
+        self.q_values[where] = q[at]
+        self.episode_ids[where] = self._env_episode_ids[env]
+        self.episode_steps[where] = self._env_episode_steps[env]
+        self.env_indices[where] = env
+        self.timesteps[where] = steps[at]
+        self.has_embedding[where] = False
         if self.embeddings is not None:  # none until the next learning phase (not the overwritten row's)
-            self.embeddings[slots] = 0.0
+            self.embeddings[where] = 0.0
         if self.sim_states is not None:
-            self.sim_states[slots] = sims
-        self._next_episode_steps(envs, term | trunc)
+            self.sim_states[where] = sims if sim_states is None else sims[at]
+        # Episode bookkeeping: a finished episode gives its env a fresh episode id.
+        self._env_episode_steps[env] += 1
+        if (term[0] or trunc[0]) if n == 1 else (term | trunc).any():  # one row: element reads, cheaper than any()
+            finished = envs[term | trunc]
+            self._env_episode_ids[finished] = self._next_episode_id + np.arange(len(finished))
+            self._next_episode_id += len(finished)
+            self._env_episode_steps[finished] = 0
         self._added_timesteps = int(steps[0]) if n == 1 else int(steps.max())
         self.next_key += n
         self.n_live += n
@@ -339,15 +354,6 @@ class KeyValueMemory:
                     raise NonFiniteError(name, bad.tolist())
         if n > self.capacity:
             raise ValueError(f"append of {n} rows exceeds the capacity {self.capacity}.")
-
-    def _next_episode_steps(self, envs: np.ndarray, done: np.ndarray) -> None:
-        """Episode bookkeeping after rows of ``envs``: a finished episode gives its env a fresh episode id."""
-        self._env_episode_steps[envs] += 1
-        if done.any():
-            finished = envs[done]
-            self._env_episode_ids[finished] = self._next_episode_id + np.arange(len(finished))
-            self._next_episode_id += len(finished)
-            self._env_episode_steps[finished] = 0
 
     def trim(self, max_rows: int | None = None) -> np.ndarray:
         """
