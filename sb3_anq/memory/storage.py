@@ -322,17 +322,19 @@ class KeyValueMemory:
             self.embeddings[where] = 0.0
         if self.sim_states is not None:
             self.sim_states[where] = sims if sim_states is None else sims[at]
-        # Episode bookkeeping: a finished episode gives its env a fresh episode id.
         self._env_episode_steps[env] += 1
         if (term[0] or trunc[0]) if n == 1 else (term | trunc).any():  # one row: element reads, cheaper than any()
-            finished = envs[term | trunc]
-            self._env_episode_ids[finished] = self._next_episode_id + np.arange(len(finished))
-            self._next_episode_id += len(finished)
-            self._env_episode_steps[finished] = 0
+            self._start_episodes(envs[term | trunc])
         self._added_timesteps = int(steps[0]) if n == 1 else int(steps.max())
         self.next_key += n
         self.n_live += n
         return keys
+
+    def _start_episodes(self, envs: np.ndarray) -> None:
+        """Episode bookkeeping: the episodes of ``envs`` ended, each env gets a fresh episode id."""
+        self._env_episode_ids[envs] = self._next_episode_id + np.arange(len(envs))
+        self._next_episode_id += len(envs)
+        self._env_episode_steps[envs] = 0
 
     def _check_rows(self, obs: np.ndarray, next_obs: np.ndarray, acts: np.ndarray, rews: np.ndarray, envs: np.ndarray) -> None:
         """``append``'s checks: at most one row per env, within the capacity, every value finite."""
