@@ -47,11 +47,11 @@ def random_embeddings(n_rows: int, dim: int, data: str, rng: np.random.Generator
     return walks.astype(np.float32)
 
 
-def filled_memory(n_rows: int, dim: int, data: str, seed: int) -> tuple[ANQMemory, np.ndarray]:
+def filled_memory(n_rows: int, dim: int, data: str, seed: int, ef_search: int = 10) -> tuple[ANQMemory, np.ndarray]:
     """A memory of ``n_rows`` rows (a multiple of 1000) with unit-norm embeddings (``random_embeddings``), indexed; and the embeddings."""
     rng = np.random.default_rng(seed)
     batch = 1000
-    memory = ANQMemory(n_rows, OBSERVATION_SPACE, ACTION_SPACE, n_envs=batch)
+    memory = ANQMemory(n_rows, OBSERVATION_SPACE, ACTION_SPACE, n_envs=batch, ef_search=ef_search)
     zeros = np.zeros((batch, 1), dtype=np.float32)
     for _ in range(n_rows // batch):
         memory.append(zeros, zeros, zeros, zeros[:, 0], np.zeros(batch, dtype=bool))
@@ -134,6 +134,7 @@ def main() -> None:
     parser.add_argument("--dim", type=int, default=64)
     parser.add_argument("--data", nargs="+", choices=["uniform", "walks"], default=["uniform", "walks"])
     parser.add_argument("--k", type=int, default=10, help="neighbours per search (ANQ's n_neighbors)")
+    parser.add_argument("--ef-search", type=int, default=10, help="HNSW efSearch (ANQ's default, the paper's ef)")
     parser.add_argument("--queries", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=200, help="forget calls timed without a rebuild")
     parser.add_argument("--rebuilds", type=int, default=1, help="forget calls timed with a rebuild")
@@ -142,12 +143,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         faiss.omp_set_num_threads(args.threads)
-    print(f"FAISS {faiss.__version__}, {faiss.omp_get_max_threads()} threads; random unit-norm {args.dim}-d embeddings, k = {args.k}")
+    print(f"FAISS {faiss.__version__}, {faiss.omp_get_max_threads()} threads; random unit-norm {args.dim}-d embeddings, "
+          f"k = {args.k}, efSearch = {args.ef_search}")
     print("\n| rows, embeddings | forget ms, rebuild | forget ms, selector | 1st search after, ms | later search, ms | search, nothing forgotten, ms |"
           " recall@k before | nearest forgotten: rebuild / selector | 10% forgotten: rebuild / selector |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n_rows, data in ((n, d) for n in args.rows for d in args.data):
-        memory, embeddings = filled_memory(n_rows, args.dim, data, args.seed)
+        memory, embeddings = filled_memory(n_rows, args.dim, data, args.seed, args.ef_search)
         queries = near_queries(embeddings, args.queries, args.seed)
         times = forget_times(memory, queries, args.k, args.repeats, args.rebuilds)
         nearest = np.unique(exact_neighbors(memory, queries, 1)[:, 0])
