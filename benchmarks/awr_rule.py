@@ -42,7 +42,7 @@ class AdvantageWeighted(ActingRule):
         self.paper.attach(memory, rng)
 
     def refresh(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
-        from sb3_anq.anq.anq import episode_returns  # wherever the memory's chain walker lives
+        from sb3_anq.memory import episode_returns
 
         returns = episode_returns(rows["episode_id"], rows["episode_step"], rows["reward"], rows["terminated"], self.gamma)
         embeddings = self.memory.get(keys, fields=("embedding",))["embedding"]

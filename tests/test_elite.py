@@ -7,7 +7,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_anq import ANQ
 from sb3_anq.anq.acting import EliteRule
-from sb3_anq.common.memory import KeyValueMemory
+from sb3_anq.memory import KeyValueMemory
 
 
 def elite(**settings):

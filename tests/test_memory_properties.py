@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 
-from sb3_anq.common.buffers import ANQMemory
+from sb3_anq.memory import ANQMemory
 from sb3_anq.common.save_util import memory_from_bytes, memory_to_bytes
 
 OBS = spaces.Box(-np.inf, np.inf, (2,), np.float32)
@@ -72,9 +72,7 @@ class MemoryMachine(RuleBasedStateMachine):
         keys = data.draw(st.lists(st.sampled_from(list(self.rows)), min_size=1, max_size=3), label="keys")
         self.memory.forget(keys)
         for key in set(keys):
-            self._drop(key)
-        if self.memory._index is not None:  # forget re-indexes an existing index
-            self.indexed = set(self.embedded)
+            self._drop(key)  # the index keeps its graph: searches leave the row out
 
     @precondition(lambda self: self.rows)
     @rule(data=st.data())

@@ -36,7 +36,7 @@ from stable_baselines3.common.noise import NormalActionNoise  # noqa: E402
 
 from sb3_anq import ANQ  # noqa: E402
 from sb3_anq.zoo import hyperparams_path  # noqa: E402
-from sb3_anq.common.memory import KeyValueMemory  # noqa: E402
+from sb3_anq.memory import KeyValueMemory  # noqa: E402
 from sb3_anq.common.noise import DEFAULT_SIGMA  # noqa: E402
 from sb3_anq.zoo.hyperparams_opt import convert_anq_params, sample_anq_params  # noqa: E402
 

@@ -20,7 +20,7 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 from gymnasium import spaces
 
-from sb3_anq.common.memory import KeyValueMemory
+from sb3_anq.memory import KeyValueMemory
 
 Embed = Callable[[np.ndarray], np.ndarray]
 

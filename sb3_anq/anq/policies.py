@@ -17,7 +17,7 @@ from torch import nn
 
 from sb3_anq.anq.acting import ActingRule, Decision, rule_class, uniform_actions
 from sb3_anq.anq.checks import check_spaces
-from sb3_anq.common.memory import KeyValueMemory
+from sb3_anq.memory import KeyValueMemory
 
 
 #: Batches up to this size are embedded with the numpy forward on the CPU, larger ones with torch.
