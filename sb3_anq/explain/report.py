@@ -24,7 +24,7 @@ import pathlib  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
-from typing import TYPE_CHECKING, Any  # noqa: E402
+from typing import TYPE_CHECKING, Any, ClassVar  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -47,6 +47,93 @@ OFFSCREEN_SAMPLES = 0
 
 CHOSEN_COLOUR = "#d62728"
 OTHER_COLOUR = "#1f77b4"
+
+#: What each observation dimension is, where gymnasium's docs say (keyed by the env id without its
+#: version); a dimension count that differs (other env kwargs) falls back to ``obs[i]``.
+_JOINTS_2D = ("z of the torso", "angle of the torso")
+OBSERVATION_NAMES: dict[str, tuple[str, ...]] = {
+    "Pendulum": ("cos(theta)", "sin(theta)", "angular velocity"),
+    "MountainCarContinuous": ("position", "velocity"),
+    "InvertedPendulum": ("cart position", "pole angle", "cart velocity", "pole angular velocity"),
+    "Hopper": (*_JOINTS_2D, "thigh angle", "leg angle", "foot angle", "x velocity of the torso", "z velocity of the torso",
+               "angular velocity of the torso", "thigh angular velocity", "leg angular velocity", "foot angular velocity"),
+    "Walker2d": (*_JOINTS_2D, "right thigh angle", "right leg angle", "right foot angle", "left thigh angle", "left leg angle",
+                 "left foot angle", "x velocity of the torso", "z velocity of the torso", "angular velocity of the torso",
+                 "right thigh angular velocity", "right leg angular velocity", "right foot angular velocity",
+                 "left thigh angular velocity", "left leg angular velocity", "left foot angular velocity"),
+    "HalfCheetah": ("z of the front tip", "angle of the front tip", "back thigh angle", "back shin angle", "back foot angle",
+                    "front thigh angle", "front shin angle", "front foot angle", "x velocity of the front tip",
+                    "z velocity of the front tip", "angular velocity of the front tip", "back thigh angular velocity",
+                    "back shin angular velocity", "back foot angular velocity", "front thigh angular velocity",
+                    "front shin angular velocity", "front foot angular velocity"),
+}
+
+
+def observation_names(env_id: str, dim: int) -> list[str]:
+    """A name for each of the ``dim`` observation dimensions of ``env_id``: gymnasium's where known, else ``obs[i]``."""
+    names = OBSERVATION_NAMES.get(env_id.split("/")[-1].split("-v")[0], ())
+    return list(names) if len(names) == dim else [f"obs[{i}]" for i in range(dim)]
+
+
+def observation_legend(env_id: str, dim: int) -> str:
+    """The dimensions of the observation plots, in words (under the cards)."""
+    names = observation_names(env_id, dim)
+    if names[0] == "obs[0]":
+        return f"the bars are obs[0] to obs[{dim - 1}], left to right"
+    return "the bars are " + ", ".join(f"{i} {name}" for i, name in enumerate(names))
+
+
+@dataclass(frozen=True)
+class RuleTerms:
+    """How the pages name things under an acting rule ("q", "elite" or "elite regression")."""
+
+    rule: str
+
+    @property
+    def combines(self) -> bool:
+        """The action is a weighted combination of the rows' actions (not one row's own)."""
+        return self.rule == "elite regression"
+
+    @property
+    def by_distance(self) -> bool:
+        """Nearness is the standardised observation distance (the explanation's similarity is minus it)."""
+        return self.rule.startswith("elite")
+
+    @property
+    def chosen(self) -> str:
+        return "largest weight" if self.combines else "chosen"
+
+    @property
+    def nearness(self) -> str:
+        return "distance" if self.by_distance else "similarity"
+
+    def near(self, similarity: float) -> float:
+        """The number shown for a row's nearness: the similarity, or the distance (minus it) under the elite."""
+        return -similarity if self.by_distance else similarity
+
+    @property
+    def red_row(self) -> str:
+        if self.combines:
+            return "the row of largest weight in the combination (red)"
+        if self.by_distance:
+            return "the nearest state of the best episodes, whose action was repeated (red)"
+        return "the one retrieved state whose action was repeated (red)"
+
+    DISTANCE_NOTE: ClassVar[str] = (
+        "distance: between this state and the row's state, the Euclidean distance of the observations with each "
+        "dimension standardised by the memory's mean and standard deviation at the last learning phase "
+        "(the explanation's similarity is minus it, so that larger is nearer under every rule)")
+
+
+def rule_of(explanations: list[Explanation]) -> str:
+    """The rule the episode was acted by (the first step with evidence; "q" when none had)."""
+    return next((e.rule for e in explanations if not e.random), "q")
+
+
+def unscale(policy_action_space: Any, scaled: np.ndarray) -> np.ndarray:
+    """A scaled action ([-1, 1]) in the env's bounds, as SB3's ``unscale_action``."""
+    low, high = policy_action_space.low, policy_action_space.high
+    return low + 0.5 * (np.asarray(scaled, dtype=np.float64) + 1.0) * (high - low)
 
 
 @dataclass(frozen=True)
@@ -173,43 +260,59 @@ def _observation_card_plot(vector: np.ndarray, colour: str, limit: float, width:
     ax.set_xlim(-0.6, dim - 0.4)
     ax.set_xticks(x if dim <= 12 else x[:: int(np.ceil(dim / 12))])
     ax.tick_params(labelsize=6, length=2, pad=1)
-    ax.set_xlabel("observation dimension", fontsize=6, labelpad=1)
+    ax.set_xlabel("observation dimension i (obs[i])", fontsize=6, labelpad=1)
     return _figure_png(figure, tight=False)
 
 
 def _evidence_plot(explanation: Explanation, shown: list[int]) -> str:
-    """Left: the actions of the shown rows (bars per action dimension); right: every neighbour's q."""
+    """
+    Left: the actions of the shown rows (bars per action dimension), and under the elite regression
+    the action they combine into (black); right: every row's q, or under the regression its weight.
+    """
+    terms = RuleTerms(explanation.rule)
     figure = Figure(figsize=(6.4, 2.2))
-    ax_action, ax_q = figure.subplots(1, 2, gridspec_kw={"width_ratios": [1.3, 1]})
+    ax_action, ax_right = figure.subplots(1, 2, gridspec_kw={"width_ratios": [1.3, 1]})
     evidence = explanation.evidence
     dim = len(explanation.action)
-    width = 0.8 / len(shown)
+    groups = len(shown) + terms.combines
+    width = 0.8 / groups
     for i, rank in enumerate(shown):
         row = evidence[rank]
         chosen = rank == explanation.chosen_rank
         ax_action.bar(np.arange(dim) + i * width - 0.4 + width / 2, row.action, width,
                       color=CHOSEN_COLOUR if chosen else OTHER_COLOUR, alpha=1.0 if chosen else 0.35 + 0.5 / (i + 1),
-                      label=f"#{rank + 1}" + (" (chosen)" if chosen else ""))
+                      label=f"#{rank + 1}" + (f" ({terms.chosen})" if chosen else ""))
+    if terms.combines:
+        ax_action.bar(np.arange(dim) + len(shown) * width - 0.4 + width / 2, explanation.action, width, color="black",
+                      label="action (combined)")
     ax_action.axhline(0, color="black", linewidth=0.5)
-    ax_action.set_title("actions taken there", fontsize=8)
+    ax_action.set_title("stored actions" + (" and their combination" if terms.combines else " (taken there)"), fontsize=8)
     ax_action.set_xlabel("action dimension", fontsize=7)
     ax_action.set_xticks(np.arange(dim))
     # under the axes (below the x label), where it can cover no bar
-    ax_action.legend(fontsize=7, ncol=min(5, len(shown)), loc="upper center", bbox_to_anchor=(0.5, -0.25), frameon=False,
+    ax_action.legend(fontsize=7, ncol=min(5, groups), loc="upper center", bbox_to_anchor=(0.5, -0.25), frameon=False,
                      borderaxespad=0, handlelength=1.2, columnspacing=1.0)
     ranks = np.arange(1, len(evidence) + 1)
-    ax_q.bar(ranks, [e.q for e in evidence], color=[CHOSEN_COLOUR if e.rank == explanation.chosen_rank else OTHER_COLOUR for e in evidence])
-    ax_q.set_title("q of each neighbour (by similarity rank)", fontsize=8)
-    ax_q.set_xticks(ranks)
-    for ax in (ax_action, ax_q):
+    colours = [CHOSEN_COLOUR if e.rank == explanation.chosen_rank else OTHER_COLOUR for e in evidence]
+    if terms.combines:
+        ax_right.bar(ranks, explanation.weights, color=colours)
+        ax_right.axhline(0, color="black", linewidth=0.5)
+        ax_right.set_title(f"weight of each row in the action (by {terms.nearness} rank)", fontsize=8)
+    else:
+        ax_right.bar(ranks, [e.q for e in evidence], color=colours)
+        ax_right.set_title(f"q of each neighbour (by {terms.nearness} rank)", fontsize=8)
+    ax_right.set_xticks(ranks)
+    for ax in (ax_action, ax_right):
         ax.tick_params(labelsize=7)
     return _figure_png(figure)
 
 
-def _summary_plot(steps: np.ndarray, similarity: np.ndarray, q: np.ndarray, reward: np.ndarray, sampled: tuple[int, ...]) -> str:
+def _summary_plot(steps: np.ndarray, nearness: np.ndarray, q: np.ndarray, reward: np.ndarray, sampled: tuple[int, ...],
+                  terms: RuleTerms = RuleTerms("q")) -> str:
     figure = Figure(figsize=(8, 4.6))
     axes = figure.subplots(3, 1, sharex=True)
-    for ax, values, label in zip(axes, (similarity, q, reward), ("similarity of the chosen row", "q of the chosen row", "reward")):
+    labels = (f"{terms.nearness} of the {terms.chosen} row", f"q of the {terms.chosen} row", "reward")
+    for ax, values, label in zip(axes, (nearness, q, reward), labels):
         ax.plot(steps, values, linewidth=1)
         ax.set_ylabel(label, fontsize=7)
         ax.tick_params(labelsize=7)
@@ -284,19 +387,31 @@ def run_episode(
 
 
 def episode_facts(model: ANQ, episode: Episode, vec_normalize: VecNormalize | None) -> dict[str, Any]:
-    """The table at the top of a report: the env, the episode, the memory."""
-    return {
+    """The table at the top of a report: the env, the episode, the memory, the rule."""
+    explanations = episode.explanations
+    terms = RuleTerms(rule_of(explanations))
+    used = sorted({e.n_neighbors for e in explanations if not e.random})
+    what = ("the nearest rows of the best episodes, combined" if terms.combines
+            else "the nearest rows of the best episodes" if terms.by_distance else "retrieved by similarity")
+    facts: dict[str, Any] = {
         "env": episode.env_id,
-        "episode length": len(episode.explanations),
+        "episode length": len(explanations),
         "episode return": f"{episode.episode_return:.2f}",
-        "random actions (no evidence)": sum(e.random for e in episode.explanations),
-        "memory rows": len(model.memory),
-        "neighbours per choice": model.n_neighbors,
+        "random actions (no evidence)": sum(e.random for e in explanations),
+        "rows in memory": len(model.memory),
+        "rows used per choice": f"{', '.join(map(str, used)) or '-'} ({what})",
         "how actions are chosen": choice_rule(model.policy),
+    }
+    elite = getattr(model.policy.acting_rule, "elite", None)
+    if terms.by_distance and elite is not None:
+        facts["best episodes (the elite)"] = (f"{elite.n_episodes} episodes, {len(elite)} rows, returns "
+                                              f"{elite.returns.min():.1f} to {elite.returns.max():.1f}")
+    facts.update({
         "trained for": f"{model.num_timesteps} env steps",
         "simulator states kept": "yes" if model.memory.sim_state_dim else "no",
         "VecNormalize": "yes" if vec_normalize is not None else "no",
-    }
+    })
+    return facts
 
 
 def write_report(
@@ -335,6 +450,7 @@ def write_report(
         episode.env_id, episode.explanations, episode.observations, episode.sim_states, episode.rewards)
     length = len(explanations)
     sampled = tuple(sorted({int(round(x)) for x in np.linspace(0, length - 1, min(n_samples, length))}))
+    terms = RuleTerms(rule_of(explanations))
 
     # 2. Pictures: the sampled steps and their retrieved states.
     renderer = None
@@ -342,13 +458,14 @@ def write_report(
         renderer = StateRenderer(env_id, width, height, **(env_kwargs or {}))
     sections = []
     for step in sampled:
-        sections.append(_step_section(step, explanations[step], observations[step], states[step], rewards[step], renderer, top, width))
+        sections.append(_step_section(step, explanations[step], observations[step], states[step], rewards[step], renderer, top, width,
+                                      model.action_space, env_id))
     if renderer is not None:
         renderer.close()
 
-    chosen_similarity = np.array([e.chosen.similarity if e.chosen else np.nan for e in explanations])
+    chosen_nearness = np.array([terms.near(e.chosen.similarity) if e.chosen else np.nan for e in explanations])
     chosen_q = np.array([e.chosen.q if e.chosen else np.nan for e in explanations])
-    summary_png = _summary_plot(np.arange(length), chosen_similarity, chosen_q, np.array(rewards), sampled)
+    summary_png = _summary_plot(np.arange(length), chosen_nearness, chosen_q, np.array(rewards), sampled, terms)
     episode_return = episode.episode_return
     n_frames = renderer.n_frames if renderer is not None else 0
     render_ms = 1e3 * renderer.seconds / n_frames if renderer is not None and n_frames else float("nan")
@@ -356,7 +473,7 @@ def write_report(
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     facts = episode_facts(model, episode, vec_normalize)
-    path.write_text(_page(env_id, facts, summary_png, sections, width), encoding="utf-8")
+    path.write_text(_page(env_id, facts, summary_png, sections, width, terms), encoding="utf-8")
     if json_path is not None:
         pathlib.Path(json_path).write_text(json.dumps([e.to_dict() for e in explanations]), encoding="utf-8")
     return ReportSummary(path, length, episode_return, sampled, n_frames, render_ms, time.perf_counter() - started)
@@ -371,16 +488,21 @@ def _step_section(
     renderer: StateRenderer | None,
     top: int,
     width: int = 240,
+    action_space: Any = None,
+    env_id: str = "",
 ) -> str:
-    """One step: a row of cards (now, the chosen row, the other shown neighbours), the charts, the words."""
+    """One step: a row of cards (now, the chosen row, the other shown rows), how the action was formed, the charts, the words."""
     if explanation.random:
         return f"<section><h2>Step {step}</h2><pre>{html.escape(str(explanation))}</pre></section>"
+    terms = RuleTerms(explanation.rule)
     shown = list(range(min(top, len(explanation.evidence))))
     if explanation.chosen_rank not in shown:
         shown.append(explanation.chosen_rank)  # type: ignore[arg-type]
     # the chosen row right after the current state, then the others by similarity
     card_ranks = [explanation.chosen_rank] + [rank for rank in shown if rank != explanation.chosen_rank]
     rows = [explanation.evidence[rank] for rank in card_ranks]
+    weights = explanation.weights
+    n_used = len(explanation.evidence)
 
     def frame_of(sim_state: np.ndarray | None) -> str | None:
         if renderer is None or sim_state is None or sim_state.size != renderer.nq + renderer.nv:
@@ -397,35 +519,101 @@ def _step_section(
         plot = _observation_card_plot(vector, colour, limit, width, now)
         return f'<img class="obs" alt="observation vector ({kind})" src="{plot}">'
 
+    how = (f"= clip(&Sigma; weight &times; action) of the {n_used} rows below" if terms.combines
+           else f"= the stored action of #{explanation.chosen_rank + 1}")  # type: ignore[operator]
     cards = [_card(picture(state, vectors[0], "now", "#444444", None),
-                   f"now (step {step})<br>action {_fmt(explanation.action)}<br>reward {reward:.3f}", "now")]
+                   f"now (step {step})<br>action {_fmt(explanation.action, 3)}<br>{how}<br>reward {reward:.3f}", "now")]
     for row, vector in zip(rows, vectors[1:]):
         chosen = row.rank == explanation.chosen_rank
         kind = "chosen" if chosen else "other"
+        if terms.combines:
+            action = f"weight {weights[row.rank]:.4f}<br>stored action {_fmt(row.action, 3)}" + (
+                f"<br>(one of the {n_used} combined: not the action taken)" if chosen else "")
+        else:
+            action = f"action {_fmt(row.action)}" + (" (the action taken)" if chosen else "")
         caption = (
-            f"#{row.rank + 1}{' chosen' if chosen else ''}: key {row.key}<br>similarity {row.similarity:.4f}<br>"
-            f"q {row.q:.3f}, reward {row.reward:.3f}<br>action {_fmt(row.action)}<br>"
+            f"#{row.rank + 1}{' ' + terms.chosen if chosen else ''}: key {row.key}<br>"
+            f"{terms.nearness} {terms.near(row.similarity):.4f}<br>"
+            f"q {row.q:.3f}, reward {row.reward:.3f}<br>{action}<br>"
             f"episode {row.episode_id}, step {row.episode_step}<br>timestep {row.timestep}"
         )
         cards.append(_card(picture(row.sim_state, vector, kind, CHOSEN_COLOUR if chosen else OTHER_COLOUR, vectors[0]), caption, kind))
     parts = [f"<section><h2>Step {step}</h2>", '<div class="cards">', *cards, "</div>"]
-    if any('class="obs"' in card for card in cards[1:]):
-        parts.append('<p class="note">Observation plots: bars are the state of the card, black ticks the current state.</p>')
+    if any('class="obs"' in card for card in cards):
+        legend = observation_legend(env_id, len(vectors[0])) if env_id else "one bar per observation dimension"
+        parts.append(f'<p class="note">Observation plots: {html.escape(legend)}; black ticks: the current state.</p>')
+    parts.append(_combination_table(explanation, action_space))
     parts.append(f'<img class="plot" alt="actions and q of step {step}" src="{_evidence_plot(explanation, shown)}">')
     parts.append(f"<details><summary>The answer in words</summary><pre>{html.escape(str(explanation))}</pre></details></section>")
     return "\n".join(parts)
+
+
+def _combination_table(explanation: Explanation, action_space: Any) -> str:
+    """
+    How the action was formed from the rows, with every number needed to redo it: each row's weight
+    and stored action; under the elite regression the weighted sum and its clip to the bounds.
+    """
+    terms = RuleTerms(explanation.rule)
+    weights = explanation.weights
+    head = (f"<tr><th>rank</th><th>key</th><th>{terms.nearness}</th><th>q</th><th>weight</th>"
+            f"<th>stored action</th>{'<th>weight &times; action</th>' if terms.combines else ''}</tr>")
+    body = []
+    for row, weight in zip(explanation.evidence, weights.tolist()):
+        chosen = row.rank == explanation.chosen_rank
+        product = f'<td>{_fmt(weight * row.action, 4)}</td>' if terms.combines else ""
+        body.append(
+            f'<tr class="row{" chosen" if chosen else ""}" data-key="{row.key}"><td>{row.rank + 1}{" *" if chosen else ""}</td>'
+            f'<td>{row.key}</td><td>{terms.near(row.similarity):.4f}</td><td>{row.q:.3f}</td>'
+            f'<td class="weight">{weight:.4f}</td><td class="stored-action">{_fmt(row.action, 4)}</td>{product}</tr>')
+    n = len(explanation.evidence)
+    if terms.combines and action_space is not None and explanation.weighted_sum is not None:
+        low, high = action_space.low, action_space.high
+        total = unscale(action_space, explanation.weighted_sum)
+        clipped = bool((np.abs(explanation.weighted_sum) > 1).any())
+        summary = (
+            f'<p class="combination">The action is a weighted combination of the stored actions of these {n} rows '
+            "(a locally weighted linear regression of the action on the state, evaluated at this state; the weights "
+            f"sum to {weights.sum():.4f}): &Sigma; weight &times; stored action = "
+            f'<b class="weighted-sum">{_fmt(total, 4)}</b>, clipped to the action bounds {_bounds(low, high)}'
+            f'{"" if clipped else " (nothing to clip)"}: the action taken, <b class="action">{_fmt(explanation.action, 4)}</b>. '
+            f"The row of largest weight (*, red) is #{explanation.chosen_rank + 1}; its own stored action is not the action.</p>")  # type: ignore[operator]
+        sum_row = (f'<tr class="sum"><td colspan="6">&Sigma; weight &times; action, then clipped to the bounds</td>'
+                   f'<td>{_fmt(total, 4)} &rarr; {_fmt(explanation.action, 4)}</td></tr>')
+        body.append(sum_row)
+    else:
+        best = explanation.chosen
+        assert best is not None
+        which = (f"the nearest of the {n} nearest states of the best episodes" if terms.by_distance
+                 else f"the highest q (q = {best.q:.3f}) among the {n} neighbours")
+        summary = (f'<p class="combination">The action is the stored action of row #{best.rank + 1} (*, red; weight 1, '
+                   f'every other row 0), {which}: <b class="action">{_fmt(explanation.action, 4)}</b>.</p>')
+    note = f'<p class="note">{html.escape(terms.DISTANCE_NOTE)}.</p>' if terms.by_distance else ""
+    return (f'<div class="how"><h3>How the action was formed</h3>{summary}'
+            f'<table class="rows">{head}{"".join(body)}</table>{note}</div>')
+
+
+def _bounds(low: np.ndarray, high: np.ndarray) -> str:
+    """The action bounds: ``[low, high]`` when every dimension has the same, else per dimension."""
+    low, high = np.asarray(low).reshape(-1), np.asarray(high).reshape(-1)
+    if (low == low[0]).all() and (high == high[0]).all():
+        return f"[{low[0]:.2f}, {high[0]:.2f}]" + (" in every dimension" if len(low) > 1 else "")
+    return f"{_fmt(low)} to {_fmt(high)}"
 
 
 def _card(picture: str, caption: str, kind: str) -> str:
     return f'<figure class="{kind}">{picture}<figcaption>{caption}</figcaption></figure>'
 
 
-def _fmt(values: np.ndarray) -> str:
-    return html.escape("[" + ", ".join(f"{v:.2f}" for v in np.asarray(values).reshape(-1)) + "]")
+def _fmt(values: np.ndarray, digits: int = 2) -> str:
+    return html.escape("[" + ", ".join(f"{v:.{digits}f}" for v in np.asarray(values).reshape(-1)) + "]")
 
 
-def _page(env_id: str, facts: dict[str, Any], summary_png: str, sections: list[str], card_width: int = 240) -> str:
+def _page(env_id: str, facts: dict[str, Any], summary_png: str, sections: list[str], card_width: int = 240,
+          terms: RuleTerms = RuleTerms("q")) -> str:
     rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in facts.items())
+    how = ("the rows it combined (red: the one of largest weight; blue: the others most similar), with their weights, "
+           "stored actions and q values, and the sum they make" if terms.combines
+           else f"{terms.red_row} and the other most similar retrieved states (blue), with their actions and q values")
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Why? ANQ on {html.escape(env_id)}</title>
 <style>
@@ -438,14 +626,16 @@ figure {{ margin: 0; padding: 4px; border: 3px solid #ccc; font-size: 11px; flex
 figure img {{ display: block; width: 100%; max-width: {card_width}px; height: auto; }}
 figure.now {{ border-color: #222; }} figure.chosen {{ border-color: {CHOSEN_COLOUR}; }} figure.other {{ border-color: #9ecae1; }}
 p.note {{ font-size: 11px; color: #555; margin: 4px 0; }}
+div.how h3 {{ font-size: 14px; margin: 8px 0 2px; }} div.how p.combination {{ font-size: 13px; margin: 2px 0 4px; max-width: 110ch; }}
+table.rows {{ font-size: 11px; }} table.rows td {{ padding: 1px 8px; font-variant-numeric: tabular-nums; }}
+table.rows tr.chosen td {{ color: {CHOSEN_COLOUR}; font-weight: bold; }} table.rows tr.sum td {{ border-top: 2px solid #888; font-weight: bold; }}
 img.plot {{ display: block; margin-top: 6px; max-width: 100%; }}
 pre {{ font-size: 11px; background: #f6f6f6; padding: 6px; overflow-x: auto; }}
 section {{ margin-top: 1.5em; border-top: 1px solid #aaa; }}
 </style></head><body>
 <h1>Why did the agent act as it did? ANQ on {html.escape(env_id)}</h1>
 <p>ANQ's policy is its memory: {html.escape(facts["how actions are chosen"])}. Below, for a few steps of one episode of
-the deterministic policy: the current state (black), the one retrieved state whose action was repeated
-(red) and the other most similar retrieved states (blue), with their actions and q values.</p>
+the deterministic policy: the current state (black), {how}; under the cards, how the action was formed from the rows.</p>
 <table>{rows}</table>
 <h2>The evidence over the episode</h2>
 <img class="plot" alt="summary of the episode" src="{summary_png}">
