@@ -8,9 +8,11 @@ observation plots are drawn by the page itself from the embedded vectors.
 
 "What if this row were forgotten" is computed when the file is written, by the very code a user
 would run, ``memory.forget([key])`` then ``explain(observation)``, on a deep copy of the policy and
-its memory (the user's model is never touched). Each forget re-indexes the whole memory, so the
-cost is one index build per distinct row covered: ``forget_rows`` rows per step (the chosen row
-first, then the most similar others), at ``forget_steps`` evenly spaced steps (default: all).
+its memory (the user's model is never touched). The cost is one copy and one forget per distinct
+row covered: ``forget_rows`` rows per step (the chosen row first, then the most similar others), at
+every step by default, or at ``forget_steps`` evenly spaced steps; where the time of one forget
+measured first says every step would take more than ``forget_budget_s``, as many evenly spaced steps
+as fit (a forget that rebuilds the HNSW index costs seconds at 250k rows).
 """
 
 from __future__ import annotations
@@ -29,7 +31,19 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_anq.explain.explanation import Explanation, explain
-from sb3_anq.explain.report import CHOSEN_COLOUR, OTHER_COLOUR, Episode, StateRenderer, episode_facts, image_data_uri, run_episode
+from sb3_anq.explain.report import (
+    CHOSEN_COLOUR,
+    OTHER_COLOUR,
+    Episode,
+    RuleTerms,
+    StateRenderer,
+    episode_facts,
+    image_data_uri,
+    observation_names,
+    rule_of,
+    run_episode,
+    unscale,
+)
 
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecNormalize
@@ -46,7 +60,8 @@ class ViewerSummary:
     path: pathlib.Path
     episode_length: int
     episode_return: float
-    n_rows: int  #: memory rows embedded (the neighbours, their episodes' context, the counterfactual choices)
+    n_rows: int  #: memory rows shown in the page (the neighbours, their episodes' context, the counterfactual choices)
+    memory_rows: int  #: rows in the memory (live)
     n_frames: int  #: images rendered from simulator states
     render_ms_per_frame: float  #: mean, nan when nothing was rendered
     forget_steps: int  #: steps with a "what if forgotten" answer
@@ -77,6 +92,7 @@ def write_viewer(
     forget_steps: int | None = None,
     jpeg_quality: int = 75,
     shadows: bool = False,
+    forget_budget_s: float | None = None,
 ) -> ViewerSummary:
     """
     Run one episode of the deterministic policy and write the interactive viewer of it to ``path``.
@@ -89,11 +105,13 @@ def write_viewer(
         of it (and for rows rendered anyway); the others are shown as observation plots
     :param forget_rows: rows per step whose forgetting is precomputed (the chosen row first, then
         the most similar others); 0 for none
-    :param forget_steps: precompute them at this many evenly spaced steps (None: every step if that
-        fits in about ``FORGET_BUDGET_S``, else as many evenly spaced steps as do, from the time of
-        one forget measured first: each costs an index rebuild, 40 s at 500k rows)
+    :param forget_steps: precompute them at this many evenly spaced steps, a cap (None: every step,
+        unless the time of one copy and forget, measured first, says that takes more than
+        ``forget_budget_s``: then as many evenly spaced steps as fit)
     :param jpeg_quality: of the frames (JPEG)
     :param shadows: render MuJoCo's shadows and reflections (4x the render time: off by default)
+    :param forget_budget_s: seconds of forget calls the default coverage may take (None:
+        ``FORGET_BUDGET_S``); ignored when ``forget_steps`` is given
     """
     started = time.perf_counter()
     if top < 1 or context < 0 or context_stride < 1 or forget_rows < 0:
@@ -106,7 +124,7 @@ def write_viewer(
     # 1. What forgetting each covered row would change, on a copy.
     tic = time.perf_counter()
     if forget_steps is None and forget_rows:
-        forget_steps = _affordable_steps(model.policy, length, forget_rows)
+        forget_steps = _affordable_steps(model.policy, length, forget_rows, FORGET_BUDGET_S if forget_budget_s is None else forget_budget_s)
     covered_steps = _evenly_spaced(length, forget_steps)
     forgotten, n_reindexes = forget_each(model.policy, explanations, covered_steps, forget_rows)
     forget_seconds = time.perf_counter() - tic
@@ -142,20 +160,29 @@ def write_viewer(
             row_frames[key] = _add_frame(frames, renderer, columns["sim_state"][position[key]], jpeg_quality)
         renderer.close()
 
+    terms = RuleTerms(rule_of(explanations))
+    observation_dim = int(np.prod(model.observation_space.shape))
     data = {
         "env": episode.env_id,
-        "observationDim": int(np.prod(model.observation_space.shape)),
+        "observationDim": observation_dim,
+        "observationNames": observation_names(episode.env_id, observation_dim),
         "actionDim": len(explanations[0].action),
+        "actionLow": _rounded(model.action_space.low),
+        "actionHigh": _rounded(model.action_space.high),
+        "rule": terms.rule,
+        "distanceNote": RuleTerms.DISTANCE_NOTE if terms.by_distance else "",
+        "memoryRows": len(memory),
         "top": top,
         "forgetRows": forget_rows,
         "forgetSteps": len(covered_steps) if forget_rows else 0,
         "colours": {"chosen": CHOSEN_COLOUR, "other": OTHER_COLOUR},
-        "steps": [_step_data(step, episode, step_frames[step], forgotten.get(step, {}), top) for step in range(length)],
+        "steps": [_step_data(step, episode, step_frames[step], forgotten.get(step, {}), top, model.action_space) for step in range(length)],
         "rows": _rows_data(row_keys, columns, row_frames, contexts),
     }
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     facts = episode_facts(model, episode, vec_normalize)
+    facts["rows shown in this page"] = len(row_keys)
     facts["what if forgotten"] = (f"{forget_rows} row(s) per step at {len(covered_steps)} of {length} steps "
                                   f"({n_reindexes} forget calls on a copy, {forget_seconds:.1f} s)") if forget_rows else "not computed"
     page = _page(episode.env_id, facts, json.dumps(data, separators=(",", ":")), json.dumps(frames, separators=(",", ":")))
@@ -164,7 +191,7 @@ def write_viewer(
         pathlib.Path(json_path).write_text(json.dumps([e.to_dict() for e in explanations]), encoding="utf-8")
     n_frames = renderer.n_frames if renderer is not None else 0
     render_ms = 1e3 * renderer.seconds / n_frames if renderer is not None and n_frames else float("nan")
-    return ViewerSummary(path, length, episode.episode_return, len(row_keys), n_frames, render_ms, len(covered_steps) if forget_rows else 0,
+    return ViewerSummary(path, length, episode.episode_return, len(row_keys), len(memory), n_frames, render_ms, len(covered_steps) if forget_rows else 0,
                          forget_rows, n_reindexes, forget_seconds, path.stat().st_size, time.perf_counter() - started)
 
 
@@ -207,6 +234,9 @@ def forget_each(
                 "action": without.action.tolist(),
                 "same": bool(np.array_equal(without.action, explanations[step].action)),
                 "chosen": -1 if chosen is None else chosen.key,
+                "rule": without.rule,
+                "weight": None if chosen is None or without.rule != "elite regression" else chosen.weight,
+                "used": len(without.evidence),
                 "q": None if chosen is None else chosen.q,
                 "similarity": None if chosen is None else chosen.similarity,
                 "evidence": [row.key for row in without.evidence],
@@ -218,13 +248,16 @@ def forget_each(
 FORGET_BUDGET_S = 60.0
 
 
-def _affordable_steps(policy: ANQPolicy, length: int, rows_per_step: int) -> int:
-    """How many steps' rows fit in ``FORGET_BUDGET_S``, from the time of one forget on a copy."""
+def _affordable_steps(policy: ANQPolicy, length: int, rows_per_step: int, budget_s: float = FORGET_BUDGET_S) -> int:
+    """
+    How many steps' rows fit in ``budget_s``, from the time of what ``forget_each`` does per row
+    (a copy of the policy, one forget) measured once: every step where forget is cheap.
+    """
     tic = time.perf_counter()
-    memory = copy.deepcopy(policy.memory)
-    memory.forget(memory.live_keys()[:1])
-    per_forget = time.perf_counter() - tic
-    return max(1, min(length, int(FORGET_BUDGET_S / (per_forget * rows_per_step))))
+    shadow = copy.deepcopy(policy)
+    shadow.forget(shadow.memory.live_keys()[:1])  # type: ignore[union-attr]
+    per_row = time.perf_counter() - tic
+    return max(1, min(length, int(budget_s / (per_row * rows_per_step))))
 
 
 def _evenly_spaced(length: int, count: int | None) -> list[int]:
@@ -273,8 +306,10 @@ def _rounded(values: Any, digits: int = 7) -> Any:
     return [float(f"{v:.{digits}g}") for v in array.reshape(-1).tolist()]
 
 
-def _step_data(step: int, episode: Episode, frame: int, forgotten: dict[int, dict[str, Any]], top: int) -> dict[str, Any]:
+def _step_data(step: int, episode: Episode, frame: int, forgotten: dict[int, dict[str, Any]], top: int,
+               action_space: Any) -> dict[str, Any]:
     explanation = episode.explanations[step]
+    combined = explanation.weighted_sum is not None and not explanation.random
     return {
         "reward": _rounded(episode.rewards[step]),
         "action": _rounded(explanation.action),
@@ -285,8 +320,13 @@ def _step_data(step: int, episode: Episode, frame: int, forgotten: dict[int, dic
         "cards": _card_ranks(explanation, top),
         "keys": [row.key for row in explanation.evidence],
         "similarity": [_rounded(row.similarity) for row in explanation.evidence],
+        "rule": explanation.rule,
+        "weights": _rounded(explanation.weights) if not explanation.random else [],
+        # the sum before the clip, in the env's units (the rule sums scaled actions; the weights sum to 1)
+        "weightedSum": _rounded(unscale(action_space, explanation.weighted_sum)) if combined else None,
         "forget": {str(key): {**answer, "action": _rounded(answer["action"]),
                               "q": None if answer["q"] is None else _rounded(answer["q"]),
+                              "weight": None if answer["weight"] is None else _rounded(answer["weight"]),
                               "similarity": None if answer["similarity"] is None else _rounded(answer["similarity"])}
                    for key, answer in forgotten.items()},
     }
