@@ -360,3 +360,37 @@ def test_renderers_one_after_another_render_frames():
         frames = [renderer.render(state) for _ in range(2)]
         renderer.close()
         assert all(frame.std() > 5 for frame in frames), f"a black frame (shadows={shadows})"
+
+
+def test_observation_plots_name_their_dimensions():
+    """The bars of the observation plots are named where gymnasium's docs say, else obs[i] (issue 36)."""
+    from sb3_anq.explain.report import observation_legend, observation_names
+
+    assert observation_names("Pendulum-v1", 3) == ["cos(theta)", "sin(theta)", "angular velocity"]
+    assert observation_names("InvertedPendulum-v4", 4)[1] == "pole angle" and len(observation_names("Hopper-v4", 11)) == 11
+    assert observation_names("Hopper-v4", 12) == [f"obs[{i}]" for i in range(12)]  # other env kwargs: other dimensions
+    assert observation_names("MyEnv-v0", 2) == ["obs[0]", "obs[1]"]
+    assert observation_legend("Pendulum-v1", 3) == "the bars are 0 cos(theta), 1 sin(theta), 2 angular velocity"
+    assert observation_legend("MyEnv-v0", 5) == "the bars are obs[0] to obs[4], left to right"
+
+
+def test_viewer_says_rows_shown_and_the_memorys_size_and_caps_what_if(saved_agent, tmp_path):
+    """
+    The viewer's summary and facts give the rows shown and the rows in memory apart; "what if
+    forgotten" covers every step by default where forget is cheap, and a budget caps it.
+    """
+    from sb3_anq.explain.viewer import write_viewer
+
+    model, _ = saved_agent
+    summary = write_viewer(model, ENV_ID, tmp_path / "why.html", max_steps=20, render=False)
+    assert summary.memory_rows == len(model.memory) > summary.n_rows > 0
+    assert summary.forget_steps == summary.episode_length  # a small memory: every step
+    text = summary.path.read_text()
+    assert f"<th>rows in memory</th><td>{len(model.memory)}</td>" in text and f"<th>rows shown in this page</th><td>{summary.n_rows}</td>" in text
+    assert f"<th>rows used per choice</th><td>{model.n_neighbors} (retrieved by similarity)</td>" in text
+    capped = write_viewer(model, ENV_ID, tmp_path / "capped.html", max_steps=20, render=False, forget_budget_s=1e-9)
+    assert capped.forget_steps == 1
+    data = _page_data(capped.path.read_text())
+    assert sum(bool(step["forget"]) for step in data["steps"]) == 1 and data["memoryRows"] == len(model.memory)
+    step = data["steps"][0]
+    assert step["rule"] == "q" and step["weights"].count(1.0) == 1 and step["weightedSum"] is None

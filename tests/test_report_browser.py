@@ -337,3 +337,175 @@ def test_viewer_in_chromium(browser, models, env_id, tmp_path):
 
     console = [entry for entry in browser.get_log("browser") if entry["level"] in ("SEVERE", "WARNING")]
     assert console == [], f"{env_id}: browser console: {console}"
+
+
+# ---------------------------------------------------------------------- how the action was formed (issue 36)
+ELITE = dict(SMALL, policy_kwargs=dict(SMALL["policy_kwargs"], acting_rule="elite",
+                                       acting_rule_kwargs=dict(elite_episodes=3, elite_neighbors=8)))
+
+
+@pytest.fixture(scope="module")
+def elite_model():
+    """A tiny Pendulum-v1 agent acting by the elite regression (15 finished episodes, the 3 best the elite)."""
+    agent = ANQ("MlpPolicy", "Pendulum-v1", seed=0, **ELITE)
+    agent.learn(3_000)
+    assert agent.policy.acting_rule.elite is not None
+    return agent
+
+
+#: Per step (a section of the report, or the viewer's step): the printed weights, stored actions, sum and action.
+PRINTED_JS = """
+const numbers = text => [...text.matchAll(/-?\\d+\\.\\d+/g)].map(m => Number(m[0]));
+return [...document.querySelectorAll(arguments[0])].map(root => {
+  const one = selector => { const e = root.querySelector(selector); return e ? numbers(e.innerText) : null; };
+  return {
+    rows: [...root.querySelectorAll('tr.row, tr.neighbour')].map(tr => ({key: Number(tr.dataset.key), chosen: tr.classList.contains('chosen'),
+      weight: numbers(tr.querySelector('td.weight').innerText)[0], action: numbers(tr.querySelector('td.stored-action').innerText)})),
+    sum: one('.weighted-sum'), action: one('.action, .combined-action'),
+    cards: [...root.querySelectorAll('figure')].map(f => ({kind: f.className, caption: f.querySelector('figcaption').innerText})),
+    words: root.innerText,
+  };
+});
+"""
+
+
+def _assert_printed_numbers_make_the_action(step: dict, low, high, where: str) -> None:
+    """
+    The action printed, recomputed from the printed numbers alone: ``clip(sum_j w_j a_j)`` within
+    the rounding of what is printed (4 decimals: each weight and action off by up to 5e-5).
+    """
+    import numpy as np
+
+    half = 5e-5
+    weights = np.array([row["weight"] for row in step["rows"]])
+    actions = np.array([row["action"] for row in step["rows"]])
+    action = np.array(step["action"])
+    if step["sum"] is None:  # one row's own action: weight 1 on the chosen row, 0 on every other
+        assert sorted(weights.tolist()) == [0.0] * (len(weights) - 1) + [1.0], f"{where}: weights {weights}"
+        chosen = [row for row in step["rows"] if row["chosen"]]
+        assert len(chosen) == 1 and weights[[row["chosen"] for row in step["rows"]]][0] == 1.0, where
+        np.testing.assert_allclose(chosen[0]["action"], action, atol=1e-12, err_msg=f"{where}: the chosen row's action is the action")
+        return
+    bound = (np.abs(weights)[:, None] * half + np.abs(actions) * half + half * half).sum(axis=0) + half
+    recomputed = (weights[:, None] * actions).sum(axis=0)
+    assert np.all(np.abs(recomputed - np.array(step["sum"])) <= bound), f"{where}: sum {recomputed} vs printed {step['sum']} (bound {bound})"
+    clipped = np.clip(recomputed, low, high)
+    assert np.all(np.abs(clipped - action) <= bound + half), f"{where}: clip(sum) {clipped} vs printed action {action}"
+    assert np.all(bound < 2e-3), f"{where}: the printed numbers leave {bound} of doubt"
+
+
+def test_report_numbers_recompute_the_action(browser, elite_model, models, tmp_path):
+    """
+    The static report, for the elite regression and for the paper's rule: the weights and stored
+    actions printed in each step's table recompute the printed action; the cards and the words say
+    how it was formed; the facts give the rows the rule used.
+    """
+    import numpy as np
+
+    from sb3_anq.explain.report import run_episode
+
+    for name, model in (("elite regression", elite_model), ("q", models("Pendulum-v1")[0])):
+        path = write_report(model, "Pendulum-v1", tmp_path / f"{name}.html", n_samples=3, top=3, max_steps=200).path
+        browser.set_window_size(1280, 1000)
+        browser.get(path.as_uri())
+        steps = browser.execute_script(PRINTED_JS, "section")
+        steps = [s for s in steps if s["rows"]]
+        assert len(steps) == 3, name
+        episode = run_episode(model, "Pendulum-v1", max_steps=200)
+        low, high = model.action_space.low, model.action_space.high
+        for step, index in zip(steps, (0, 100, 199)):
+            where = f"{name}, step {index}"
+            why = episode.explanations[index]
+            assert why.rule == name and len(step["rows"]) == why.n_neighbors == (8 if name != "q" else model.n_neighbors)
+            _assert_printed_numbers_make_the_action(step, low, high, where)
+            np.testing.assert_allclose(step["action"], why.action, atol=5e-5 + 1e-6, err_msg=where)
+            chosen = step["cards"][1]["caption"]
+            if name == "elite regression":
+                assert "largest weight" in chosen and "not the action taken" in chosen and "distance" in chosen, chosen
+                assert "similarity" not in chosen and "weight" in step["cards"][2]["caption"]
+                assert "weighted combination" in step["words"] and "Euclidean distance" in step["words"]
+            else:
+                assert " chosen" in chosen and "(the action taken)" in chosen and "similarity" in chosen
+        facts = {row.find_element("tag name", "th").text: row.find_element("tag name", "td").text
+                 for row in browser.find_elements("css selector", "body > table tr")}
+        intro = browser.find_element("css selector", "body > p").text
+        if name == "elite regression":
+            assert facts["rows used per choice"].startswith("8 ") and "best episodes (the elite)" in facts
+            assert "repeated" not in intro and "largest weight" in intro
+        else:
+            assert facts["rows used per choice"].startswith(f"{model.n_neighbors} ") and "repeated" in intro
+        if name == "elite regression":
+            shots = pathlib.Path(os.environ.get("SB3_ANQ_SCREENSHOTS") or tmp_path)
+            shots.mkdir(parents=True, exist_ok=True)
+            browser.find_elements("css selector", "section")[2].screenshot(str(shots / "report_elite_regression_step.png"))
+    console = [entry for entry in browser.get_log("browser") if entry["level"] in ("SEVERE", "WARNING")]
+    assert console == [], console
+
+
+def test_viewer_numbers_recompute_the_action(browser, elite_model, models, tmp_path):
+    """
+    The viewer, for the elite regression and for the paper's rule, at several steps moved to with
+    the slider: the printed weights and stored actions recompute the printed action; "what if
+    forgotten" says how the new action is formed (under the regression: no "from row N").
+    """
+    import numpy as np
+    from selenium.webdriver.common.by import By
+
+    from sb3_anq.explain.report import run_episode
+    from sb3_anq.explain.viewer import write_viewer
+
+    for name, model in (("elite regression", elite_model), ("q", models("Pendulum-v1")[0])):
+        summary = write_viewer(model, "Pendulum-v1", tmp_path / f"{name}.html", max_steps=30, top=3, forget_rows=1)
+        episode = run_episode(model, "Pendulum-v1", max_steps=30)
+        assert summary.memory_rows == len(model.memory) and summary.n_rows <= summary.memory_rows
+        browser.set_window_size(1280, 1400)
+        browser.get(summary.path.as_uri())
+        slider = browser.find_element(By.ID, "slider")
+        low, high = model.action_space.low, model.action_space.high
+        for index in (0, 7, 29):
+            browser.execute_script("arguments[0].value = arguments[1]; arguments[0].dispatchEvent(new Event('input'));", slider, index)
+            step = browser.execute_script(PRINTED_JS, "#step")[0]
+            why = episode.explanations[index]
+            where = f"viewer, {name}, step {index}"
+            assert [row["key"] for row in step["rows"]] == [e.key for e in why.evidence], where
+            _assert_printed_numbers_make_the_action(step, low, high, where)
+            np.testing.assert_allclose(step["action"], why.action, atol=5e-5 + 1e-6, err_msg=where)
+            chosen = next(card["caption"] for card in step["cards"] if "chosen" in card["kind"])
+            browser.find_element(By.CSS_SELECTOR, "#cards figure.chosen input.forget-toggle").click()
+            whatif = browser.find_element(By.ID, "whatif").text
+            if name == "elite regression":
+                assert "largest weight" in chosen and "not the action taken" in chosen and "distance" in chosen, chosen
+                assert "weighted combination" in whatif and "from row" not in whatif, whatif
+                assert "Euclidean distance" in browser.find_element(By.ID, "distance-note").text
+            else:
+                assert "(the action taken)" in chosen and "from row" in whatif, whatif
+            assert "Observation plots: the bars are 0 cos(theta), 1 sin(theta), 2 angular velocity" in browser.find_element(By.ID, "obs-note").text
+    console = [entry for entry in browser.get_log("browser") if entry["level"] in ("SEVERE", "WARNING")]
+    assert console == [], console
+
+
+def test_viewer_timeline_draws_a_point_at_every_computed_step(browser, models, tmp_path):
+    """
+    "What if forgotten" at a few isolated steps: the band "action change if the chosen row is
+    forgotten" has a point at each of them, drawn (the canvas's pixel there is the band's colour).
+    """
+    from sb3_anq.explain.viewer import write_viewer
+
+    model, _ = models("Pendulum-v1")
+    summary = write_viewer(model, "Pendulum-v1", tmp_path / "sparse.html", max_steps=60, top=2, forget_rows=1, forget_steps=7)
+    data = json.loads(summary.path.read_text().split('<script id="anq-data" type="application/json">')[1].split("</script>")[0])
+    computed = [t for t, s in enumerate(data["steps"]) if not s["random"] and str(s["keys"][s["chosenRank"]]) in s["forget"]]
+    assert len(computed) == 7 and all(b - a > 1 for a, b in zip(computed, computed[1:]))  # isolated: no two adjacent
+    browser.set_window_size(1280, 1000)
+    browser.get(summary.path.as_uri())
+    browser.execute_script("arguments[0].value = 1; arguments[0].dispatchEvent(new Event('input'));",  # the cursor off the points
+                           browser.find_element("id", "slider"))
+    drawn = browser.execute_script("""
+      const canvas = document.getElementById('timeline'), ctx = canvas.getContext('2d'), ratio = canvas.width / canvas.clientWidth;
+      return window.ANQ_TIMELINE.map(band => ({label: band.label, points: band.points.map(p => ({step: p.step,
+        rgba: [...ctx.getImageData(Math.round(p.x * ratio), Math.round(p.y * ratio), 1, 1).data]}))}));""")
+    band = next(b for b in drawn if b["label"].startswith("action change if the"))
+    assert [p["step"] for p in band["points"]] == computed
+    for point in band["points"]:
+        red, green, blue, alpha = point["rgba"]
+        assert alpha > 200 and blue > 150 and red < 120, f"no point drawn at step {point['step']}: {point['rgba']}"
