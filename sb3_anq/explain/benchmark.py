@@ -3,7 +3,10 @@
 1. one ``explain`` call vs one ``predict(deterministic=True)`` call, single observation and batch;
 2. the per-step collection cost of keeping the MuJoCo state (``store_sim_state``), DummyVecEnv and
    SubprocVecEnv;
-3. offscreen render time per frame, MuJoCo's default quality vs the report's.
+3. offscreen render time per frame, MuJoCo's default quality vs the report's;
+4. (``--only viewer``) the interactive viewer on a memory of ``--viewer-rows`` rows (random-action
+   transitions, one learning phase), "what if forgotten" at every step of a ``--viewer-steps`` episode:
+   the time of one copy and one forget, the whole page's time and size.
 """
 
 from __future__ import annotations
@@ -91,12 +94,58 @@ def render_cost(env_id: str, frames: int) -> None:
         env.close()
 
 
+def viewer_cost(env_id: str, n_rows: int, max_steps: int, forget_rows: int, output: str, seed: int = 0) -> None:
+    import copy
+    import pathlib
+
+    import gymnasium as gym
+
+    from sb3_anq.explain.viewer import write_viewer
+
+    tic = time.perf_counter()
+    from stable_baselines3.common.logger import Logger
+
+    model = ANQ("MlpPolicy", env_id, buffer_size=n_rows, train_freq=10**9, gradient_steps=50, seed=seed)
+    model.set_logger(Logger(folder=None, output_formats=[]))  # train() outside learn(): nothing to log to
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    mujoco = hasattr(env.unwrapped, "data")
+    for _ in range(n_rows):  # straight into the memory: no policy to run before the first phase
+        sim_state = np.concatenate([env.unwrapped.data.qpos, env.unwrapped.data.qvel])[None] if mujoco else None
+        action = env.action_space.sample()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        model.memory.append(obs[None], next_obs[None], model.policy.scale_action(action)[None], [reward], [terminated], [truncated],
+                            sim_states=sim_state)
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+    model.train(gradient_steps=model.gradient_steps, batch_size=model.batch_size)
+    print(f"{env_id}: memory of {len(model.memory)} rows filled and indexed in {time.perf_counter() - tic:.1f} s")
+    tic = time.perf_counter()
+    shadow = copy.deepcopy(model.policy)
+    copied = time.perf_counter() - tic
+    tic = time.perf_counter()
+    shadow.forget(shadow.memory.live_keys()[:1])
+    forgot = time.perf_counter() - tic
+    print(f"one copy of the policy {copied:.2f} s, one forget {forgot * 1e3:.1f} ms (the viewer makes both per row covered)")
+    summary = write_viewer(model, env_id, output, max_steps=max_steps, forget_rows=forget_rows, forget_budget_s=float("inf"),
+                           env_kwargs={"terminate_when_unhealthy": False} if env_id.startswith(("Hopper", "Walker2d", "Ant")) else None)
+    print(f"viewer: {summary.episode_length} steps, what if forgotten at {summary.forget_steps} ({summary.n_reindexes} forget calls "
+          f"in {summary.forget_seconds:.1f} s), {summary.n_rows} rows shown of {summary.memory_rows}, "
+          f"{summary.size_bytes / 1e6:.1f} MB, {summary.seconds:.1f} s in all: {pathlib.Path(output).resolve()}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Hopper-v4")
     parser.add_argument("--steps", type=int, default=5_000, help="env steps collected for the memory / the capture timing")
     parser.add_argument("--repeats", type=int, default=500)
-    parser.add_argument("--only", choices=("explain", "capture", "render"), default=None)
+    parser.add_argument("--only", choices=("explain", "capture", "render", "viewer"), default=None)
+    parser.add_argument("--viewer-rows", type=int, default=250_000, help="memory rows for the viewer's timing")
+    parser.add_argument("--viewer-steps", type=int, default=1_000, help="episode steps of the viewer's timing")
+    parser.add_argument("--viewer-forget-rows", type=int, default=1)
+    parser.add_argument("--viewer-output", default="viewer_benchmark.html")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     if args.only in (None, "explain"):
@@ -105,6 +154,8 @@ def main() -> None:
         capture_cost(args.env, args.steps)
     if args.only in (None, "render"):
         render_cost(args.env, 20)
+    if args.only == "viewer":  # minutes at 250k rows: asked for by name only
+        viewer_cost(args.env, args.viewer_rows, args.viewer_steps, args.viewer_forget_rows, args.viewer_output)
 
 
 if __name__ == "__main__":

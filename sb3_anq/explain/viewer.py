@@ -253,6 +253,8 @@ def _affordable_steps(policy: ANQPolicy, length: int, rows_per_step: int, budget
     How many steps' rows fit in ``budget_s``, from the time of what ``forget_each`` does per row
     (a copy of the policy, one forget) measured once: every step where forget is cheap.
     """
+    if budget_s == float("inf"):
+        return length
     tic = time.perf_counter()
     shadow = copy.deepcopy(policy)
     shadow.forget(shadow.memory.live_keys()[:1])  # type: ignore[union-attr]
