@@ -116,3 +116,19 @@ def test_after_forget_the_next_best_neighbour_decides(agent, tmp_path):
     model.save(tmp_path / "forgot.zip")
     loaded = ANQ.load(tmp_path / "forgot.zip")
     np.testing.assert_array_equal(loaded.predict(observations, deterministic=True)[0], model.predict(observations, deterministic=True)[0])
+
+
+def test_a_shadow_forgets_without_touching_the_memory():
+    """``shadow()`` (the viewer's "what if forgotten"): forget on it answers as forget on a full copy."""
+    memory, embeddings = indexed_memory()
+    before = memory.search(embeddings[:50], 10, normalized=True)
+    forgotten = before[0][:, 0]
+    twin, full = memory.shadow(), copy.deepcopy(memory)
+    twin.forget(np.unique(forgotten))
+    full.forget(np.unique(forgotten))
+    np.testing.assert_array_equal(twin.search(embeddings[:50], 10, normalized=True)[0],
+                                  full.search(embeddings[:50], 10, normalized=True)[0])
+    assert not np.isin(forgotten, twin.search(embeddings[:50], 10, normalized=True)[0]).any()
+    after = memory.search(embeddings[:50], 10, normalized=True)
+    np.testing.assert_array_equal(after[0], before[0])
+    assert len(memory) == len(full) + len(np.unique(forgotten))

@@ -340,7 +340,7 @@ class ANQPolicy(BasePolicy):
         return self.acting_rule.act(observations)
 
     def forget(self, keys: Any) -> np.ndarray:
-        """FORGET rows (``ANQ.forget``): dropped from the memory (index rebuilt) and from the acting rule."""
+        """FORGET rows (``ANQ.forget``): dropped from the memory (left out of every search until the next INDEX rebuilds without them) and from the acting rule."""
         assert self.memory is not None
         dropped = self.memory.forget(keys)
         self.acting_rule.forget(dropped)

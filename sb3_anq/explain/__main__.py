@@ -232,7 +232,7 @@ def explain(args: argparse.Namespace) -> pathlib.Path:
         rendered = f", {viewer.n_frames} frames at {viewer.render_ms_per_frame:.0f} ms each" if viewer.n_frames else ""
         print(
             f"Wrote {viewer.path} ({viewer.size_bytes / 1e6:.1f} MB): episode of {viewer.episode_length} steps, "
-            f"return {viewer.episode_return:.2f}, {viewer.n_rows} memory rows{rendered}; what if forgotten: "
+            f"return {viewer.episode_return:.2f}, {viewer.n_rows} rows shown of {viewer.memory_rows} in memory{rendered}; what if forgotten: "
             f"{viewer.forget_rows} row(s) per step at {viewer.forget_steps} steps, {viewer.n_reindexes} forget calls "
             f"in {viewer.forget_seconds:.1f} s; {viewer.seconds:.1f} s in all"
         )

@@ -96,7 +96,7 @@ class Explanation:
     @property
     def weights(self) -> np.ndarray:
         """Each evidence row's weight in the scaled action (1 on ``chosen``, 0 elsewhere where the action is its own)."""
-        if self.rule == "elite regression":
+        if self.weighted_sum is not None:
             return np.array([e.weight for e in self.evidence], dtype=np.float64)
         return np.array([1.0 if e.rank == self.chosen_rank else 0.0 for e in self.evidence])
 
@@ -105,7 +105,7 @@ class Explanation:
         """How the action was formed from the evidence, as a formula."""
         if self.random:
             return "uniform random (no evidence)"
-        if self.rule == "elite regression":
+        if self.weighted_sum is not None:
             return "action = unscale(clip(sum_j weight_j * scaled_action_j, -1, 1))"
         which = "the highest q among the neighbours" if self.rule == "q" else "the nearest row of the best episodes"
         return f"action = the stored action of the chosen row ({which})"
@@ -117,6 +117,8 @@ class Explanation:
         best = self.chosen
         if self.rule.startswith("elite"):
             return self._elite_text()
+        if self.weighted_sum is not None:
+            return self._weighted_text()
         n = len(self.evidence)
         sims = [e.similarity for e in self.evidence]
         others = [e.q for e in self.evidence if e.rank != best.rank]
@@ -181,6 +183,27 @@ class Explanation:
                 f"{f'{e.episode_id}:{e.episode_step}':>13} {self.elite_returns[e.rank]:>10.1f}  {_vector(e.action)}"
             )
         lines.append("(* = the row of largest weight" + ("." if self.rule == "elite regression" else ": the nearest state of my best episodes, whose action I repeat.") + ")")
+        return "\n".join(lines)
+
+    def _weighted_text(self) -> str:
+        """A rule of the memory's nearest rows that combines their actions (``Decision.weights``)."""
+        best = self.chosen
+        assert best is not None
+        lines = [
+            f"Why {_vector(self.action)}?",
+            f"My action combines the actions I took in the {len(self.evidence)} most similar states of my memory "
+            f"(rule {self.rule!r}): the sum of weight * stored action over the rows below (the weights sum to 1; the "
+            f"result clipped to the action bounds). The largest weight, {best.weight:.3f}, is on memory row {best.key} "
+            f"(episode {best.episode_id}, step {best.episode_step}, similarity {best.similarity:.3f}).",
+            f"Sum of weight * stored action (scaled to [-1, 1]): {_vector(self.weighted_sum)}; clipped to [-1, 1]: "
+            f"{_vector(self.scaled_action)}; in the env's bounds: {_vector(self.action)}.",
+            f"  {'':1}{'rank':>4} {'key':>8} {'similarity':>10} {'weight':>7} {'q':>10} {'reward':>9} {'episode:step':>13}  action",
+        ]
+        for e in self.evidence:
+            mark = "*" if e.rank == best.rank else " "
+            lines.append(f"  {mark}{e.rank + 1:>4} {e.key:>8} {e.similarity:>10.4f} {e.weight:>7.3f} {e.q:>10.3f} "
+                         f"{e.reward:>9.3f} {f'{e.episode_id}:{e.episode_step}':>13}  {_vector(e.action)}")
+        lines.append("(* = the row of largest weight.)")
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:

@@ -7,12 +7,13 @@ it opens from ``file://`` and can be mailed. Frames come from the static report'
 observation plots are drawn by the page itself from the embedded vectors.
 
 "What if this row were forgotten" is computed when the file is written, by the very code a user
-would run, ``memory.forget([key])`` then ``explain(observation)``, on a deep copy of the policy and
-its memory (the user's model is never touched). The cost is one copy and one forget per distinct
+would run, ``memory.forget([key])`` then ``explain(observation)``, on a copy of the policy whose
+memory shares the stored rows and the index and has liveness of its own (``KeyValueMemory.shadow``:
+the user's model is never touched). The cost is one copy and one forget per distinct
 row covered: ``forget_rows`` rows per step (the chosen row first, then the most similar others), at
 every step by default, or at ``forget_steps`` evenly spaced steps; where the time of one forget
 measured first says every step would take more than ``forget_budget_s``, as many evenly spaced steps
-as fit (a forget that rebuilds the HNSW index costs seconds at 250k rows).
+as fit.
 """
 
 from __future__ import annotations
@@ -196,6 +197,15 @@ def write_viewer(
 
 
 # ---------------------------------------------------------------------- what if a row were forgotten
+def forgetting_copy(policy: ANQPolicy) -> ANQPolicy:
+    """A copy of ``policy`` to forget rows on: its own encoder and acting rule, and a shadow of the
+    memory (the stored rows and the index shared, liveness of its own: ``KeyValueMemory.shadow``)."""
+    memory = policy.memory
+    if memory is None:
+        return copy.deepcopy(policy)
+    return copy.deepcopy(policy, {id(memory): memory.shadow()})
+
+
 def forget_each(
     policy: ANQPolicy, explanations: list[Explanation], steps: list[int], rows_per_step: int
 ) -> tuple[dict[int, dict[int, dict[str, Any]]], int]:
@@ -223,9 +233,7 @@ def forget_each(
     if not covers:
         return answers, 0
     for key in sorted(covers):
-        # a fresh copy per row (the Sim-Encoder, the acting rule and the memory): a few percent of the
-        # forget's own cost, which rebuilds the index
-        shadow = copy.deepcopy(policy)
+        shadow = forgetting_copy(policy)
         shadow.forget([key])  # the code of ANQ.forget
         for step in covers[key]:
             without = explain(shadow, explanations[step].observation)
@@ -256,7 +264,7 @@ def _affordable_steps(policy: ANQPolicy, length: int, rows_per_step: int, budget
     if budget_s == float("inf"):
         return length
     tic = time.perf_counter()
-    shadow = copy.deepcopy(policy)
+    shadow = forgetting_copy(policy)
     shadow.forget(shadow.memory.live_keys()[:1])  # type: ignore[union-attr]
     per_row = time.perf_counter() - tic
     return max(1, min(length, int(budget_s / (per_row * rows_per_step))))

@@ -15,6 +15,7 @@ replay-buffer API is an adapter on top (``sb3_anq.memory.buffer.ANQMemory``).
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -392,6 +393,19 @@ class KeyValueMemory:
             self._slots(keys)  # all live, or a KeyError naming those that are not
             self._drop(keys)
         return keys
+
+    def shadow(self) -> KeyValueMemory:
+        """
+        A copy that shares the stored rows and the index's graph but has liveness of its own: ``forget``
+        on it leaves this memory as it is, for the price of copying one flag per row (the viewer's
+        "what if forgotten", at every step of a large memory). Append, trim or index only the original.
+        """
+        twin = copy.copy(self)
+        twin.alive = self.alive.copy()
+        twin._index = copy.copy(self._index)
+        twin._index.kept = None if self._index.kept is None else self._index.kept.copy()
+        twin._index._selector = None
+        return twin
 
     def _drop(self, keys: np.ndarray) -> None:
         """Rows ``keys`` (live, sorted, unique) leave the memory and every later search."""
