@@ -29,7 +29,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_anq import ANQ
 from sb3_anq.common.noise import DecayingGaussianActionNoise
-from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, _reproduces, read_memory_arrays
+from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, read_memory_arrays
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 

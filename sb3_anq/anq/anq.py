@@ -26,7 +26,6 @@ from sb3_anq.anq.policies import ANQPolicy, contrastive_loss
 from sb3_anq.common import save_util
 from sb3_anq.common.noise import step_noise_schedule, with_noise_stream
 from sb3_anq.common.q_iteration import QIterationResult, iterate_q
-from sb3_anq.memory import ANQMemory, episode_returns, sorted_positions
 from sb3_anq.common.sim_state import SimStateReader
 from sb3_anq.common.utils import release_free_heap
 from sb3_anq.memory import ANQMemory, episode_returns, sorted_positions

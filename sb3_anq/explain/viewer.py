@@ -26,7 +26,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -119,8 +119,7 @@ def write_viewer(
         raise ValueError(f"top and context_stride must be at least 1, context and forget_rows at least 0; got {top}, "
                          f"{context_stride}, {context}, {forget_rows}.")
     episode = run_episode(model, env, vec_normalize, max_steps, seed, env_kwargs, env_wrapper)
-    explanations = episode.explanations
-    length = len(explanations)
+    explanations, length = episode.explanations, len(episode.explanations)
 
     # 1. What forgetting each covered row would change, on a copy.
     tic = time.perf_counter()
@@ -130,40 +129,39 @@ def write_viewer(
     forgotten, n_reindexes = forget_each(model.policy, explanations, covered_steps, forget_rows)
     forget_seconds = time.perf_counter() - tic
 
-    # 2. The memory rows the page shows: cards, every neighbour's numbers, their episodes' context.
+    # 2. The memory rows the page shows; 3. their frames.
     memory = model.memory
-    card_keys = {e.evidence[rank].key for e in explanations for rank in _card_ranks(e, top)}
-    evidence_keys = {row.key for e in explanations for row in e.evidence}
-    counterfactual_keys = {answer["chosen"] for answers in forgotten.values() for answer in answers.values() if answer["chosen"] >= 0}
-    contexts = _episode_context(memory, sorted(evidence_keys | counterfactual_keys), context)
-    row_keys = np.array(sorted(evidence_keys | counterfactual_keys | {k for keys in contexts.values() for k in keys}), dtype=np.int64)
-    fields = ROW_COLUMNS + (("sim_state",) if memory.sim_state_dim else ())
-    columns = memory.get(row_keys, fields=fields) if len(row_keys) else {}
-    if len(row_keys):  # in the env's bounds, as explanations give them (the memory keeps them scaled to [-1, 1])
-        columns["action"] = model.policy.unscale_action(columns["action"])
-
-    # 3. Frames: every step's state, every card's row, every counterfactual choice, and in the
-    # episodes around those (not around every neighbour of the table: plots there) the rows on the stride.
+    shown = _shown_rows(model, explanations, forgotten, top, context)
     renderer = None
     if render and episode.sim_states[0] is not None and memory.sim_state_dim:
         renderer = StateRenderer(episode.env_id, width, height, shadows=shadows, **(env_kwargs or {}))
-    frames: list[str] = []
-    step_frames: list[int] = [-1] * length
-    row_frames: dict[int, int] = {}
-    if renderer is not None:
-        for step, state in enumerate(episode.sim_states):
-            step_frames[step] = _add_frame(frames, renderer, state, jpeg_quality)
-        position = {key: i for i, key in enumerate(row_keys.tolist())}
-        steps_of_rows = columns["episode_step"]
-        framed = card_keys | counterfactual_keys
-        on_stride = {k for key in framed for k in contexts[key] if steps_of_rows[position[k]] % context_stride == 0}
-        for key in sorted(framed | on_stride):
-            row_frames[key] = _add_frame(frames, renderer, columns["sim_state"][position[key]], jpeg_quality)
-        renderer.close()
+    frames, step_frames, row_frames = _frames(renderer, episode, shown, context_stride, jpeg_quality)
+    data = _viewer_data(model, episode, shown, step_frames, row_frames, forgotten, top, forget_rows,
+                        len(covered_steps) if forget_rows else 0)
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    facts = episode_facts(model, episode, vec_normalize)
+    facts["rows shown in this page"] = len(shown.keys)
+    facts["what if forgotten"] = (f"{forget_rows} row(s) per step at {len(covered_steps)} of {length} steps "
+                                  f"({n_reindexes} forget calls on a copy, {forget_seconds:.1f} s)") if forget_rows else "not computed"
+    page = _page(episode.env_id, facts, json.dumps(data, separators=(",", ":")), json.dumps(frames, separators=(",", ":")))
+    path.write_text(page, encoding="utf-8")
+    if json_path is not None:
+        pathlib.Path(json_path).write_text(json.dumps([e.to_dict() for e in explanations]), encoding="utf-8")
+    n_frames = renderer.n_frames if renderer is not None else 0
+    render_ms = 1e3 * renderer.seconds / n_frames if renderer is not None and n_frames else float("nan")
+    return ViewerSummary(path, length, episode.episode_return, len(shown.keys), len(memory), n_frames, render_ms, len(covered_steps) if forget_rows else 0,
+                         forget_rows, n_reindexes, forget_seconds, path.stat().st_size, time.perf_counter() - started)
 
+
+def _viewer_data(model: ANQ, episode: Any, shown: _ShownRows, step_frames: list[int], row_frames: dict[int, int],
+                 forgotten: dict[int, dict[int, dict[str, Any]]], top: int, forget_rows: int, forget_steps: int) -> dict[str, Any]:
+    """The page's data: the episode's steps, the rows shown and how the rule formed each action."""
+    explanations, length, memory = episode.explanations, len(episode.explanations), model.memory
+    row_keys, columns, contexts = shown.keys, shown.columns, shown.contexts
     terms = RuleTerms(rule_of(explanations))
     observation_dim = int(np.prod(model.observation_space.shape))
-    data = {
+    return {
         "env": episode.env_id,
         "observationDim": observation_dim,
         "observationNames": observation_names(episode.env_id, observation_dim),
@@ -175,25 +173,56 @@ def write_viewer(
         "memoryRows": len(memory),
         "top": top,
         "forgetRows": forget_rows,
-        "forgetSteps": len(covered_steps) if forget_rows else 0,
+        "forgetSteps": forget_steps,
         "colours": {"chosen": CHOSEN_COLOUR, "other": OTHER_COLOUR},
         "steps": [_step_data(step, episode, step_frames[step], forgotten.get(step, {}), top, model.action_space) for step in range(length)],
         "rows": _rows_data(row_keys, columns, row_frames, contexts),
     }
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    facts = episode_facts(model, episode, vec_normalize)
-    facts["rows shown in this page"] = len(row_keys)
-    facts["what if forgotten"] = (f"{forget_rows} row(s) per step at {len(covered_steps)} of {length} steps "
-                                  f"({n_reindexes} forget calls on a copy, {forget_seconds:.1f} s)") if forget_rows else "not computed"
-    page = _page(episode.env_id, facts, json.dumps(data, separators=(",", ":")), json.dumps(frames, separators=(",", ":")))
-    path.write_text(page, encoding="utf-8")
-    if json_path is not None:
-        pathlib.Path(json_path).write_text(json.dumps([e.to_dict() for e in explanations]), encoding="utf-8")
-    n_frames = renderer.n_frames if renderer is not None else 0
-    render_ms = 1e3 * renderer.seconds / n_frames if renderer is not None and n_frames else float("nan")
-    return ViewerSummary(path, length, episode.episode_return, len(row_keys), len(memory), n_frames, render_ms, len(covered_steps) if forget_rows else 0,
-                         forget_rows, n_reindexes, forget_seconds, path.stat().st_size, time.perf_counter() - started)
+
+
+class _ShownRows(NamedTuple):
+    keys: np.ndarray  #: every memory row the page shows, sorted
+    columns: dict[str, np.ndarray]  #: their columns (actions in the env's bounds)
+    contexts: dict[int, list[int]]  #: each evidence row's episode context
+    framed: set[int]  #: the rows with a frame of their own: cards and counterfactual choices
+
+
+def _shown_rows(model: ANQ, explanations: list[Explanation], forgotten: dict[int, dict[int, dict[str, Any]]],
+                top: int, context: int) -> _ShownRows:
+    """The memory rows the page shows: cards, every neighbour's numbers, their episodes' context."""
+    memory = model.memory
+    card_keys = {e.evidence[rank].key for e in explanations for rank in _card_ranks(e, top)}
+    evidence_keys = {row.key for e in explanations for row in e.evidence}
+    counterfactual_keys = {answer["chosen"] for answers in forgotten.values() for answer in answers.values() if answer["chosen"] >= 0}
+    contexts = _episode_context(memory, sorted(evidence_keys | counterfactual_keys), context)
+    row_keys = np.array(sorted(evidence_keys | counterfactual_keys | {k for keys in contexts.values() for k in keys}), dtype=np.int64)
+    fields = ROW_COLUMNS + (("sim_state",) if memory.sim_state_dim else ())
+    columns = memory.get(row_keys, fields=fields) if len(row_keys) else {}
+    if len(row_keys):  # in the env's bounds, as explanations give them (the memory keeps them scaled to [-1, 1])
+        columns["action"] = model.policy.unscale_action(columns["action"])
+    return _ShownRows(row_keys, columns, contexts, card_keys | counterfactual_keys)
+
+
+def _frames(renderer: StateRenderer | None, episode: Any, shown: _ShownRows, context_stride: int,
+            jpeg_quality: int) -> tuple[list[str], list[int], dict[int, int]]:
+    """
+    Frames of every step's state, every card's row, every counterfactual choice, and in the episodes
+    around those (not around every neighbour of the table: plots there) the rows on the stride.
+    """
+    frames: list[str] = []
+    step_frames: list[int] = [-1] * len(episode.explanations)
+    row_frames: dict[int, int] = {}
+    if renderer is None:
+        return frames, step_frames, row_frames
+    for step, state in enumerate(episode.sim_states):
+        step_frames[step] = _add_frame(frames, renderer, state, jpeg_quality)
+    position = {key: i for i, key in enumerate(shown.keys.tolist())}
+    steps_of_rows = shown.columns["episode_step"]
+    on_stride = {k for key in shown.framed for k in shown.contexts[key] if steps_of_rows[position[k]] % context_stride == 0}
+    for key in sorted(shown.framed | on_stride):
+        row_frames[key] = _add_frame(frames, renderer, shown.columns["sim_state"][position[key]], jpeg_quality)
+    renderer.close()
+    return frames, step_frames, row_frames
 
 
 # ---------------------------------------------------------------------- what if a row were forgotten

@@ -22,8 +22,7 @@ from typing import Any
 import faiss
 import numpy as np
 
-from sb3_anq.memory import episodes
-from sb3_anq.memory.episodes import EpisodeChains
+from sb3_anq.memory.episodes import EpisodeChains, best_episodes, next_state_rows
 from sb3_anq.memory.index import HNSWIndex, RowIndex
 
 #: Columns returned by :meth:`KeyValueMemory.get` (besides ``key``).
@@ -237,7 +236,7 @@ class KeyValueMemory:
         if successors is None:
             successors = self.successor_positions(keys)
         slots = np.asarray(keys, dtype=np.int64) % self.capacity
-        return episodes.next_state_rows(successors, self.observations, self.next_observations, slots)
+        return next_state_rows(successors, self.observations, self.next_observations, slots)
 
     def best_episodes(self, keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -245,7 +244,7 @@ class KeyValueMemory:
         of their stored rewards): ``(positions in keys of their rows, each row's episode return)``.
         """
         slots = np.asarray(keys, dtype=np.int64) % self.capacity
-        return episodes.best_episodes(self.episode_ids[slots], self.rewards[slots], self.terminated[slots] | self.truncated[slots], n)
+        return best_episodes(self.episode_ids[slots], self.rewards[slots], self.terminated[slots] | self.truncated[slots], n)
 
     def steps_into_episode(self) -> np.ndarray:
         """For each env, how many steps of its current episode are stored (0: the episode starts now)."""
