@@ -1,4 +1,4 @@
-"""Model files: size, save and load time, peak memory during load, file format 1 against format 2.
+"""Model files: size, save and load time, peak memory during load (file format 2, ``ANQ.save``).
 
     python -m benchmarks.file_size                        # Hopper-v4, memories of 100k and 500k rows, 2 threads
     python -m benchmarks.file_size --sizes 100000
@@ -7,22 +7,20 @@
 For each size, one model: its memory filled with random-action transitions of the env (with their
 MuJoCo states, as ``store_sim_state`` keeps them), one learning phase (so the rows have embeddings and
 the index exists), then 5% more rows appended, as at a checkpoint between two phases (the ring wraps:
-the index holds rows no longer stored, and the newest rows have no embedding yet). It is saved in
-file format 1 (sb3-anq 0.2: every column, the embeddings, the serialised index, uncompressed; written
-here as that version wrote it) and in format 2 (``ANQ.save``). Each file is loaded in a fresh process
-(``ANQ.load``, FAISS and torch at ``--threads``, after the imports), which reports its load time, its peak resident memory
-(the kernel's high-water mark, ``VmHWM``) and the deterministic actions on 5,000 observations, compared with the saved model's.
+the index holds rows no longer stored, and the newest rows have no embedding yet). It is saved with
+``ANQ.save`` and the file is loaded in a fresh process (``ANQ.load``, FAISS and torch at ``--threads``,
+after the imports), which reports its load time, its peak resident memory (the kernel's high-water
+mark, ``VmHWM``) and the deterministic actions on 5,000 observations, compared with the saved model's.
 
-A second table times apart what format 2 computes at load: re-embedding the rows, decoding the stored
-HNSW graph, and, for comparison, rebuilding the graph from the vectors instead (what format 2 did first:
-deterministic, but slower than the 15 s target on two contended cores); each says whether it gives the
-saved index byte for byte. A third lists the largest arrays of a format-2 file.
+A second table times apart what a load computes: re-embedding the rows, decoding the stored HNSW
+graph, and, for comparison, rebuilding the graph from the vectors instead (deterministic, but slower
+than the 15 s target on two contended cores); each says whether it gives the saved index byte for
+byte. A third lists the largest arrays of the file.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import io
 import json
 import os
@@ -38,7 +36,6 @@ import faiss
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.base_class import BaseAlgorithm
 
 from benchmarks.speed import _quiet_logger
 from sb3_anq import ANQ
@@ -97,37 +94,15 @@ def filled_model(env_id: str, n_rows: int, seed: int = 0) -> ANQ:
 
 
 def cached_model(env_id: str, n_rows: int, folder: pathlib.Path | None) -> ANQ:
-    """``filled_model``, kept in ``folder`` as a format-1 file once built and loaded from it later (the same model)."""
+    """``filled_model``, kept in ``folder`` as a model file once built and loaded from it later (the same model)."""
     if folder is None:
         return filled_model(env_id, n_rows)
-    path = folder / f"{env_id}-{n_rows}-format1.zip"
+    path = folder / f"{env_id}-{n_rows}.zip"
     if path.exists():
         return ANQ.load(path)
     model = filled_model(env_id, n_rows)
-    save_format1(model, path)
+    model.save(path)
     return model
-
-
-def format1_memory(memory) -> dict[str, np.ndarray]:
-    """The memory as file format 1 held it: its ``state_dict`` whole, simulator states as float64."""
-    state = memory.state_dict()
-    if "sim_states" in state:
-        state["sim_states"] = state["sim_states"].astype(np.float64)
-    return state
-
-
-def save_format1(model: ANQ, path: pathlib.Path) -> None:
-    """``ANQ.save`` of sb3-anq 0.2: SB3's zip, the uncompressed ``.npz`` of memory format 1, checksum, state."""
-    buffer = io.BytesIO()
-    BaseAlgorithm.save(model, buffer)
-    npz = io.BytesIO()
-    np.savez(npz, **format1_memory(model.memory))
-    memory_bytes = npz.getvalue()
-    with zipfile.ZipFile(buffer, mode="a") as archive:
-        archive.writestr(save_util.MEMORY_MEMBER, memory_bytes)
-        archive.writestr(save_util.CHECKSUM_MEMBER, hashlib.sha256(memory_bytes).hexdigest())
-        archive.writestr(save_util.STATE_MEMBER, json.dumps({"format_version": 1, **save_util.rng_state(model.action_space)}))
-    save_util.write_atomically(path, buffer.getvalue())
 
 
 def raw_member(npz: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
@@ -135,8 +110,8 @@ def raw_member(npz: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
     return zlib.decompress(data) if info.filename.endswith(".zlib") else data
 
 
-def format2_members(path: pathlib.Path, size: int, n: int = 8) -> list[str]:
-    """Table rows: the ``n`` largest arrays of the memory in a format-2 file (deflated, and as arrays), and SB3's part."""
+def file_members(path: pathlib.Path, size: int, n: int = 8) -> list[str]:
+    """Table rows: the ``n`` largest arrays of the memory in a model file (deflated, and as arrays), and SB3's part."""
     with zipfile.ZipFile(path) as archive:
         sb3 = sum(info.compress_size for info in archive.infolist() if not info.filename.startswith("anq_"))
         with zipfile.ZipFile(io.BytesIO(archive.read(save_util.MEMORY_MEMBER))) as npz:
@@ -168,15 +143,15 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 500_000])
     parser.add_argument("--threads", type=int, default=2, help="FAISS and torch threads, here and in the loading process")
     parser.add_argument("--models", type=pathlib.Path, default=None,
-                        help="folder to keep the filled models in (format-1 files): a later run loads them instead of "
+                        help="folder to keep the filled models in (model files): a later run loads them instead of "
                              "filling them again, which takes most of a run (minutes at 500k rows)")
     args = parser.parse_args()
     faiss.omp_set_num_threads(args.threads)
     th.set_num_threads(args.threads)
     print(f"{args.env}, FAISS and torch threads {args.threads}")
-    table = ["| rows | format | file MB | save s | load s | peak RSS during load MiB (after imports) | actions on 5,000 obs |",
-             "|---:|---|---:|---:|---:|---:|---|"]
-    members = ["| rows | member of anq_memory.npz (format 2) | MB in the file | MB as arrays |", "|---:|---|---:|---:|"]
+    table = ["| rows | file MB | save s | load s | peak RSS during load MiB (after imports) | actions on 5,000 obs |",
+             "|---:|---:|---:|---:|---:|---|"]
+    members = ["| rows | member of anq_memory.npz | MB in the file | MB as arrays |", "|---:|---|---:|---:|"]
     parts = ["| rows | embed the rows s | decode the stored graph s | the index, byte for byte | rebuild the graph instead s | the index, byte for byte |",
              "|---:|---:|---:|---|---:|---|"]
     with tempfile.TemporaryDirectory() as folder:
@@ -189,18 +164,16 @@ def main() -> None:
             obs = rows["observation"] + rng.normal(scale=0.05, size=rows["observation"].shape).astype(np.float32)
             np.save(observations, obs)
             expected = model.predict(obs, deterministic=True)[0]
-            for label, save in (("1 (0.2)", save_format1), ("2", ANQ.save)):
-                path = folder / f"format{label[0]}-{size}.zip"
-                save_s = timed(save, model, path)
-                loaded, actions = load_in_subprocess(path, args.threads, observations)
-                same = "equal bit for bit" if np.array_equal(actions, expected) else "DIFFER"
-                if loaded["warnings"]:
-                    same += f" (warned: {loaded['warnings']})"
-                if label == "2":
-                    members.extend(format2_members(path, size))
-                table.append(f"| {size} | {label} | {path.stat().st_size / 1e6:.1f} | {save_s:.2f} | {loaded['load_s']:.2f} | "
-                             f"{loaded['peak_mib']:.0f} ({loaded['imports_mib']:.0f}) | {same} |")
-                print(table[-1], flush=True)
+            path = folder / f"model-{size}.zip"
+            save_s = timed(ANQ.save, model, path)
+            loaded, actions = load_in_subprocess(path, args.threads, observations)
+            same = "equal bit for bit" if np.array_equal(actions, expected) else "DIFFER"
+            if loaded["warnings"]:
+                same += f" (warned: {loaded['warnings']})"
+            members.extend(file_members(path, size))
+            table.append(f"| {size} | {path.stat().st_size / 1e6:.1f} | {save_s:.2f} | {loaded['load_s']:.2f} | "
+                         f"{loaded['peak_mib']:.0f} ({loaded['imports_mib']:.0f}) | {same} |")
+            print(table[-1], flush=True)
             memory = model.memory
             index = memory.hnsw_index
             serialized = index.serialize().tobytes()
@@ -219,8 +192,8 @@ def main() -> None:
             parts.append(f"| {size} | {embed_s:.2f} | {decode_s:.2f} | {same[0]} | {build_s:.2f} | {same[1]} |")
             del model, memory, index, serialized, vectors, graph, planes, decoded, rebuilt
     print("\n## Model files\n" + "\n".join(table))
-    print(f"\n## What format 2 computes at load, timed apart ({args.threads} threads)\n" + "\n".join(parts))
-    print("\n## The largest parts of a format-2 file\n" + "\n".join(members))
+    print(f"\n## What a load computes, timed apart ({args.threads} threads)\n" + "\n".join(parts))
+    print("\n## The largest parts of a model file\n" + "\n".join(members))
 
 
 if __name__ == "__main__":
