@@ -4,6 +4,8 @@ wrong observations, NaN or inf from the env, bad hyperparameters. Files and resu
 ``slow`` (run with ``pytest -m slow``).
 """
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -84,6 +86,20 @@ def test_set_parameters_warns_that_the_policy_is_the_memory(saved):
     fresh = ANQ("MlpPolicy", "Pendulum-v1", **TINY)
     with pytest.warns(UserWarning, match="ANQ's policy is its memory.*ANQ.load"):
         fresh.set_parameters(model.get_parameters())
+
+
+def test_load_does_not_warn_of_an_empty_memory(tmp_path):
+    """ANQ.load restores the memory after SB3's set_parameters: a file whose memory is full never warns."""
+    model = ANQ("MlpPolicy", "Pendulum-v1", **TINY)
+    rng = np.random.default_rng(0)
+    n = 300
+    model.memory.append(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.uniform(-1, 1, (n, 1)), rng.normal(size=n),
+                        np.zeros(n, dtype=bool), env_indices=np.zeros(n, dtype=int))
+    model.save(tmp_path / "filled.zip")  # num_timesteps is 0: rows appended, not collected
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        loaded = ANQ.load(tmp_path / "filled.zip")
+    assert len(loaded.memory) == n
 
 
 def test_predict_and_explain_reject_wrong_observations(saved):

@@ -426,8 +426,10 @@ class ANQ(OffPolicyAlgorithm):
         memory_bytes, state = save_util.read_anq_members(raw, path)
         try:
             # SB3 builds a fresh policy (torch draws its initial weights) before loading the saved ones:
-            # fork_rng puts the user's torch RNG state back afterwards.
-            with th.random.fork_rng(devices=[]):
+            # fork_rng puts the user's torch RNG state back afterwards. Its set_parameters runs before the
+            # memory below is restored: set_parameters' warning of an empty memory does not apply.
+            with th.random.fork_rng(devices=[]), warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="set_parameters copied the Sim-Encoder's weights only")
                 model = super().load(io.BytesIO(raw), env=env, device=device, custom_objects=custom_objects,
                                      print_system_info=print_system_info, force_reset=force_reset, **kwargs)
         except Exception as error:  # e.g. an env whose spaces differ; the members were checked before
