@@ -93,8 +93,9 @@ def test_load_does_not_warn_of_an_empty_memory(tmp_path):
     model = ANQ("MlpPolicy", "Pendulum-v1", **TINY)
     rng = np.random.default_rng(0)
     n = 300
-    model.memory.append(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.uniform(-1, 1, (n, 1)), rng.normal(size=n),
-                        np.zeros(n, dtype=bool), env_indices=np.zeros(n, dtype=int))
+    for _ in range(n):  # one env step at a time, as collecting appends
+        model.memory.append(rng.normal(size=(1, 3)), rng.normal(size=(1, 3)), rng.uniform(-1, 1, (1, 1)), rng.normal(size=1),
+                            np.zeros(1, dtype=bool), env_indices=np.zeros(1, dtype=int))
     model.save(tmp_path / "filled.zip")  # num_timesteps is 0: rows appended, not collected
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
