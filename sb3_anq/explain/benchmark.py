@@ -96,12 +96,11 @@ def render_cost(env_id: str, frames: int) -> None:
 
 
 def viewer_cost(env_id: str, n_rows: int, max_steps: int, forget_rows: int, output: str, seed: int = 0) -> None:
-    import copy
     import pathlib
 
     import gymnasium as gym
 
-    from sb3_anq.explain.viewer import write_viewer
+    from sb3_anq.explain.viewer import forgetting_copy, write_viewer
 
     tic = time.perf_counter()
     from stable_baselines3.common.logger import Logger
@@ -124,7 +123,7 @@ def viewer_cost(env_id: str, n_rows: int, max_steps: int, forget_rows: int, outp
     model.train(gradient_steps=model.gradient_steps, batch_size=model.batch_size)
     print(f"{env_id}: memory of {len(model.memory)} rows filled and indexed in {time.perf_counter() - tic:.1f} s")
     tic = time.perf_counter()
-    shadow = copy.deepcopy(model.policy)
+    shadow = forgetting_copy(model.policy)
     copied = time.perf_counter() - tic
     tic = time.perf_counter()
     shadow.forget(shadow.memory.live_keys()[:1])
