@@ -61,9 +61,15 @@ FIGURES: tuple[Figure, ...] = (
     Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the entry (elite, 250,000-row memory)",
            labels=("anq", "anq-m250"),
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2"),
+    Figure("hopper", "results/hopper_awr_300k/Hopper-v4", 300_000,
+           "issue 35 option 1: the advantage-weighted rule (benchmarks/awr_rule.py), a screen", labels=("anq-awr",),
+           readme=False,
+           command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-awr --variant anq-awr=anq --hyperparams "
+                   "\"anq-awr:policy_kwargs:dict(acting_rule='benchmarks.awr_rule.AdvantageWeighted')\" "
+                   "--n-timesteps 300000 --seeds 0"),
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the entry (elite, normalised inputs)",
            command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo --n-timesteps 300000 "
-                   "--seeds 0 1 2 --jobs 1"),
+                   "--seeds 0 1 2 --jobs 2"),
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "PPO, its RL Zoo entry", labels=("ppo",),
            algo="ppo", command="(the same command)"),
     Figure("walker2d", "results/walker2d_1m/Walker2d-v4", 1_000_000, "the entry (elite, normalised inputs)",
