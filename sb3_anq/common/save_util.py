@@ -25,6 +25,7 @@ import math
 import os
 import pathlib
 import struct
+import threading
 import warnings
 import zipfile
 import zlib
@@ -211,7 +212,8 @@ def _read_npy(name: str, data: bytes, limits: Callable[[str], int] | None) -> np
         header = io.BytesIO(head)
         version = np.lib.format.read_magic(header)
         read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, _, dtype = read_header(header)
+        with _NPY_HEADER_LOCK:  # numpy parses the header with ast, which CPython 3.11 cannot run in two threads at once
+            shape, _, dtype = read_header(header)
         if dtype.hasobject or min(shape, default=0) < 0:
             raise ValueError(f"its header declares a shape {shape} of {dtype}")
         array_bytes = math.prod(shape) * dtype.itemsize
@@ -228,7 +230,8 @@ def _read_npy(name: str, data: bytes, limits: Callable[[str], int] | None) -> np
                 raise ValueError(f"it inflates past the {size:,} bytes its header declares, or is cut short")
         if len(image) != size:
             raise ValueError(f"it holds {len(image):,} bytes where its header declares {size:,}")
-        return np.lib.format.read_array(io.BytesIO(image), allow_pickle=False)
+        with _NPY_HEADER_LOCK:
+            return np.lib.format.read_array(io.BytesIO(image), allow_pickle=False)
     except (ValueError, TypeError, zlib.error, EOFError, struct.error) as error:  # numpy's header parsing, zlib
         raise ValueError(f"its array {name}: {error}") from None
 
@@ -735,6 +738,11 @@ def _rows(array: np.ndarray, positions: np.ndarray) -> np.ndarray:
     if len(positions) and positions[-1] - positions[0] + 1 == len(positions):
         return array[positions[0] : positions[-1] + 1]
     return array[positions]
+
+
+#: ``ast.parse`` (numpy's .npy header parsing) is not thread-safe in CPython 3.11 ("AST constructor
+#: recursion depth mismatch"): the memory's arrays are decoded beside the graph's thread.
+_NPY_HEADER_LOCK = threading.Lock()
 
 
 def _in_thread(function: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
