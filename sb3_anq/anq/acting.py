@@ -319,14 +319,21 @@ class EliteRule(ActingRule):
         return self.following
 
     def refresh(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
-        assert self.memory is not None
-        positions, returns = self.memory.best_episodes(keys, self.elite_episodes)
+        positions, returns = self.rank_episodes(keys)
         if not len(positions):
             return {}
         self.elite = EliteEpisodes(keys[positions], observations[positions], self.memory.action_of(keys[positions]),
                                    returns, rows["episode_id"][positions], observations.mean(axis=0), observations.std(axis=0))
         return {"elite_rows": len(self.elite), "elite_return_min": float(returns.min()),
                 "elite_return_max": float(returns.max())}
+
+    def rank_episodes(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        The elite's ranking: the ``elite_episodes`` finished episodes of highest return among the live
+        rows ``keys``, as ``(positions in keys of their rows, each row's episode return)``.
+        """
+        assert self.memory is not None
+        return self.memory.best_episodes(keys, self.elite_episodes)
 
     def forget(self, keys: np.ndarray) -> None:
         if self.elite is not None:

@@ -250,6 +250,14 @@ class KeyValueMemory:
         """For each env, how many steps of its current episode are stored (0: the episode starts now)."""
         return self._env_episode_steps.copy()
 
+    def current_episodes(self) -> np.ndarray:
+        """For each env, the id of its current episode (the ``episode_id`` its next rows get)."""
+        return self._env_episode_ids.copy()
+
+    def episode_return(self, episode_id: int) -> float:
+        """The sum of the stored rewards of the live rows of episode ``episode_id``."""
+        return float(self.rewards[self.alive & (self.episode_ids == int(episode_id))].sum(dtype=np.float64))
+
     # ------------------------------------------------------------------ the six operations, and forget
     def append(
         self,
