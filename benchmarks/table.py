@@ -107,8 +107,8 @@ FIGURES: tuple[Figure, ...] = (
            command="python -m benchmarks.compare --envs Walker2d-v4 Ant-v4 --algos anq --n-timesteps 1000000 "
                    "--seeds 0 1 2"),
     Figure("halfcheetah", "results/halfcheetah_1m/HalfCheetah-v4", 1_000_000, "the entry (normalised inputs)",
-           command="python -m benchmarks.compare --envs HalfCheetah-v4 --algos anq --n-timesteps 1000000 --seeds 0 "
-                   "--eval-freq 50000 --fraction 0.3 --jobs 1"),
+           command="python -m benchmarks.compare --envs HalfCheetah-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2 "
+                   "--eval-freq 50000 --fraction 0.3 --jobs 3"),
     Figure("ant", "results/ant_300k/Ant-v4", 300_000, "the entry (elite, normalised inputs)",
            labels=("anq", "anq-elite-lwr16"),
            command="python -m benchmarks.compare --envs Ant-v4 --algos anq --n-timesteps 300000 --seeds 0 1 2"),
