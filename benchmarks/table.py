@@ -332,7 +332,7 @@ def options_table(root: Path | None = None) -> str:
                      " / ".join(f"{v:.0f}" for v in e_finals), f"{difference.mean():+.0f}{se}",
                      paired.decide(o_finals, e_finals))
         machine = _counted([s.cpu for s in option]) if option else "-"
-        commit = ", ".join(sorted({s.commit for s in option + entry})) or "-"
+        commit = ", ".join(sorted({s.commit for s in option + [e for _, e in pairs]})) or "-"
         lines.append(f"| {paired.option.what} | {paired.rule} | {' | '.join(cells)} | {machine} | {commit} |")
     return "\n".join(lines)
 
