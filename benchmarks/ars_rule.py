@@ -107,8 +107,8 @@ class ARSCorrected(EliteRule):
             if int(env) in self.running:
                 direction, side, episode = self.running.pop(int(env))
                 self.results[direction, side] = memory.episode_return(episode)
-        if self.correction is not None and not np.isnan(self.results).any():
-            self._update()
+                if not np.isnan(self.results).any():  # the batch is complete
+                    self._update()
         following = super()._following(n_envs)
         episodes = memory.current_episodes()
         for env in starts:

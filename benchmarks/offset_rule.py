@@ -28,14 +28,5 @@ class OffsetElite(EliteRule):
         self.offset = float(offset)
 
     def rank_episodes(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        memory = self.memory
-        assert memory is not None
-        slots = np.asarray(keys, dtype=np.int64) % memory.capacity
-        episodes, order = np.unique(memory.episode_ids[slots], return_inverse=True)
-        returns = np.bincount(order, weights=memory.rewards[slots].astype(np.float64), minlength=len(episodes))
-        returns = returns + self.offset * np.bincount(order, minlength=len(episodes))
-        finished = np.zeros(len(episodes), dtype=bool)
-        np.logical_or.at(finished, order, memory.terminated[slots] | memory.truncated[slots])
-        ranked = np.flatnonzero(finished)[np.argsort(-returns[finished], kind="stable")][: self.elite_episodes]
-        positions = np.flatnonzero(np.isin(order, ranked))
-        return positions, returns[order[positions]]
+        assert self.memory is not None
+        return self.memory.best_episodes(keys, self.elite_episodes, step_offset=self.offset)
