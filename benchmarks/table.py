@@ -60,7 +60,7 @@ class Figure:
 ENTRY_XEON = Figure("hopper", "results/hopper_entry_300k_xeon/Hopper-v4", 300_000,
                     "the entry on Intel Xeon, the baseline of issue 35's options", readme=False,
                     command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
-                            "--seeds 1 --jobs 1 --out results/hopper_entry_300k_xeon")
+                            "--seeds 0 1 --jobs 1 --out results/hopper_entry_300k_xeon")
 AWR_300K = Figure("hopper", "results/hopper_awr_300k/Hopper-v4", 300_000,
                   "issue 35 option 1: the advantage-weighted rule (benchmarks/awr_rule.py), a screen", labels=("anq-awr",),
                   readme=False,
@@ -69,7 +69,7 @@ AWR_300K = Figure("hopper", "results/hopper_awr_300k/Hopper-v4", 300_000,
                           "--n-timesteps 300000 --seeds 0")
 
 ARS_300K = Figure("hopper", "results/hopper_ars_300k/Hopper-v4", 300_000,
-                  "issue 35 option 3: the ARS-corrected elite regression (benchmarks/ars_rule.py), a screen",
+                  "issue 35 option 3: the ARS-corrected elite regression (benchmarks/ars_rule.py)",
                   labels=("anq-ars",), readme=False,
                   command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-ars --variant anq-ars=anq --hyperparams "
                           "\"anq-ars:policy_kwargs:dict(acting_rule='benchmarks.ars_rule.ARSCorrected', "
@@ -172,6 +172,8 @@ PAIRED: tuple[Paired, ...] = (
              screen(4, lambda o, e: (o - e).mean() > 0)) for figure in OFFSETS_300K),
     Paired(ARS_300K, ENTRY_XEON, "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
            screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
+    Paired(ARS_300K, ENTRY_XEON, "judged: seeds 0-9, paired mean difference >= +100 and >= 1.5 SE; "
+           "futile below -100 after seeds 0-3", judged),
 )
 
 
