@@ -74,7 +74,7 @@ ARS_300K = Figure("hopper", "results/hopper_ars_300k/Hopper-v4", 300_000,
                   command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-ars --variant anq-ars=anq --hyperparams "
                           "\"anq-ars:policy_kwargs:dict(acting_rule='benchmarks.ars_rule.ARSCorrected', "
                           "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))\" "
-                          "--n-timesteps 300000 --seeds 1 --jobs 1 --out results/hopper_ars_300k")
+                          "--n-timesteps 300000 --seeds 0 1 --jobs 1 --out results/hopper_ars_300k")
 OFFSETS_300K = tuple(
     Figure("hopper", "results/hopper_offset_300k/Hopper-v4", 300_000,
            f"issue 35 option 2: the elite ranked by return {offset} a step (benchmarks/offset_rule.py), a screen",
