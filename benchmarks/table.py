@@ -158,21 +158,24 @@ def judged(option: np.ndarray, entry: np.ndarray) -> str:
 class Paired:
     """An option's runs against the entry's, paired by seed: the differences decide by ``rule``."""
 
+    name: str  # the option, as issue 35 numbers it
     option: Figure
     entry: Figure
     rule: str  # in words
     decide: Callable[[np.ndarray, np.ndarray], str]
 
 
+OPTION_3 = "3: the ARS-corrected elite regression (benchmarks/ars_rule.py)"
 PAIRED: tuple[Paired, ...] = (
-    Paired(AWR_300K, ENTRY_XEON,
+    Paired("1: the advantage-weighted rule (benchmarks/awr_rule.py)", AWR_300K, ENTRY_XEON,
            "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
            screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
-    *(Paired(figure, ENTRY_XEON, "screen: seeds 0-3, paired mean difference > 0",
-             screen(4, lambda o, e: (o - e).mean() > 0)) for figure in OFFSETS_300K),
-    Paired(ARS_300K, ENTRY_XEON, "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
+    *(Paired(f"2: the elite ranked by return {offset} a step (benchmarks/offset_rule.py)", figure, ENTRY_XEON,
+             "screen: seeds 0-3, paired mean difference > 0", screen(4, lambda o, e: (o - e).mean() > 0))
+      for offset, figure in zip(("-0.25", "-0.75"), OFFSETS_300K)),
+    Paired(OPTION_3, ARS_300K, ENTRY_XEON, "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
            screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
-    Paired(ARS_300K, ENTRY_XEON, "judged: seeds 0-9, paired mean difference >= +100 and >= 1.5 SE; "
+    Paired(OPTION_3, ARS_300K, ENTRY_XEON, "judged: seeds 0-9, paired mean difference >= +100 and >= 1.5 SE; "
            "futile below -100 after seeds 0-3", judged),
 )
 
@@ -316,7 +319,7 @@ def task_table(table: str, root: Path | None = None) -> str:
 
 def options_table(root: Path | None = None) -> str:
     """One row per paired option: the seeds both have on one CPU model, their difference and the rule's verdict."""
-    lines = ["| option | rule | seeds | option, per seed | entry, per seed | paired difference ± SE | verdict "
+    lines = ["| issue 35 option | rule | seeds | option, per seed | entry, per seed | paired difference ± SE | verdict "
              "| machine | commit |", "|---|---|---:|---|---|---:|---|---|---|"]
     for paired in PAIRED:
         option, entry = load_seeds(paired.option, root) or [], load_seeds(paired.entry, root) or []
@@ -335,7 +338,7 @@ def options_table(root: Path | None = None) -> str:
                      paired.decide(o_finals, e_finals))
         machine = _counted([s.cpu for s in option]) if option else "-"
         commit = ", ".join(sorted({s.commit for s in option + [e for _, e in pairs]})) or "-"
-        lines.append(f"| {paired.option.what} | {paired.rule} | {' | '.join(cells)} | {machine} | {commit} |")
+        lines.append(f"| {paired.name} | {paired.rule} | {' | '.join(cells)} | {machine} | {commit} |")
     return "\n".join(lines)
 
 
