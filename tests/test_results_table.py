@@ -138,7 +138,7 @@ def test_options_pair_with_the_entry_by_seed_and_take_their_rules_verdict(tmp_pa
     _fake_folder(tmp_path, {0: [100, 900], 1: [100, 1000]}, label="anq-x")
     entry, option = replace(FAKE, labels=("anq",)), replace(FAKE, labels=("anq-x",), what="option x")
     rule = table.screen(2, lambda o, e: (o - e).mean() > 0)
-    monkeypatch.setattr(table, "PAIRED", (table.Paired("an option", option, entry, "seeds 0-1, paired mean > 0", rule),))
+    monkeypatch.setattr(table, "PAIRED", (table.Paired("option x", option, entry, "seeds 0-1, paired mean > 0", rule),))
     row = table.options_table(tmp_path).splitlines()[2]
     # differences -100 and +600: mean +250, SE = std (ddof 1) 495 / sqrt(2)
     assert row.startswith("| option x | seeds 0-1, paired mean > 0 | 0, 1 | 900 / 1000 | 1000 / 400 | +250 ± 350 | screen passed |")
