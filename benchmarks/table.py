@@ -60,7 +60,7 @@ class Figure:
 ENTRY_XEON = Figure("hopper", "results/hopper_entry_300k_xeon/Hopper-v4", 300_000,
                     "the entry on Intel Xeon, the baseline of issue 35's options", readme=False,
                     command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
-                            "--seeds 0 1 2 3 --jobs 1 --out results/hopper_entry_300k_xeon")
+                            "--seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out results/hopper_entry_300k_xeon")
 AWR_300K = Figure("hopper", "results/hopper_awr_300k/Hopper-v4", 300_000,
                   "issue 35 option 1: the advantage-weighted rule (benchmarks/awr_rule.py), a screen", labels=("anq-awr",),
                   readme=False,
@@ -74,7 +74,7 @@ ARS_300K = Figure("hopper", "results/hopper_ars_300k/Hopper-v4", 300_000,
                   command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-ars --variant anq-ars=anq --hyperparams "
                           "\"anq-ars:policy_kwargs:dict(acting_rule='benchmarks.ars_rule.ARSCorrected', "
                           "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))\" "
-                          "--n-timesteps 300000 --seeds 0 1 2 3 --jobs 1 --out results/hopper_ars_300k")
+                          "--n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out results/hopper_ars_300k")
 OFFSETS_300K = tuple(
     Figure("hopper", "results/hopper_offset_300k/Hopper-v4", 300_000,
            f"issue 35 option 2: the elite ranked by return {offset} a step (benchmarks/offset_rule.py), a screen",
