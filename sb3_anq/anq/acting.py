@@ -3,7 +3,9 @@ ANQ's acting rules: how the policy forms an action from the memory's rows, and t
 
 The policy holds one :class:`ActingRule`. :class:`BestQ` is the paper's (eq. 8-9: the stored action
 of the neighbour with the highest q); :class:`EliteRule` (not in the paper) acts from the best stored
-episodes, and takes the paper's rule in the exploring episodes that do not follow them. Each
+episodes, and takes the paper's rule in the exploring episodes that do not follow them;
+:class:`EliteARS` adds to the elite's regression a linear correction of the state that Augmented Random
+Search improves from the exploring episodes' returns. Each
 decision carries its evidence (:class:`Decision`), so an explanation is built from the very call
 that acts. A new rule subclasses :class:`ActingRule` and is passed as
 ``policy_kwargs=dict(acting_rule=MyRule, acting_rule_kwargs=...)``.
@@ -29,7 +31,8 @@ class Decision(NamedTuple):
     """
     What a rule decided for ``n`` observations from ``k`` rows each, and how the action was formed:
     ``weights is None``: each action is the stored action of the row ``chosen``; otherwise it is
-    ``clip(weighted_sum, -1, 1)`` with ``weighted_sum = sum_j weights[:, j] * stored_action(keys[:, j])``.
+    ``clip(weighted_sum, -1, 1)`` with ``weighted_sum = sum_j weights[:, j] * stored_action(keys[:, j])``,
+    or ``clip(weighted_sum + correction, -1, 1)`` where the rule adds a correction.
     """
 
     actions: np.ndarray  #: (n, action_dim), scaled to [-1, 1]
@@ -40,6 +43,8 @@ class Decision(NamedTuple):
     rule: str  #: "q" (eq. 9), "elite" (the nearest elite row) or "elite regression"
     weights: np.ndarray | None = None  #: (n, k) each row's weight in the action
     weighted_sum: np.ndarray | None = None  #: (n, action_dim) the sum before the clip (scaled units)
+    #: (n, action_dim) a term added to ``weighted_sum`` before the clip (:class:`EliteARS`: ``M z``)
+    correction: np.ndarray | None = None
 
 
 class ActingRule:
@@ -346,8 +351,139 @@ class EliteRule(ActingRule):
         self.elite, self.following = state["elite"], np.asarray(state["following"], dtype=bool).copy()
 
 
+SIGNS = (1.0, -1.0)  # the two sides of an antithetic pair: M + nu delta and M - nu delta
+
+
+class EliteARS(EliteRule):
+    """
+    The elite regression plus a linear correction of the state (not in the paper), improved by
+    Augmented Random Search (ARS V2-t, Mania et al. 2018). The deterministic action is ``clip(sum_j
+    w_j a_j + M z)``: :class:`EliteRule`'s weighted sum over the stored rows plus a matrix ``M``
+    (action_dim x obs_dim, zero at first) times ``z``, the state standardised by the elite's statistics.
+    Each exploring episode that follows the elite runs one side of an antithetic pair, ``M + nu delta_i``
+    or ``M - nu delta_i`` (``delta_i`` standard normal, ``n_directions`` of them a batch), under the
+    algorithm's action noise. When the batch's ``2 n_directions`` episodes have ended, their returns
+    update ``M += alpha / (b sigma_R) sum_i (r_i+ - r_i-) delta_i`` over the ``b = top_directions``
+    directions of best ``max(r_i+, r_i-)``, ``sigma_R`` the std of those returns. The defaults are ARS's
+    Hopper settings. Every decision carries ``M z`` (``Decision.correction``), and ``correction`` is ``M``.
+
+    :param elite_neighbors: the elite rows of the regression (at least 2)
+    :param n_directions: perturbations a batch (ARS's N)
+    :param top_directions: the best of them used in the update (b)
+    :param step_size: alpha
+    :param exploration: nu, the perturbations' scale
+    """
+
+    def __init__(self, action_space: spaces.Box, embed: Embed, n_neighbors: int = 10, elite_neighbors: int = 16,
+                 n_directions: int = 8, top_directions: int = 4, step_size: float = 0.01, exploration: float = 0.025,
+                 **elite_kwargs: Any):
+        super().__init__(action_space, embed, n_neighbors, elite_neighbors=elite_neighbors, **elite_kwargs)
+        if self.elite_neighbors < 2:
+            raise ValueError(f"elite_ars corrects the elite's regression: elite_neighbors must be at least 2, got {elite_neighbors}.")
+        if not 1 <= int(top_directions) <= int(n_directions):
+            raise ValueError(f"top_directions must lie in [1, n_directions], got {top_directions} and {n_directions}.")
+        for name, value in (("step_size", step_size), ("exploration", exploration)):
+            if not float(value) > 0:
+                raise ValueError(f"{name} must be positive, got {value}.")
+        self.n_directions, self.top_directions = int(n_directions), int(top_directions)
+        self.step_size, self.exploration = float(step_size), float(exploration)
+        self.correction: np.ndarray | None = None  # M, (action_dim, obs_dim)
+        self.updates = 0  # ARS steps taken
+        self.directions: np.ndarray | None = None  # the batch's delta_i, (N, action_dim, obs_dim)
+        self.results = np.full((self.n_directions, 2), np.nan)  # r_i+ and r_i-
+        self.pending: list[tuple[int, int]] = []  # (direction, side) not yet run
+        self.running: dict[int, tuple[int, int, int]] = {}  # env -> (direction, side, episode id)
+
+    def _new_batch(self) -> None:
+        assert self.correction is not None and self.rng is not None
+        self.directions = self.rng.standard_normal((self.n_directions, *self.correction.shape))
+        self.results[:] = np.nan
+        self.pending = [(i, side) for i in range(self.n_directions) for side in (0, 1)]
+        self.running = {}
+
+    def refresh(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
+        logged = super().refresh(keys, rows, observations)
+        if self.elite is not None and self.correction is None:
+            self.correction = np.zeros((self.action_space.shape[0], self.elite.observations.shape[1]))
+        if self.correction is not None and self.directions is None:  # the first batch, or the first after a load
+            self._new_batch()
+        if self.correction is not None:
+            logged.update(ars_updates=self.updates, ars_correction_norm=float(np.linalg.norm(self.correction)))
+        return logged
+
+    def _correct(self, decision: Decision, observations: np.ndarray, gains: np.ndarray) -> Decision:
+        """``decision`` with ``gains z`` added before the clip (gains: (a, d), or one per observation)."""
+        assert self.elite is not None and decision.weighted_sum is not None
+        z = self.elite.standardize(observations)
+        correction = z @ gains.T if gains.ndim == 2 else np.einsum("nad,nd->na", gains, z)
+        actions = np.clip(decision.weighted_sum + correction, -1.0, 1.0).astype(np.float32)
+        return decision._replace(actions=actions, correction=correction)
+
+    def act(self, observations: np.ndarray) -> Decision:
+        decision = super().act(observations)
+        if self.elite is None or self.correction is None:
+            return decision
+        return self._correct(decision, observations, self.correction)
+
+    def explore(self, observations: np.ndarray) -> np.ndarray:
+        if self.elite is None or self.correction is None:
+            return super().explore(observations)
+        following = self._following(len(observations))
+        actions = np.empty((len(observations), self.action_space.shape[0]), dtype=np.float32)
+        if not following.all():
+            actions[~following] = self.paper.act(observations[~following]).actions
+        envs = np.flatnonzero(following)
+        if len(envs):
+            gains = np.repeat(self.correction[None], len(envs), axis=0)
+            for row, env in enumerate(envs):
+                if env in self.running:
+                    direction, side, _ = self.running[env]
+                    gains[row] += SIGNS[side] * self.exploration * self.directions[direction]  # type: ignore[index]
+            actions[envs] = self._correct(EliteRule.act(self, observations[envs]), observations[envs], gains).actions
+        return actions
+
+    def _following(self, n_envs: int) -> np.ndarray:
+        """:class:`EliteRule`'s draw, and each elite-following episode's side of a pair (returns recorded as episodes end)."""
+        memory = self.memory
+        assert memory is not None
+        starts = np.flatnonzero(memory.steps_into_episode() == 0)
+        for env in starts:  # the env's previous episode has ended: record its side's return
+            if int(env) in self.running:
+                direction, side, episode = self.running.pop(int(env))
+                self.results[direction, side] = memory.episode_return(episode)
+                if not np.isnan(self.results).any():  # the batch is complete
+                    self._update()
+        following = super()._following(n_envs)
+        episodes = memory.current_episodes()
+        for env in starts:
+            if following[env] and self.pending and self.correction is not None:
+                direction, side = self.pending.pop(0)
+                self.running[int(env)] = (direction, side, int(episodes[env]))
+        return following
+
+    def _update(self) -> None:
+        """ARS V2-t's step from the batch's returns, then a new batch."""
+        assert self.correction is not None and self.directions is not None
+        best = np.argsort(-self.results.max(axis=1), kind="stable")[: self.top_directions]
+        sigma = float(self.results[best].std())
+        if sigma > 0:
+            differences = self.results[best, 0] - self.results[best, 1]
+            self.correction += self.step_size / (self.top_directions * sigma) * np.einsum(
+                "n,nad->ad", differences, self.directions[best])
+        self.updates += 1
+        self._new_batch()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "correction": self.correction, "updates": self.updates}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.correction, self.updates = state["correction"], int(state["updates"])
+        self.directions = None  # a batch interrupted by the save is dropped: the next refresh draws a new one
+
+
 #: The rules by the names ``policy_kwargs=dict(acting_rule=...)`` takes (a class works as well).
-ACTING_RULES: dict[str, type[ActingRule]] = {"best_q": BestQ, "elite": EliteRule}
+ACTING_RULES: dict[str, type[ActingRule]] = {"best_q": BestQ, "elite": EliteRule, "elite_ars": EliteARS}
 
 
 def rule_class(acting_rule: str | type[ActingRule]) -> type[ActingRule]:

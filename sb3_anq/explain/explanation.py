@@ -68,7 +68,9 @@ class Explanation:
     rules "q" (the neighbour with the highest q, eq. 9) and "elite" (the nearest row of the best
     episodes) the action is the stored action of ``chosen``; under "elite regression" it is
     ``clip(weighted_sum, -1, 1)`` in scaled units, ``weighted_sum = sum of e.weight * e.scaled_action``,
-    unscaled to the env's bounds (``chosen``: the row of largest weight). When ``random`` is true there
+    unscaled to the env's bounds (``chosen``: the row of largest weight); under the rule ``elite_ars`` the
+    sum clipped is ``weighted_sum + correction``, ``correction = M z`` (``M``: the rule's ``correction``
+    matrix, ``z``: the state standardised by the elite's statistics). When ``random`` is true there
     was nothing to retrieve (see ``reason``): the action was uniform random, ``chosen`` is None and
     ``evidence`` empty.
     """
@@ -87,6 +89,7 @@ class Explanation:
     n_neighbors: int = 0  #: how many rows the rule retrieved (the evidence: fewer where some were missing)
     scaled_action: np.ndarray | None = None  #: the action in scaled units ([-1, 1]), as the rule formed it
     weighted_sum: np.ndarray | None = None  #: "elite regression": the weighted sum before the clip (scaled units)
+    correction: np.ndarray | None = None  #: ``elite_ars``: ``M z``, added to the weighted sum before the clip (scaled units)
 
     @property
     def chosen(self) -> Evidence | None:
@@ -105,6 +108,8 @@ class Explanation:
         """How the action was formed from the evidence, as a formula."""
         if self.random:
             return "uniform random (no evidence)"
+        if self.correction is not None:
+            return "action = unscale(clip(sum_j weight_j * scaled_action_j + M z, -1, 1))"
         if self.weighted_sum is not None:
             return "action = unscale(clip(sum_j weight_j * scaled_action_j, -1, 1))"
         which = "the highest q among the neighbours" if self.rule == "q" else "the nearest row of the best episodes"
@@ -162,9 +167,17 @@ class Explanation:
                 "of the action on the state, evaluated here, i.e. the sum of weight * action over the rows below "
                 "(the weights sum to 1; the result clipped to the action bounds). "
                 f"The largest weight, {best.weight:.3f}, is on {where}.",
-                f"Sum of weight * stored action (scaled to [-1, 1]): {_vector(self.weighted_sum)}; clipped to [-1, 1]: "
-                f"{_vector(self.scaled_action)}; in the env's bounds: {_vector(self.action)}.",
             ]
+            if self.correction is None:
+                lines.append(f"Sum of weight * stored action (scaled to [-1, 1]): {_vector(self.weighted_sum)}; clipped to "
+                             f"[-1, 1]: {_vector(self.scaled_action)}; in the env's bounds: {_vector(self.action)}.")
+            else:
+                lines.append(
+                    f"Sum of weight * stored action (scaled to [-1, 1]): {_vector(self.weighted_sum)}; plus my linear "
+                    f"correction of the state, M z = {_vector(self.correction)} (z: this state standardised by my best "
+                    "episodes' mean and std; M: the matrix random search has learnt from my exploring episodes' returns); "
+                    f"together {_vector(self.weighted_sum + self.correction)}; clipped to [-1, 1]: "
+                    f"{_vector(self.scaled_action)}; in the env's bounds: {_vector(self.action)}.")
         else:
             lines = [
                 f"Why {_vector(self.action)}?",
@@ -216,6 +229,7 @@ class Explanation:
             "weights": self.weights.tolist(),
             "scaled_action": None if self.scaled_action is None else self.scaled_action.tolist(),
             "weighted_sum": None if self.weighted_sum is None else self.weighted_sum.tolist(),
+            "correction": None if self.correction is None else self.correction.tolist(),
             "action": self.action.tolist(),
             "random": self.random,
             "reason": self.reason,
@@ -237,6 +251,11 @@ def choice_rule(policy: ANQPolicy) -> str:
     if elite is None:
         return ("in each state it retrieves the most similar past states and repeats the action taken in the one "
                 "worth the most (the highest q)")
+    if getattr(rule, "correction", None) is not None:
+        return (f"in each state it combines the actions taken in the {rule.elite_neighbors} most similar states of its "  # type: ignore[attr-defined]
+                f"{elite.n_episodes} best stored episodes (a locally weighted regression on the state: the weighted sum "
+                "of their stored actions) and adds a linear correction of the state, M z, that random search learnt "
+                f"from its exploring episodes' returns ({rule.updates} updates), clipped to the action bounds")  # type: ignore[attr-defined]
     if rule.elite_neighbors > 1:  # type: ignore[attr-defined]
         return (f"in each state it combines the actions taken in the {rule.elite_neighbors} most similar states of its "  # type: ignore[attr-defined]
                 f"{elite.n_episodes} best stored episodes (a locally weighted regression on the state: the action is "
@@ -290,7 +309,8 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
                 obs[i], actions[i], tuple(evidence), chosen_rank, rule=decision.rule,
                 elite_returns=tuple(returns_of[e.key] for e in evidence) if returns_of else (),
                 n_neighbors=keys.shape[1], scaled_action=decision.actions[i],
-                weighted_sum=None if decision.weighted_sum is None else decision.weighted_sum[i]))
+                weighted_sum=None if decision.weighted_sum is None else decision.weighted_sum[i],
+                correction=None if decision.correction is None else decision.correction[i]))
         offset += n_found[i]
     return explanations if vectorized else explanations[0]
 

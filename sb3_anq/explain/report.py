@@ -560,17 +560,23 @@ def _combination_table(explanation: Explanation, action_space: Any) -> str:
     n = len(explanation.evidence)
     if terms.combines and action_space is not None and explanation.weighted_sum is not None:
         low, high = action_space.low, action_space.high
+        before_clip = explanation.weighted_sum if explanation.correction is None else explanation.weighted_sum + explanation.correction
         total = unscale(action_space, explanation.weighted_sum)
-        clipped = bool((np.abs(explanation.weighted_sum) > 1).any())
+        clipped = bool((np.abs(before_clip) > 1).any())
+        correction = "" if explanation.correction is None else (
+            f", plus the linear correction of the state M z = <b class=\"correction\">{_fmt(explanation.correction * (high - low) / 2, 4)}</b> "
+            "(z: the state standardised by the best episodes' statistics; M: learnt by random search from the exploring "
+            f"episodes' returns) = {_fmt(unscale(action_space, before_clip), 4)}")
         summary = (
             f'<p class="combination">The action is a weighted combination of the stored actions of these {n} rows '
             "(a locally weighted linear regression of the action on the state, evaluated at this state; the weights "
             f"sum to {weights.sum():.4f}): &Sigma; weight &times; stored action = "
-            f'<b class="weighted-sum">{_fmt(total, 4)}</b>, clipped to the action bounds {_bounds(low, high)}'
+            f'<b class="weighted-sum">{_fmt(total, 4)}</b>{correction}, clipped to the action bounds {_bounds(low, high)}'
             f'{"" if clipped else " (nothing to clip)"}: the action taken, <b class="action">{_fmt(explanation.action, 4)}</b>. '
             f"The row of largest weight (*, red) is #{explanation.chosen_rank + 1}; its own stored action is not the action.</p>")  # type: ignore[operator]
-        sum_row = (f'<tr class="sum"><td colspan="6">&Sigma; weight &times; action, then clipped to the bounds</td>'
-                   f'<td>{_fmt(total, 4)} &rarr; {_fmt(explanation.action, 4)}</td></tr>')
+        plus = "" if explanation.correction is None else " + M z"
+        sum_row = (f'<tr class="sum"><td colspan="6">&Sigma; weight &times; action{plus}, then clipped to the bounds</td>'
+                   f'<td>{_fmt(unscale(action_space, before_clip), 4)} &rarr; {_fmt(explanation.action, 4)}</td></tr>')
         body.append(sum_row)
     else:
         best = explanation.chosen

@@ -363,6 +363,9 @@ def _step_data(step: int, episode: Episode, frame: int, forgotten: dict[int, dic
         "weights": _rounded(explanation.weights) if not explanation.random else [],
         # the sum before the clip, in the env's units (the rule sums scaled actions; the weights sum to 1)
         "weightedSum": _rounded(unscale(action_space, explanation.weighted_sum)) if combined else None,
+        # elite_ars's M z in the env's units (a difference of actions: scaled by half the bounds' width)
+        "correction": None if explanation.correction is None or explanation.random else
+        _rounded(explanation.correction * (action_space.high - action_space.low) / 2),
         "forget": {str(key): {**answer, "action": _rounded(answer["action"]),
                               "q": None if answer["q"] is None else _rounded(answer["q"]),
                               "weight": None if answer["weight"] is None else _rounded(answer["weight"]),

@@ -1,0 +1,97 @@
+"""The elite regression with an ARS correction (``acting_rule="elite_ars"``): ``clip(sum_j w_j a_j + M z)``."""
+
+import numpy as np
+import pytest
+from conftest import TINY
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_anq import ANQ
+from sb3_anq.anq.acting import EliteARS, EliteRule
+from sb3_anq.explain import fidelity
+
+ARS = dict(elite_episodes=2, elite_neighbors=4, n_directions=2, top_directions=1, step_size=0.05)
+
+
+def ars_model(n_envs=1, **kwargs):
+    settings = {**TINY, "policy_kwargs": {**TINY["policy_kwargs"], "acting_rule": "elite_ars", "acting_rule_kwargs": {**ARS, **kwargs}}}
+    return ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), seed=0, **settings)
+
+
+@pytest.fixture(scope="module")
+def model():
+    model = ars_model()
+    model.learn(2400)  # 12 episodes of 200 steps; a batch is 4 of them
+    return model
+
+
+def test_the_correction_is_updated_from_antithetic_returns_and_acts_on_top_of_the_regression(model):
+    rule = model.acting_rule
+    assert isinstance(rule, EliteARS) and rule.updates >= 1 and np.abs(rule.correction).sum() > 0
+    obs = np.random.default_rng(1).normal(size=(20, 3)).astype(np.float32)
+    decision = rule.act(obs)
+    plain = EliteRule.act(rule, obs)
+    expected = rule.elite.standardize(obs) @ rule.correction.T
+    assert np.array_equal(decision.weighted_sum, plain.weighted_sum) and np.allclose(decision.correction, expected)
+    assert np.array_equal(decision.actions, np.clip(plain.weighted_sum + expected, -1, 1).astype(np.float32))
+
+
+def test_an_update_follows_ars_v2t_from_the_batchs_returns():
+    rule = EliteARS(None, None, elite_neighbors=2, n_directions=3, top_directions=2, step_size=0.1)
+    rule.rng, rule.correction = np.random.default_rng(0), np.zeros((1, 2))
+    rule._new_batch()
+    directions = rule.directions.copy()
+    rule.results[:] = [[5.0, 1.0], [0.0, 0.0], [2.0, 9.0]]  # the best two by max(r+, r-): directions 2 and 0
+    rule._update()
+    sigma = np.std([2.0, 9.0, 5.0, 1.0])
+    expected = 0.1 / (2 * sigma) * ((2.0 - 9.0) * directions[2] + (5.0 - 1.0) * directions[0])
+    assert np.allclose(rule.correction, expected) and rule.updates == 1 and len(rule.pending) == 6
+
+
+def test_the_explanation_gives_the_action_with_its_correction(model):
+    obs = np.random.default_rng(2).normal(size=(10, 3)).astype(np.float32)
+    actions, _ = model.predict(obs, deterministic=True)
+    for explanation, action in zip(model.explain(obs), actions):
+        assert np.array_equal(explanation.action, action) and explanation.correction is not None
+        weights = np.array([e.weight for e in explanation.evidence])
+        weighted_sum = weights @ np.stack([e.scaled_action for e in explanation.evidence])
+        assert np.allclose(weighted_sum, explanation.weighted_sum, atol=1e-5)
+        assert np.array_equal(np.clip(explanation.weighted_sum + explanation.correction, -1, 1).astype(np.float32),
+                              explanation.scaled_action)
+    assert "M z = [" in str(explanation) and explanation.to_dict()["combination"].endswith("+ M z, -1, 1))")
+    assert float(fidelity(model, "Pendulum-v1", n_steps=50, seed=0)) == 1.0
+
+
+def test_the_report_and_the_viewer_show_the_correction(model, tmp_path):
+    from sb3_anq.explain.report import write_report
+    from sb3_anq.explain.viewer import write_viewer
+
+    write_report(model, "Pendulum-v1", tmp_path / "report.html", n_samples=2, top=2, max_steps=20)
+    page = (tmp_path / "report.html").read_text()
+    assert "adds a linear correction of the state, M z" in page and 'class="correction"' in page
+    write_viewer(model, "Pendulum-v1", tmp_path / "viewer.html", max_steps=20)
+    assert '"correction":[' in (tmp_path / "viewer.html").read_text()
+
+
+def test_saving_keeps_the_correction_and_learning_goes_on_after_a_load(model, tmp_path):
+    model.save(tmp_path / "ars.zip")
+    loaded = ANQ.load(tmp_path / "ars.zip", env=make_vec_env("Pendulum-v1", n_envs=1, seed=1))
+    obs = np.random.default_rng(3).normal(size=(5, 3)).astype(np.float32)
+    assert np.array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    updates = loaded.acting_rule.updates
+    loaded.learn(1600, reset_num_timesteps=False)
+    assert loaded.acting_rule.updates > updates
+
+
+def test_two_envs_run_sides_of_the_pairs():
+    model = ars_model(n_envs=2)
+    model.learn(2400)
+    assert model.acting_rule.updates >= 1
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError, match="elite_neighbors must be at least 2"):
+        ars_model(elite_neighbors=1)
+    with pytest.raises(ValueError, match="top_directions must lie in"):
+        ars_model(top_directions=3)
+    with pytest.raises(ValueError, match="step_size must be positive"):
+        ars_model(step_size=0.0)
