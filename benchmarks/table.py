@@ -58,7 +58,8 @@ class Figure:
 # Issue 35's options pair by seed with the entry on the same CPU model (runs are deterministic on one
 # machine kind, not across kinds): the entry's seeds on the machine the options ran on.
 ENTRY_XEON = Figure("hopper", "results/hopper_entry_300k_xeon/Hopper-v4", 300_000,
-                    "the entry on Intel Xeon, the baseline of issue 35's options", readme=False,
+                    "the elite entry of 0.2 (acting_rule elite) on Intel Xeon, the baseline of issue 35's options",
+                    readme=False,
                     command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
                             "--seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out results/hopper_entry_300k_xeon")
 AWR_300K = Figure("hopper", "results/hopper_awr_300k/Hopper-v4", 300_000,
@@ -68,9 +69,11 @@ AWR_300K = Figure("hopper", "results/hopper_awr_300k/Hopper-v4", 300_000,
                           "\"anq-awr:policy_kwargs:dict(acting_rule='benchmarks.awr_rule.AdvantageWeighted')\" "
                           "--n-timesteps 300000 --seeds 0")
 
+# Run at 30c0eef as benchmarks/ars_rule.py's ARSCorrected, since then sb3-anq's elite_ars (the same
+# arithmetic: tests/test_elite_ars.py) and the Hopper entry.
 ARS_300K = Figure("hopper", "results/hopper_ars_300k/Hopper-v4", 300_000,
-                  "issue 35 option 3: the ARS-corrected elite regression (benchmarks/ars_rule.py)",
-                  labels=("anq-ars",), readme=False,
+                  "the entry (elite_ars: the elite regression with an ARS correction, 250,000-row memory)",
+                  labels=("anq-ars",),
                   command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-ars --variant anq-ars=anq --hyperparams "
                           "\"anq-ars:policy_kwargs:dict(acting_rule='benchmarks.ars_rule.ARSCorrected', "
                           "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))\" "
@@ -87,17 +90,17 @@ OFFSETS_300K = tuple(
     for offset in ("-0.25", "-0.75"))
 
 FIGURES: tuple[Figure, ...] = (
-    Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the entry (elite, 250,000-row memory)",
-           labels=("anq", "anq-m250"),
+    ARS_300K,
+    Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the elite entry of 0.2 (250,000-row memory)",
+           labels=("anq", "anq-m250"), readme=False,
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
                    "--seeds 0 1 2 3 4 5 6 7 8 9"),
-    Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the entry (elite, 250,000-row memory)",
+    Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the elite entry of 0.2 (250,000-row memory)",
            labels=("anq", "anq-m250"),
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2"),
     ENTRY_XEON,
     AWR_300K,
     *OFFSETS_300K,
-    ARS_300K,
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the entry (elite, normalised inputs)",
            command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo --n-timesteps 300000 "
                    "--seeds 0 1 2 --jobs 2"),
@@ -165,7 +168,7 @@ class Paired:
     decide: Callable[[np.ndarray, np.ndarray], str]
 
 
-OPTION_3 = "3: the ARS-corrected elite regression (benchmarks/ars_rule.py)"
+OPTION_3 = "3: the ARS-corrected elite regression (elite_ars, then benchmarks/ars_rule.py)"
 PAIRED: tuple[Paired, ...] = (
     Paired("1: the advantage-weighted rule (benchmarks/awr_rule.py)", AWR_300K, ENTRY_XEON,
            "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",

@@ -19,7 +19,8 @@
 #   normalize_observations: standardise the Sim-Encoder's inputs by the memory's mean and std at each phase
 #   policy_kwargs: the policy's acting rule; "dict(acting_rule='elite', acting_rule_kwargs=dict(
 #     elite_episodes=10, elite_neighbors=16))" acts from the 10 best stored episodes, with a locally
-#     weighted regression over the 16 nearest of their rows (not in the paper)
+#     weighted regression over the 16 nearest of their rows (not in the paper); 'elite_ars' adds to it a
+#     linear correction of the state improved by Augmented Random Search from the episodes' returns
 #   env_wrapper: FastOffscreenRendering only lowers MuJoCo's offscreen render quality (shadow map,
 #     multisampling) for `rl_zoo3.record_video`, faster without a GPU; training is untouched
 #
@@ -44,13 +45,14 @@ Tuned: &tuned  # not a task: the settings the entries below build on
   q_lower_bound: 'trajectory'
   gamma: 0.99
   env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
-# Hopper: the tuned settings plus the elite acting rule. A smaller memory (250,000 rows): a phase
-# costs in proportion to the rows it embeds, indexes and searches; to 250k steps the runs are identical.
-Hopper-v4: &tuned-elite
+# Hopper: the tuned settings plus the elite regression with an ARS correction ('elite_ars', kept by
+# issue 35's ten-seed paired rule over 'elite': docs/results.md). A smaller memory (250,000 rows): a
+# phase costs in proportion to the rows it embeds, indexes and searches; to 250k steps the runs are identical.
+Hopper-v4: &tuned-elite-ars
   <<: *tuned
   buffer_size: 250000
-  policy_kwargs: "dict(acting_rule='elite', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))"
-Hopper-v5: *tuned-elite
+  policy_kwargs: "dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))"
+Hopper-v5: *tuned-elite-ars
 # HalfCheetah and the other MuJoCo tasks below Hopper: the tuned settings with normalised inputs.
 HalfCheetah-v4: &tuned-norm
   <<: *tuned
