@@ -37,8 +37,9 @@ def test_deterministic_action_is_a_stored_action():
     model.learn(1_000)
     obs = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
     actions, _ = model.predict(obs, deterministic=True)
-    scaled, chosen, keys, _, rule, weights, _ = model.policy.choose(obs)
-    assert rule == "q" and weights is None
+    decision = model.policy.choose(obs)
+    scaled, chosen, keys = decision.actions, decision.chosen, decision.keys
+    assert decision.rule == "q" and decision.weights is None and decision.correction is None
     rows = model.memory.get(chosen)
     np.testing.assert_array_equal(scaled, rows["action"])  # exactly the stored action
     np.testing.assert_array_equal(model.policy.unscale_action(rows["action"]), actions)
