@@ -168,7 +168,7 @@ class Paired:
     decide: Callable[[np.ndarray, np.ndarray], str]
 
 
-OPTION_3 = "3: the ARS-corrected elite regression (elite_ars, then benchmarks/ars_rule.py)"
+OPTION_3 = "3: the ARS-corrected elite regression (run as benchmarks/ars_rule.py, now elite_ars)"
 PAIRED: tuple[Paired, ...] = (
     Paired("1: the advantage-weighted rule (benchmarks/awr_rule.py)", AWR_300K, ENTRY_XEON,
            "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
