@@ -454,6 +454,8 @@ class EliteARS(EliteRule):
                 if not np.isnan(self.results).any():  # the batch is complete
                     self._update()
         following = super()._following(n_envs)
+        if not len(starts):  # most env steps: no episode began, nothing to assign
+            return following
         episodes = memory.current_episodes()
         for env in starts:
             if following[env] and self.pending and self.correction is not None:
