@@ -77,6 +77,14 @@ class ActingRule:
     def explore(self, observations: np.ndarray) -> np.ndarray:
         return self.act(observations).actions
 
+    def without_noise(self) -> np.ndarray | None:
+        """
+        After ``explore``: which of its envs act without the exploration noise (a bool per env), or
+        None where every env takes the noise. The noise is drawn for every env all the same, so the
+        noise stream does not depend on this answer.
+        """
+        return None
+
     def refresh(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
         """
         After policy evaluation: update the rule from the memory's live rows ``keys`` (``rows``: their
@@ -450,7 +458,7 @@ class EliteARS(EliteRule):
         for env in starts:  # the env's previous episode has ended: record its side's return
             if int(env) in self.running:
                 direction, side, episode = self.running.pop(int(env))
-                self.results[direction, side] = memory.episode_return(episode)
+                self.results[direction, side] = self.score(episode)
                 if not np.isnan(self.results).any():  # the batch is complete
                     self._update()
         following = super()._following(n_envs)
@@ -462,6 +470,11 @@ class EliteARS(EliteRule):
                 direction, side = self.pending.pop(0)
                 self.running[int(env)] = (direction, side, int(episodes[env]))
         return following
+
+    def score(self, episode: int) -> float:
+        """ARS's score of a perturbed episode that has ended: its return."""
+        assert self.memory is not None
+        return self.memory.episode_return(episode)
 
     def _update(self) -> None:
         """ARS V2-t's step from the batch's returns, then a new batch."""

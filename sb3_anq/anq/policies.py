@@ -363,6 +363,9 @@ class ANQPolicy(BasePolicy):
         if not (np.ndim(noise) == 2 and len(noise) == len(actions)) and not (np.ndim(noise) == 1 and len(actions) == 1):
             # a batch that is not one row per env: one draw (of the first env's noise) per row
             noise = np.stack([np.reshape(action_noise(), (-1, actions.shape[1]))[0] for _ in range(len(actions))])
+        quiet = self.acting_rule.without_noise() if exploring else None
+        if quiet is not None and quiet.any():  # the rule runs these envs' episodes without noise
+            noise = np.where(quiet[:, None], 0.0, np.reshape(noise, actions.shape))
         return _clip_to_unit(actions + noise)
 
     def predict(
