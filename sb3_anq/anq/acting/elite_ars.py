@@ -1,0 +1,149 @@
+"""The elite regression with a linear correction improved by Augmented Random Search (not in the paper)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from sb3_anq.anq.acting.base import Decision, Embed
+from sb3_anq.anq.acting.elite import EliteRule
+
+
+SIGNS = (1.0, -1.0)  # the two sides of an antithetic pair: M + nu delta and M - nu delta
+
+
+class EliteARS(EliteRule):
+    """
+    The elite regression plus a linear correction of the state (not in the paper), improved by
+    Augmented Random Search (ARS V2-t, Mania et al. 2018). The deterministic action is ``clip(sum_j
+    w_j a_j + M z)``: :class:`EliteRule`'s weighted sum over the stored rows plus a matrix ``M``
+    (action_dim x obs_dim, zero at first) times ``z``, the state standardised by the elite's statistics.
+    Each exploring episode that follows the elite runs one side of an antithetic pair, ``M + nu delta_i``
+    or ``M - nu delta_i`` (``delta_i`` standard normal, ``n_directions`` of them a batch), under the
+    algorithm's action noise. When the batch's ``2 n_directions`` episodes have ended, their returns
+    update ``M += alpha / (b sigma_R) sum_i (r_i+ - r_i-) delta_i`` over the ``b = top_directions``
+    directions of best ``max(r_i+, r_i-)``, ``sigma_R`` the std of those returns. The defaults are ARS's
+    Hopper settings. Every decision carries ``M z`` (``Decision.correction``), and ``correction`` is ``M``.
+
+    :param elite_neighbors: the elite rows of the regression (at least 2)
+    :param n_directions: perturbations a batch (ARS's N)
+    :param top_directions: the best of them used in the update (b)
+    :param step_size: alpha
+    :param exploration: nu, the perturbations' scale
+    """
+
+    def __init__(self, action_space: spaces.Box, embed: Embed, n_neighbors: int = 10, elite_neighbors: int = 16,
+                 n_directions: int = 8, top_directions: int = 4, step_size: float = 0.01, exploration: float = 0.025,
+                 **elite_kwargs: Any):
+        super().__init__(action_space, embed, n_neighbors, elite_neighbors=elite_neighbors, **elite_kwargs)
+        if self.elite_neighbors < 2:
+            raise ValueError(f"elite_ars corrects the elite's regression: elite_neighbors must be at least 2, got {elite_neighbors}.")
+        if not 1 <= int(top_directions) <= int(n_directions):
+            raise ValueError(f"top_directions must lie in [1, n_directions], got {top_directions} and {n_directions}.")
+        for name, value in (("step_size", step_size), ("exploration", exploration)):
+            if not float(value) > 0:
+                raise ValueError(f"{name} must be positive, got {value}.")
+        self.n_directions, self.top_directions = int(n_directions), int(top_directions)
+        self.step_size, self.exploration = float(step_size), float(exploration)
+        self.correction: np.ndarray | None = None  # M, (action_dim, obs_dim)
+        self.updates = 0  # ARS steps taken
+        self.directions: np.ndarray | None = None  # the batch's delta_i, (N, action_dim, obs_dim)
+        self.results = np.full((self.n_directions, 2), np.nan)  # r_i+ and r_i-
+        self.pending: list[tuple[int, int]] = []  # (direction, side) not yet run
+        self.running: dict[int, tuple[int, int, int]] = {}  # env -> (direction, side, episode id)
+
+    def _new_batch(self) -> None:
+        assert self.correction is not None and self.rng is not None
+        self.directions = self.rng.standard_normal((self.n_directions, *self.correction.shape))
+        self.results[:] = np.nan
+        self.pending = [(i, side) for i in range(self.n_directions) for side in (0, 1)]
+        self.running = {}
+
+    def refresh(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
+        logged = super().refresh(keys, rows, observations)
+        if self.elite is not None and self.correction is None:
+            self.correction = np.zeros((self.action_space.shape[0], self.elite.observations.shape[1]))
+        if self.correction is not None and self.directions is None:  # the first batch, or the first after a load
+            self._new_batch()
+        if self.correction is not None:
+            logged.update(ars_updates=self.updates, ars_correction_norm=float(np.linalg.norm(self.correction)))
+        return logged
+
+    def _correct(self, decision: Decision, observations: np.ndarray, gains: np.ndarray) -> Decision:
+        """``decision`` with ``gains z`` added before the clip (gains: (a, d), or one per observation)."""
+        assert self.elite is not None and decision.weighted_sum is not None
+        z = self.elite.standardize(observations)
+        correction = z @ gains.T if gains.ndim == 2 else np.einsum("nad,nd->na", gains, z)
+        actions = np.clip(decision.weighted_sum + correction, -1.0, 1.0).astype(np.float32)
+        return decision._replace(actions=actions, correction=correction)
+
+    def act(self, observations: np.ndarray) -> Decision:
+        decision = super().act(observations)
+        if self.elite is None or self.correction is None:
+            return decision
+        return self._correct(decision, observations, self.correction)
+
+    def explore(self, observations: np.ndarray) -> np.ndarray:
+        if self.elite is None or self.correction is None:
+            return super().explore(observations)
+        following = self._following(len(observations))
+        actions = np.empty((len(observations), self.action_space.shape[0]), dtype=np.float32)
+        if not following.all():
+            actions[~following] = self.paper.act(observations[~following]).actions
+        envs = np.flatnonzero(following)
+        if len(envs):
+            gains = np.repeat(self.correction[None], len(envs), axis=0)
+            for row, env in enumerate(envs):
+                if env in self.running:
+                    direction, side, _ = self.running[env]
+                    gains[row] += SIGNS[side] * self.exploration * self.directions[direction]  # type: ignore[index]
+            actions[envs] = self._correct(EliteRule.act(self, observations[envs]), observations[envs], gains).actions
+        return actions
+
+    def _following(self, n_envs: int) -> np.ndarray:
+        """:class:`EliteRule`'s draw, and each elite-following episode's side of a pair (returns recorded as episodes end)."""
+        memory = self.memory
+        assert memory is not None
+        starts = np.flatnonzero(memory.steps_into_episode() == 0)
+        for env in starts:  # the env's previous episode has ended: record its side's return
+            if int(env) in self.running:
+                direction, side, episode = self.running.pop(int(env))
+                self.results[direction, side] = self.score(episode)
+                if not np.isnan(self.results).any():  # the batch is complete
+                    self._update()
+        following = super()._following(n_envs)
+        if not len(starts):  # most env steps: no episode began, nothing to assign
+            return following
+        episodes = memory.current_episodes()
+        for env in starts:
+            if following[env] and self.pending and self.correction is not None:
+                direction, side = self.pending.pop(0)
+                self.running[int(env)] = (direction, side, int(episodes[env]))
+        return following
+
+    def score(self, episode: int) -> float:
+        """ARS's score of a perturbed episode that has ended: its return."""
+        assert self.memory is not None
+        return self.memory.episode_return(episode)
+
+    def _update(self) -> None:
+        """ARS V2-t's step from the batch's returns, then a new batch."""
+        assert self.correction is not None and self.directions is not None
+        best = np.argsort(-self.results.max(axis=1), kind="stable")[: self.top_directions]
+        sigma = float(self.results[best].std())
+        if sigma > 0:
+            differences = self.results[best, 0] - self.results[best, 1]
+            self.correction += self.step_size / (self.top_directions * sigma) * np.einsum(
+                "n,nad->ad", differences, self.directions[best])
+        self.updates += 1
+        self._new_batch()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "correction": self.correction, "updates": self.updates}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.correction, self.updates = state["correction"], int(state["updates"])
+        self.directions = None  # a batch interrupted by the save is dropped: the next refresh draws a new one
