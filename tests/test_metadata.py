@@ -78,3 +78,25 @@ def test_package_metadata_names_the_project_and_its_authors(tmp_path):
     assert metadata["Author"] == AUTHOR  # what `pip show sb3-anq` prints as Author
     assert metadata["Summary"].startswith("ANQ (Approximate Nearest-Neighbor Q Learning)")
     assert metadata["License"] == "MIT" or "MIT" in (metadata.get_all("License-Expression") or [])
+
+
+def test_package_metadata_has_project_urls_and_ships_its_types(tmp_path):
+    dist = _editable_metadata(tmp_path)
+    urls = dict(entry.split(", ", 1) for entry in dist.metadata.get_all("Project-URL") or [])
+    assert urls and all(url.startswith("https://") for url in urls.values()), urls
+    assert "Typing :: Typed" in (dist.metadata.get_all("Classifier") or [])
+    assert (REPO / "sb3_anq" / "py.typed").is_file()  # PEP 561; setup.cfg's package_data installs it
+    assert "py.typed" in (REPO / "setup.cfg").read_text() and "sb3_anq/py.typed" in (REPO / "MANIFEST.in").read_text()
+
+
+def test_license_and_citation_name_the_holder_the_paper_and_this_version():
+    import yaml
+
+    assert (REPO / "LICENSE").read_text().startswith("MIT License") and AUTHOR in (REPO / "LICENSE").read_text()
+    citation = yaml.safe_load((REPO / "CITATION.cff").read_text())
+    assert citation["cff-version"] == "1.2.0" and citation["license"] == "MIT"
+    assert citation["version"] == sb3_anq.__version__
+    assert [author["name"] for author in citation["authors"]] == [AUTHOR]
+    paper = citation["preferred-citation"]
+    assert paper["title"] == "ANQ: Approximate Nearest-Neighbor Q Learning" and paper["year"] == 2023
+    assert "NeurIPS 2023" in paper["notes"]
