@@ -179,11 +179,13 @@ class ANQ(OffPolicyAlgorithm):
                           "load_replay_buffer.", stacklevel=2)
 
     @property
-    def memory(self) -> ANQMemory:  # the same object as replay_buffer
+    def memory(self) -> ANQMemory:
+        """The memory (the paper's key-value database): the same object as ``replay_buffer``."""
         return self.replay_buffer
 
     @property
-    def acting_rule(self) -> ActingRule:  # the policy's (policy.acting_rule)
+    def acting_rule(self) -> ActingRule:
+        """The rule the policy acts by (``policy.acting_rule``)."""
         return self.policy.acting_rule
 
     # ------------------------------------------------------------------ collecting (acting, APPEND)

@@ -21,7 +21,7 @@ class FidelityResult:
     agreement: float
     n_checked: int  #: observations with evidence (checked)
     n_random: int  #: observations without evidence (random action: cannot agree, not counted)
-    max_abs_difference: float  #: largest |explained - predicted| over the checked steps
+    max_abs_difference: float  #: largest ``abs(explained - predicted)`` over the checked steps
 
     def __float__(self) -> float:
         return self.agreement
