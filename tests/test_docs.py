@@ -7,6 +7,8 @@ The shell blocks are the RL Zoo and benchmark commands, which ``test_zoo.py`` an
 and no page numbers rounds of work (the published figures themselves: ``test_results_table.py``).
 """
 
+import importlib
+import importlib.util
 import pathlib
 import re
 
@@ -63,3 +65,96 @@ def test_relative_links_point_at_files_in_the_tree(path):
 def test_pages_speak_of_versions_commits_and_issues_not_rounds_of_work(path):
     rounds = re.findall(r"^.*\bsess(?:ion|ions) [0-9]+.*$", path.read_text(), flags=re.I | re.M)
     assert not rounds, f"{path.name}: {rounds[:3]}"
+
+
+# ------------------------------------------------------------------ the commands the pages print
+#: A printed command: a line of a shell block (```bash or a bare fence) or an inline code span.
+SHELL_LANGUAGES = {"", "bash", "sh", "shell", "console"}
+INLINE_CODE = re.compile(r"(?<!`)`([^`\n]+)`(?!`)")
+RUN_MODULE = re.compile(r"\bpython3? -m ([A-Za-z_][\w.]*)")
+#: An inline code span that is a command (not a name in prose).
+INLINE_COMMAND = re.compile(r"^(?:\w+=\S+ )*(?:python3?|bash|pytest|pip|rl_zoo3|sphinx-build) ")
+#: An import path of the project's own packages inside a command (a rule named by its path, ...).
+IMPORT_PATH = re.compile(r"(?<![\w./-])((?:benchmarks|research|sb3_anq)(?:\.[A-Za-z_]\w*)+)")
+SCRIPT = re.compile(r"(?<![\w./-])((?:benchmarks|research|tests|examples)/[\w./-]+\.(?:py|sh))\b")
+
+#: Names a page prints that do not exist in this tree, each with why it is known. strict: once the
+#: name exists again (or the page stops printing it), the case fails until it is taken out of here.
+KNOWN_STALE = {
+    # The Hopper table's command for the ARS entry, written by benchmarks/table.py (its Figure's
+    # command), names the rule as it was called at the run's commit (30c0eef); the rule is now
+    # acting_rule="elite_ars". The command belongs to benchmarks/table.py, not to the page.
+    ("docs/results.md", "benchmarks.ars_rule.ARSCorrected"),
+}
+
+
+def printed_commands(path: pathlib.Path) -> list[str]:
+    """The commands of a page: the lines of its shell blocks, and its inline code spans that are commands."""
+    shell, prose, fence = [], [], None  # fence: the language of the open fenced block, None outside one
+    for line in path.read_text().splitlines():
+        if line.startswith("```"):
+            fence = line[3:].strip() if fence is None else None
+        elif fence is None:
+            prose.append(line)
+        elif fence in SHELL_LANGUAGES:
+            shell.append(line)
+    spans = [span for span in INLINE_CODE.findall("\n".join(prose)) if INLINE_COMMAND.match(span)]
+    return [command for command in shell + spans if command.strip() and not command.lstrip().startswith("#")]
+
+
+def named_in_commands() -> list[tuple[str, str, str]]:
+    """(page, kind, name) for every module, import path and script a page's commands name."""
+    found: dict[tuple[str, str], str] = {}  # (page, name): kind, one case each (a `-m` module is an import path too)
+    for path in DOCS:
+        page = str(path.relative_to(REPO))
+        for command in printed_commands(path):
+            command = command.split(" #", 1)[0]  # a trailing comment is prose
+            for kind, pattern in (("module", RUN_MODULE), ("import path", IMPORT_PATH), ("script", SCRIPT)):
+                for name in pattern.findall(command):
+                    found.setdefault((page, name.rstrip(".")), kind)
+    return [(page, kind, name) for (page, name), kind in found.items()]
+
+
+def resolve(dotted: str) -> str | None:
+    """None if ``dotted`` is a module, or an attribute path under one, of this tree; else what is missing."""
+    parts = dotted.split(".")
+    for split in range(len(parts), 0, -1):
+        module_name = ".".join(parts[:split])
+        try:
+            spec = importlib.util.find_spec(module_name)
+        except (ImportError, ValueError):  # a parent is a module, not a package
+            spec = None
+        if spec is None:
+            continue
+        obj = importlib.import_module(module_name)
+        for depth, attribute in enumerate(parts[split:], split + 1):
+            if not hasattr(obj, attribute):
+                return f"{'.'.join(parts[:depth - 1])} has no {attribute!r}"
+            obj = getattr(obj, attribute)
+        return None
+    return f"no module {parts[0]!r} (nor any prefix of {dotted!r}) can be imported from the repository root"
+
+
+def _case(page: str, kind: str, name: str):
+    marks = [pytest.mark.xfail(strict=True, reason="known stale, see KNOWN_STALE")] if (page, name) in KNOWN_STALE else []
+    return pytest.param(page, kind, name, marks=marks, id=f"{page}:{name}")
+
+
+NAMED = named_in_commands()
+
+
+def test_the_pages_print_commands_that_name_modules():
+    """The scan finds what the pages print: the README's RL Zoo runs, the report, the tables' commands."""
+    names = {name for _, _, name in NAMED}
+    assert {"rl_zoo3.train", "sb3_anq.explain", "benchmarks.compare", "benchmarks.table"} <= names, sorted(names)
+
+
+@pytest.mark.parametrize(("page", "kind", "name"), [_case(*entry) for entry in NAMED])
+def test_every_printed_command_names_what_exists(page, kind, name, monkeypatch):
+    """`python -m X`, the project's import paths (``acting_rule='research.module.Rule'``) and scripts a command names exist."""
+    monkeypatch.syspath_prepend(str(REPO))  # as the commands run: from the repository root
+    if kind == "script":
+        assert (REPO / name).is_file(), f"{page} prints a command that runs {name}, which is not in the tree"
+        return
+    missing = resolve(name)
+    assert missing is None, f"{page} prints a command naming the {kind} {name}: {missing}"
