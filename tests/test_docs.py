@@ -158,3 +158,22 @@ def test_every_printed_command_names_what_exists(page, kind, name, monkeypatch):
         return
     missing = resolve(name)
     assert missing is None, f"{page} prints a command naming the {kind} {name}: {missing}"
+
+
+def test_the_hyperparameters_page_names_every_argument():
+    """docs/hyperparameters.md names each argument of ANQ, of its policy and of the public acting rules."""
+    import inspect
+
+    from sb3_anq import ANQ, ANQPolicy
+    from sb3_anq.anq.acting import ACTING_RULES
+
+    text = (REPO / "docs" / "hyperparameters.md").read_text()
+    named = set(re.findall(r"`(?:[\w.]+\.)?(\w+)(?:[=:][^`]*)?`", text))  # `name`, `policy_kwargs.name`, `name=...`
+    given = {"self", "_init_setup_model", "observation_space", "action_space", "lr_schedule", "embed"}
+    missing = {}
+    for owner in (ANQ, ANQPolicy, *ACTING_RULES.values()):
+        parameters = inspect.signature(owner.__init__).parameters.values()
+        names = [p.name for p in parameters if p.name not in given and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)]
+        if [name for name in names if name not in named]:
+            missing[owner.__name__] = [name for name in names if name not in named]
+    assert not missing, f"docs/hyperparameters.md does not name {missing}"
