@@ -88,8 +88,8 @@ KNOWN_STALE = {
 }
 
 
-def printed_commands(path: pathlib.Path) -> list[str]:
-    """The commands of a page: the lines of its shell blocks, and its inline code spans that are commands."""
+def shell_and_prose(path: pathlib.Path) -> tuple[list[str], list[str]]:
+    """The lines of a page's shell blocks, and its lines outside any fenced block."""
     shell, prose, fence = [], [], None  # fence: the language of the open fenced block, None outside one
     for line in path.read_text().splitlines():
         if line.startswith("```"):
@@ -98,6 +98,12 @@ def printed_commands(path: pathlib.Path) -> list[str]:
             prose.append(line)
         elif fence in SHELL_LANGUAGES:
             shell.append(line)
+    return shell, prose
+
+
+def printed_commands(path: pathlib.Path) -> list[str]:
+    """The commands of a page: the lines of its shell blocks, and its inline code spans that are commands."""
+    shell, prose = shell_and_prose(path)
     spans = [span for span in INLINE_CODE.findall("\n".join(prose)) if INLINE_COMMAND.match(span)]
     return [command for command in shell + spans if command.strip() and not command.lstrip().startswith("#")]
 
@@ -177,3 +183,17 @@ def test_the_hyperparameters_page_names_every_argument():
         if [name for name in names if name not in named]:
             missing[owner.__name__] = [name for name in names if name not in named]
     assert not missing, f"docs/hyperparameters.md does not name {missing}"
+
+
+TREE_PATH = re.compile(r"(?<![\w./-])((?:sb3_anq|benchmarks|research|tests|examples|hyperparams)/[\w./-]*\w)")
+
+
+@pytest.mark.parametrize("path", [*DOCS, REPO / "CONTRIBUTING.md"], ids=lambda p: str(p.relative_to(REPO)))
+def test_the_files_and_names_a_page_cites_exist(path, monkeypatch):
+    """A code span's file of the tree (`sb3_anq/memory/`, `tests/test_x.py`) and import path (`sb3_anq.x.Y`) exist."""
+    monkeypatch.syspath_prepend(str(REPO))
+    spans = set(INLINE_CODE.findall("\n".join(shell_and_prose(path)[1])))
+    missing = sorted({name for span in spans for name in TREE_PATH.findall(span) if not (REPO / name).exists()})
+    unresolved = sorted({f"{name} ({why})" for span in spans for name in IMPORT_PATH.findall(span)
+                         if (why := resolve(name.rstrip("."))) is not None})
+    assert not missing and not unresolved, f"{path.name} cites files {missing} and names {unresolved} that this tree lacks"
