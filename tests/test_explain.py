@@ -200,7 +200,7 @@ def _images(html_text):
 
 def _need_offscreen_rendering():
     """Skip where MuJoCo cannot render offscreen (no EGL); in CI (SB3_ANQ_CI=1) fail instead."""
-    from sb3_anq.explain.report import close_render_env, make_render_env
+    from sb3_anq.explain.render import close_render_env, make_render_env
 
     try:
         env = make_render_env(ENV_ID, 32, 32)
@@ -310,7 +310,7 @@ def test_viewer_forget_is_model_forget_then_explain(saved_agent, tmp_path):
     """
     from conftest import assert_same_model
 
-    from sb3_anq.explain.report import run_episode
+    from sb3_anq.explain.episode import run_episode
     from sb3_anq.explain.viewer import forget_each
 
     model, path = saved_agent
@@ -354,7 +354,7 @@ def test_viewer_forget_is_model_forget_then_explain(saved_agent, tmp_path):
 def test_renderers_one_after_another_render_frames():
     """Each renderer frees its GL objects in its own context: the next one in the process still draws (it drew black)."""
     _need_offscreen_rendering()
-    from sb3_anq.explain.report import StateRenderer
+    from sb3_anq.explain.render import StateRenderer
 
     for shadows in (True, False, True):
         renderer = StateRenderer(ENV_ID, 48, 48, shadows=shadows)
@@ -366,7 +366,7 @@ def test_renderers_one_after_another_render_frames():
 
 def test_observation_plots_name_their_dimensions():
     """The bars of the observation plots are named where gymnasium's docs say, else obs[i] (issue 36)."""
-    from sb3_anq.explain.report import observation_legend, observation_names
+    from sb3_anq.explain.wording import observation_legend, observation_names
 
     assert observation_names("Pendulum-v1", 3) == ["cos(theta)", "sin(theta)", "angular velocity"]
     assert observation_names("InvertedPendulum-v4", 4)[1] == "pole angle" and len(observation_names("Hopper-v4", 11)) == 11

@@ -74,7 +74,7 @@ def browser():
 
 
 def _need_offscreen_rendering() -> None:
-    from sb3_anq.explain.report import close_render_env, make_render_env
+    from sb3_anq.explain.render import close_render_env, make_render_env
 
     try:
         env = make_render_env("InvertedPendulum-v4", 32, 32)
@@ -242,7 +242,7 @@ def test_viewer_in_chromium(browser, models, env_id, tmp_path):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
 
-    from sb3_anq.explain.report import run_episode
+    from sb3_anq.explain.episode import run_episode
     from sb3_anq.explain.viewer import write_viewer
 
     model, saved = models(env_id)
@@ -353,15 +353,17 @@ def elite_model():
     return agent
 
 
-#: Per step (a section of the report, or the viewer's step): the printed weights, stored actions, sum and action.
+#: Per step (a section of the report, or the viewer's step): the printed weights, stored actions (in the env's
+#: bounds, and scaled to [-1, 1] where the rule combines rows), sum, correction, clipped sum and action.
 PRINTED_JS = """
 const numbers = text => [...text.matchAll(/-?\\d+\\.\\d+/g)].map(m => Number(m[0]));
 return [...document.querySelectorAll(arguments[0])].map(root => {
   const one = selector => { const e = root.querySelector(selector); return e ? numbers(e.innerText) : null; };
+  const cell = (tr, selector) => { const e = tr.querySelector(selector); return e ? numbers(e.innerText) : null; };
   return {
     rows: [...root.querySelectorAll('tr.row, tr.neighbour')].map(tr => ({key: Number(tr.dataset.key), chosen: tr.classList.contains('chosen'),
-      weight: numbers(tr.querySelector('td.weight').innerText)[0], action: numbers(tr.querySelector('td.stored-action').innerText)})),
-    sum: one('.weighted-sum'), action: one('.action, .combined-action'),
+      weight: numbers(tr.querySelector('td.weight').innerText)[0], action: cell(tr, 'td.stored-action'), scaled: cell(tr, 'td.stored-scaled')})),
+    sum: one('.weighted-sum'), correction: one('.correction'), scaledAction: one('.scaled-action'), action: one('.action'),
     cards: [...root.querySelectorAll('figure')].map(f => ({kind: f.className, caption: f.querySelector('figcaption').innerText})),
     words: root.innerText,
   };
@@ -371,8 +373,9 @@ return [...document.querySelectorAll(arguments[0])].map(root => {
 
 def _assert_printed_numbers_make_the_action(step: dict, low, high, where: str) -> None:
     """
-    The action printed, recomputed from the printed numbers alone: ``clip(sum_j w_j a_j)`` within
-    the rounding of what is printed (4 decimals: each weight and action off by up to 5e-5).
+    The action printed, recomputed from the printed numbers alone: ``unscale(clip(sum_j w_j a_j [+ correction], -1, 1))``
+    over the scaled stored actions (the rule's units) within the rounding of what is printed (4
+    decimals: each weight and action off by up to 5e-5).
     """
     import numpy as np
 
@@ -386,12 +389,18 @@ def _assert_printed_numbers_make_the_action(step: dict, low, high, where: str) -
         assert len(chosen) == 1 and weights[[row["chosen"] for row in step["rows"]]][0] == 1.0, where
         np.testing.assert_allclose(chosen[0]["action"], action, atol=1e-12, err_msg=f"{where}: the chosen row's action is the action")
         return
-    bound = (np.abs(weights)[:, None] * half + np.abs(actions) * half + half * half).sum(axis=0) + half
-    recomputed = (weights[:, None] * actions).sum(axis=0)
+    scaled = np.array([row["scaled"] for row in step["rows"]])
+    bound = (np.abs(weights)[:, None] * half + np.abs(scaled) * half + half * half).sum(axis=0) + half
+    recomputed = (weights[:, None] * scaled).sum(axis=0)
     assert np.all(np.abs(recomputed - np.array(step["sum"])) <= bound), f"{where}: sum {recomputed} vs printed {step['sum']} (bound {bound})"
-    clipped = np.clip(recomputed, low, high)
-    assert np.all(np.abs(clipped - action) <= bound + half), f"{where}: clip(sum) {clipped} vs printed action {action}"
-    assert np.all(bound < 2e-3), f"{where}: the printed numbers leave {bound} of doubt"
+    if step["correction"] is not None:
+        recomputed, bound = recomputed + np.array(step["correction"]), bound + half
+    clipped = np.clip(recomputed, -1.0, 1.0)
+    assert np.all(np.abs(clipped - np.array(step["scaledAction"])) <= bound + half), f"{where}: clip(sum) {clipped} vs {step['scaledAction']}"
+    unscaled = low + 0.5 * (clipped + 1.0) * (high - low)
+    bound_env = (bound + half) * 0.5 * (high - low) + half
+    assert np.all(np.abs(unscaled - action) <= bound_env), f"{where}: unscale(clip(sum)) {unscaled} vs printed action {action}"
+    assert np.all(bound_env < 2e-3), f"{where}: the printed numbers leave {bound_env} of doubt"
 
 
 def test_report_numbers_recompute_the_action(browser, elite_model, models, tmp_path):
@@ -402,7 +411,7 @@ def test_report_numbers_recompute_the_action(browser, elite_model, models, tmp_p
     """
     import numpy as np
 
-    from sb3_anq.explain.report import run_episode
+    from sb3_anq.explain.episode import run_episode
 
     for name, model in (("elite regression", elite_model), ("q", models("Pendulum-v1")[0])):
         path = write_report(model, "Pendulum-v1", tmp_path / f"{name}.html", n_samples=3, top=3, max_steps=200).path
@@ -451,7 +460,7 @@ def test_viewer_numbers_recompute_the_action(browser, elite_model, models, tmp_p
     import numpy as np
     from selenium.webdriver.common.by import By
 
-    from sb3_anq.explain.report import run_episode
+    from sb3_anq.explain.episode import run_episode
     from sb3_anq.explain.viewer import write_viewer
 
     for name, model in (("elite regression", elite_model), ("q", models("Pendulum-v1")[0])):

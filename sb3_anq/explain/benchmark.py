@@ -84,7 +84,7 @@ def capture_cost(env_id: str, steps: int) -> None:
 def render_cost(env_id: str, frames: int) -> None:
     import gymnasium as gym
 
-    from sb3_anq.explain.report import make_render_env
+    from sb3_anq.explain.render import make_render_env
 
     for label, fast in (("MuJoCo default", False), ("report", True)):
         env = make_render_env(env_id, 240, 240, fast=fast) if fast else gym.make(env_id, render_mode="rgb_array", width=240, height=240)

@@ -8,10 +8,12 @@ reconstruction of it, and it says how the rule formed the action from the rows.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from sb3_anq.anq.acting.base import RuleDescription
 
 if TYPE_CHECKING:
     from sb3_anq.anq.policies import ANQPolicy
@@ -30,8 +32,8 @@ class Evidence:
 
     rank: int  #: 0 = the most similar
     key: int  #: memory key (``memory.get(key)`` returns this row while it is kept)
-    #: cosine similarity of its embedding to the query's; under the elite rules minus the Euclidean
-    #: distance of the standardised observations (so that larger is nearer under every rule)
+    #: the rule's nearness of the row, larger is nearer (``Decision.similarities``): the cosine similarity
+    #: of the embeddings under the paper's rule, minus the standardised observation distance under the elite's
     similarity: float
     observation: np.ndarray  #: stored s_t (unnormalised)
     next_observation: np.ndarray  #: stored s_t+1
@@ -47,7 +49,7 @@ class Evidence:
     timestep: int  #: global env step at which it was collected
     sim_state: np.ndarray | None = None  #: MuJoCo concat(qpos, qvel) of s_t, if kept
     #: its weight in the action, which is ``clip(sum of weight * scaled_action, -1, 1)`` over the
-    #: evidence (rule "elite regression"); None where the action is the chosen row's own
+    #: evidence where the rule combines rows (``Decision.weights``); None where the action is the chosen row's own
     weight: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -61,17 +63,21 @@ class Evidence:
 @dataclass(frozen=True)
 class Explanation:
     """
-    The answer to "why did you take this action in this state?".
+    The answer to "why did you take this action in this state?", read from the acting rule's
+    :class:`~sb3_anq.anq.acting.Decision` alone (the rule's ``describe`` gives the words).
 
     ``action`` is exactly ``predict(observation, deterministic=True)``; ``evidence`` holds the rows
-    the rule used, most similar first; ``combination`` says how they formed the action. Under the
-    rules "q" (the neighbour with the highest q, eq. 9) and "elite" (the nearest row of the best
-    episodes) the action is the stored action of ``chosen``; under "elite regression" it is
-    ``clip(weighted_sum, -1, 1)`` in scaled units, ``weighted_sum = sum of e.weight * e.scaled_action``,
-    unscaled to the env's bounds (``chosen``: the row of largest weight); under the rule ``elite_ars`` the
-    sum clipped is ``weighted_sum + correction``, ``correction = M z`` (``M``: the rule's ``correction``
-    matrix, ``z``: the state standardised by the elite's statistics). When ``random`` is true there
-    was nothing to retrieve (see ``reason``): the action was uniform random, ``chosen`` is None and
+    the rule used, nearest first; ``combination`` says how they formed the action. Where the rule
+    takes one row's action (``combines`` false: the paper's rule "q", eq. 9, or the nearest elite row)
+    the action is the stored action of ``chosen``. Where it combines them, the action is
+    ``unscale(clip(weighted_sum, -1, 1))`` with ``weighted_sum = sum of e.weight * e.scaled_action``
+    (``chosen``: the row of largest weight), or ``unscale(clip(weighted_sum + correction, -1, 1))``
+    where the rule adds a correction (``elite_ars``: ``M z``, ``M`` the rule's ``correction`` matrix,
+    ``z`` the state standardised by the elite's statistics). Units: ``action`` and each row's
+    ``action`` are in the env's bounds; ``scaled_action``, ``weighted_sum``, ``correction`` and each
+    row's ``scaled_action`` in scaled units (the bounds mapped to [-1, 1]), where the rule computes;
+    the text, the report and the viewer say so beside each number. When ``random`` is true there was
+    nothing to retrieve (see ``reason``): the action was uniform random, ``chosen`` is None and
     ``evidence`` empty.
     """
 
@@ -81,15 +87,14 @@ class Explanation:
     chosen_rank: int | None
     random: bool = False
     reason: str = ""
-    #: how the action was chosen: "q" (the highest q among the neighbours, eq. 9), "elite" (the
-    #: nearest state of the best stored episodes) or "elite regression" (a weighted combination of
-    #: the actions of the nearest states of the best episodes)
-    rule: str = "q"
-    elite_returns: tuple[float, ...] = ()  #: under the elite rules: each evidence row's episode return
+    rule: str = "q"  #: the name of the rule that decided (``Decision.rule``)
     n_neighbors: int = 0  #: how many rows the rule retrieved (the evidence: fewer where some were missing)
     scaled_action: np.ndarray | None = None  #: the action in scaled units ([-1, 1]), as the rule formed it
-    weighted_sum: np.ndarray | None = None  #: "elite regression": the weighted sum before the clip (scaled units)
-    correction: np.ndarray | None = None  #: ``elite_ars``: ``M z``, added to the weighted sum before the clip (scaled units)
+    weighted_sum: np.ndarray | None = None  #: where the rule combines rows: the weighted sum before the clip (scaled units)
+    correction: np.ndarray | None = None  #: a term the rule added to the weighted sum before the clip (scaled units)
+    #: values the rule gives the evidence rows (``RuleDescription.row_values``), one per row, by name
+    row_values: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    description: RuleDescription = RuleDescription()  #: the rule's words for this decision
 
     @property
     def chosen(self) -> Evidence | None:
@@ -97,134 +102,99 @@ class Explanation:
         return None if self.chosen_rank is None else self.evidence[self.chosen_rank]
 
     @property
+    def combines(self) -> bool:
+        """The action is a weighted combination of the rows' stored actions, not one row's own."""
+        return self.weighted_sum is not None and not self.random
+
+    @property
+    def elite_returns(self) -> tuple[float, ...]:
+        """Under the elite rules: each evidence row's episode return (empty elsewhere)."""
+        return self.row_values.get("episode return", ())
+
+    @property
     def weights(self) -> np.ndarray:
         """Each evidence row's weight in the scaled action (1 on ``chosen``, 0 elsewhere where the action is its own)."""
-        if self.weighted_sum is not None:
+        if self.combines:
             return np.array([e.weight for e in self.evidence], dtype=np.float64)
         return np.array([1.0 if e.rank == self.chosen_rank else 0.0 for e in self.evidence])
+
+    def nearness(self, row: Evidence) -> float:
+        """The nearness of ``row`` as the rule names it (``description.nearness``: the similarity, or a distance)."""
+        return self.description.nearness_sign * row.similarity
 
     @property
     def combination(self) -> str:
         """How the action was formed from the evidence, as a formula."""
         if self.random:
             return "uniform random (no evidence)"
-        if self.correction is not None:
-            return "action = unscale(clip(sum_j weight_j * scaled_action_j + M z, -1, 1))"
-        if self.weighted_sum is not None:
-            return "action = unscale(clip(sum_j weight_j * scaled_action_j, -1, 1))"
-        which = "the highest q among the neighbours" if self.rule == "q" else "the nearest row of the best episodes"
-        return f"action = the stored action of the chosen row ({which})"
+        if self.combines:
+            plus = "" if self.correction is None else f" + {self.description.correction}"
+            return f"action = unscale(clip(sum_j weight_j * scaled_action_j{plus}, -1, 1))"
+        return f"action = the stored action of the chosen row ({self.description.chosen})"
 
     def __str__(self) -> str:
         act = _vector(self.action)
         if self.random or self.chosen is None:
             return f"Why {act}?\nI have no evidence for it: {self.reason}."
-        best = self.chosen
-        if self.rule.startswith("elite"):
-            return self._elite_text()
-        if self.weighted_sum is not None:
-            return self._weighted_text()
-        n = len(self.evidence)
-        sims = [e.similarity for e in self.evidence]
-        others = [e.q for e in self.evidence if e.rank != best.rank]
-        lines = [
-            f"Why {act}?",
-            f"I chose this action because in {n} similar past state{'s' if n > 1 else ''} "
-            f"(cosine similarity {max(sims):.3f}" + (f" down to {min(sims):.3f})" if n > 1 else ")")
-            + f" this is what I did in the one that turned out best: memory row {best.key} "
-            f"(episode {best.episode_id}, step {best.episode_step}, collected at timestep {best.timestep}, "
-            f"similarity {best.similarity:.3f}), where it earned a reward of {best.reward:.3f} "
-            f"and is worth q = {best.q:.3f}.",
-        ]
-        if others:
+        words, best, n = self.description, self.chosen, len(self.evidence)
+        near = [self.nearness(e) for e in self.evidence]
+        span = f"{words.nearness} {near[0]:.3f}" + (f" to {near[-1]:.3f}" if n > 1 else "")
+        lines = [f"Why {act}?"]
+        if self.combines:
             lines.append(
-                f"The other {len(others)} similar state{'s' if len(others) > 1 else ''} are worth "
-                f"q = {min(others):.3f} to {max(others):.3f} with the actions taken there:"
-            )
+                f"My action combines the actions I took in the {n} {words.evidence} ({span}): {words.weights}, i.e. the sum "
+                f"of weight * stored action over the rows below (the weights sum to {self.weights.sum():.3f}), clipped to "
+                f"the action bounds. The largest weight, {best.weight:.3f}, is on {self._where(best)}.")
+            lines.append(self._arithmetic())
         else:
-            lines.append("It was the only similar state I found:")
-        lines.append(f"  {'':1}{'rank':>4} {'key':>8} {'similarity':>10} {'q':>10} {'reward':>9} {'episode:step':>13}  action")
-        for e in self.evidence:
+            lines.append(
+                f"I chose this action because in {n} {words.evidence} ({span}) this is what I did in {words.chosen}: "
+                f"{self._where(best)}, where it earned a reward of {best.reward:.3f} and is worth q = {best.q:.3f}.")
+        columns = list(self.row_values)
+        lines.append(f"The {n} {words.evidence}, nearest first (action: in the env's bounds"
+                     + ("; scaled action: in [-1, 1], as the rule sums it" if self.combines else "") + "):")
+        lines.append(f"  {'':1}{'rank':>4} {'key':>8} {words.nearness:>10} {'weight':>7} {'q':>10} {'reward':>9} {'episode:step':>13}"
+                     + "".join(f" {name:>14}" for name in columns) + "  action" + ("  scaled action" if self.combines else ""))
+        for e, weight, nearness in zip(self.evidence, self.weights.tolist(), near):
             mark = "*" if e.rank == best.rank else " "
             lines.append(
-                f"  {mark}{e.rank + 1:>4} {e.key:>8} {e.similarity:>10.4f} {e.q:>10.3f} {e.reward:>9.3f} "
-                f"{f'{e.episode_id}:{e.episode_step}':>13}  {_vector(e.action)}"
-            )
-        lines.append("(* = the row whose action I repeat: the highest q among the neighbours.)")
+                f"  {mark}{e.rank + 1:>4} {e.key:>8} {nearness:>10.4f} {weight:>7.4f} {e.q:>10.3f} {e.reward:>9.3f} "
+                f"{f'{e.episode_id}:{e.episode_step}':>13}" + "".join(f" {self.row_values[name][e.rank]:>14.3f}" for name in columns)
+                + f"  {_vector(e.action)}" + (f"  {_vector(e.scaled_action, 4)}" if self.combines else ""))
+        if self.combines:
+            lines.append("(* = the row of largest weight.)")
+        else:
+            lines.append(f"(* = the row whose action I repeat: {words.chosen}; its weight is 1, every other row's 0.)")
+        if words.nearness_note:
+            lines.append(f"({words.nearness_note}.)")
         return "\n".join(lines)
 
-    def _elite_text(self) -> str:
-        best = self.chosen
-        assert best is not None
-        where = (f"memory row {best.key} (episode {best.episode_id}, step {best.episode_step}, an episode that "
-                 f"returned {self.elite_returns[best.rank]:.1f}; collected at timestep {best.timestep}; standardised "
-                 f"observation distance {-best.similarity:.3f})")
-        if self.rule == "elite regression":
-            lines = [
-                f"Why {_vector(self.action)}?",
-                f"My action combines the actions I took in the {len(self.evidence)} most similar states of my best "
-                "episodes (the finished episodes of highest return in my memory): a locally weighted linear regression "
-                "of the action on the state, evaluated here, i.e. the sum of weight * action over the rows below "
-                "(the weights sum to 1; the result clipped to the action bounds). "
-                f"The largest weight, {best.weight:.3f}, is on {where}.",
-            ]
-            if self.correction is None:
-                lines.append(f"Sum of weight * stored action (scaled to [-1, 1]): {_vector(self.weighted_sum)}; clipped to "
-                             f"[-1, 1]: {_vector(self.scaled_action)}; in the env's bounds: {_vector(self.action)}.")
-            else:
-                lines.append(
-                    f"Sum of weight * stored action (scaled to [-1, 1]): {_vector(self.weighted_sum)}; plus my linear "
-                    f"correction of the state, M z = {_vector(self.correction)} (z: this state standardised by my best "
-                    "episodes' mean and std; M: the matrix random search has learnt from my exploring episodes' returns); "
-                    f"together {_vector(self.weighted_sum + self.correction)}; clipped to [-1, 1]: "
-                    f"{_vector(self.scaled_action)}; in the env's bounds: {_vector(self.action)}.")
-        else:
-            lines = [
-                f"Why {_vector(self.action)}?",
-                "I chose this action because it is what I did in the most similar state of my best episodes "
-                f"(the finished episodes of highest return in my memory): {where}, where it earned a reward of "
-                f"{best.reward:.3f} and is worth q = {best.q:.3f}.",
-            ]
-        lines.append(f"The {len(self.evidence)} nearest states of my best episodes:")
-        lines.append(f"  {'':1}{'rank':>4} {'key':>8} {'distance':>10} {'weight':>7} {'q':>10} {'reward':>9} "
-                     f"{'episode:step':>13} {'ep. return':>10}  action")
-        for e in self.evidence:
-            mark = "*" if e.rank == best.rank else " "
-            weight = (1.0 if e.rank == best.rank else 0.0) if e.weight is None else e.weight
-            lines.append(
-                f"  {mark}{e.rank + 1:>4} {e.key:>8} {-e.similarity:>10.4f} {weight:>7.3f} {e.q:>10.3f} {e.reward:>9.3f} "
-                f"{f'{e.episode_id}:{e.episode_step}':>13} {self.elite_returns[e.rank]:>10.1f}  {_vector(e.action)}"
-            )
-        lines.append("(* = the row of largest weight" + ("." if self.rule == "elite regression" else ": the nearest state of my best episodes, whose action I repeat.") + ")")
-        return "\n".join(lines)
+    def _where(self, row: Evidence) -> str:
+        values = "".join(f", {name} {self.row_values[name][row.rank]:.3f}" for name in self.row_values)
+        return (f"memory row {row.key} (episode {row.episode_id}, step {row.episode_step}, collected at timestep "
+                f"{row.timestep}, {self.description.nearness} {self.nearness(row):.3f}{values})")
 
-    def _weighted_text(self) -> str:
-        """A rule of the memory's nearest rows that combines their actions (``Decision.weights``)."""
-        best = self.chosen
-        assert best is not None
-        lines = [
-            f"Why {_vector(self.action)}?",
-            f"My action combines the actions I took in the {len(self.evidence)} most similar states of my memory "
-            f"(rule {self.rule!r}): the sum of weight * stored action over the rows below (the weights sum to 1; the "
-            f"result clipped to the action bounds). The largest weight, {best.weight:.3f}, is on memory row {best.key} "
-            f"(episode {best.episode_id}, step {best.episode_step}, similarity {best.similarity:.3f}).",
-            f"Sum of weight * stored action (scaled to [-1, 1]): {_vector(self.weighted_sum)}; clipped to [-1, 1]: "
-            f"{_vector(self.scaled_action)}; in the env's bounds: {_vector(self.action)}.",
-            f"  {'':1}{'rank':>4} {'key':>8} {'similarity':>10} {'weight':>7} {'q':>10} {'reward':>9} {'episode:step':>13}  action",
-        ]
-        for e in self.evidence:
-            mark = "*" if e.rank == best.rank else " "
-            lines.append(f"  {mark}{e.rank + 1:>4} {e.key:>8} {e.similarity:>10.4f} {e.weight:>7.3f} {e.q:>10.3f} "
-                         f"{e.reward:>9.3f} {f'{e.episode_id}:{e.episode_step}':>13}  {_vector(e.action)}")
-        lines.append("(* = the row of largest weight.)")
-        return "\n".join(lines)
+    def _arithmetic(self) -> str:
+        """The combination's sum, correction and clip, in scaled units, then the action in the env's bounds."""
+        assert self.weighted_sum is not None and self.scaled_action is not None
+        words = self.description
+        line = ("In scaled units (the action bounds mapped to [-1, 1], where the rule computes): the sum of weight * "
+                f"scaled stored action is {_vector(self.weighted_sum, 4)}")
+        if self.correction is not None:
+            line += (f"; plus {words.correction_note}, {words.correction} = {_vector(self.correction, 4)}; together "
+                     f"{_vector(self.weighted_sum + self.correction, 4)}")
+        return line + (f"; clipped to [-1, 1]: {_vector(self.scaled_action, 4)}; in the env's bounds: "
+                       f"{_vector(self.action)}.")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain lists, numbers and strings (JSON-ready)."""
+        words = self.description
         return {
             "rule": self.rule,
             "combination": self.combination,
+            "description": {name: getattr(words, name) for name in _WORDS},
             "n_neighbors": self.n_neighbors,
+            "row_values": {name: list(values) for name, values in self.row_values.items()},
             "elite_returns": list(self.elite_returns),
             "weights": self.weights.tolist(),
             "scaled_action": None if self.scaled_action is None else self.scaled_action.tolist(),
@@ -244,28 +214,13 @@ class Explanation:
         return json.dumps(self.to_dict(), **kwargs)
 
 
-def choice_rule(policy: ANQPolicy) -> str:
-    """In words, how the deterministic policy forms its action (the report and the viewer say it)."""
-    rule = policy.acting_rule
-    elite = getattr(rule, "elite", None)
-    if elite is None:
-        return ("in each state it retrieves the most similar past states and repeats the action taken in the one "
-                "worth the most (the highest q)")
-    if getattr(rule, "correction", None) is not None:
-        return (f"in each state it combines the actions taken in the {rule.elite_neighbors} most similar states of its "  # type: ignore[attr-defined]
-                f"{elite.n_episodes} best stored episodes (a locally weighted regression on the state: the weighted sum "
-                "of their stored actions) and adds a linear correction of the state, M z, that random search learnt "
-                f"from its exploring episodes' returns ({rule.updates} updates), clipped to the action bounds")  # type: ignore[attr-defined]
-    if rule.elite_neighbors > 1:  # type: ignore[attr-defined]
-        return (f"in each state it combines the actions taken in the {rule.elite_neighbors} most similar states of its "  # type: ignore[attr-defined]
-                f"{elite.n_episodes} best stored episodes (a locally weighted regression on the state: the action is "
-                "the weighted sum of their stored actions, clipped to the action bounds)")
-    return (f"in each state it repeats the action taken in the most similar state of its {elite.n_episodes} "
-            "best stored episodes")
+#: The words of a description that ``to_dict`` gives (its facts and row values are the report's and the rows').
+_WORDS = ("policy", "evidence", "chosen", "weights", "nearness", "nearness_sign", "nearness_note", "correction",
+          "correction_note")
 
 
-def _vector(values: np.ndarray) -> str:
-    return "[" + ", ".join(f"{v:.3f}" for v in np.asarray(values).reshape(-1)) + "]"
+def _vector(values: np.ndarray, digits: int = 3) -> str:
+    return "[" + ", ".join(f"{v:.{digits}f}" for v in np.asarray(values).reshape(-1)) + "]"
 
 
 def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanation]:
@@ -282,6 +237,11 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
     chosen, keys = decision.chosen, decision.keys
     actions = policy.unscale_action(decision.actions).reshape((-1, *policy.action_space.shape))  # type: ignore[misc]
 
+    if decision.weights is not None and decision.weighted_sum is None:
+        raise ValueError(f"the acting rule {decision.rule!r} gave weights without their sum: a Decision with weights "
+                         "carries weighted_sum, the sum before the clip.")
+    words = policy.acting_rule.describe(decision)
+
     found = keys >= 0
     rows = memory.get(keys[found])  # one GET for the whole batch, rows in (observation, rank) order
     all_evidence = _evidence_rows(rows, decision.similarities[found], policy)
@@ -289,8 +249,6 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
         for row, weight in zip(all_evidence, decision.weights[found].tolist()):
             row.weight = weight
     reason = NO_INDEX_REASON if not memory.is_indexed else NO_NEIGHBOUR_REASON
-    elite = getattr(policy.acting_rule, "elite", None) if decision.rule.startswith("elite") else None
-    returns_of = {} if elite is None else dict(zip(elite.keys.tolist(), elite.returns.tolist()))
     n_found = found.sum(axis=1).tolist()
     chosen_list = chosen.tolist()
     explanations = []
@@ -307,10 +265,12 @@ def explain(policy: ANQPolicy, observation: Any) -> Explanation | list[Explanati
                     chosen_rank = rank
             explanations.append(Explanation(
                 obs[i], actions[i], tuple(evidence), chosen_rank, rule=decision.rule,
-                elite_returns=tuple(returns_of[e.key] for e in evidence) if returns_of else (),
                 n_neighbors=keys.shape[1], scaled_action=decision.actions[i],
                 weighted_sum=None if decision.weighted_sum is None else decision.weighted_sum[i],
-                correction=None if decision.correction is None else decision.correction[i]))
+                correction=None if decision.correction is None else decision.correction[i],
+                row_values={name: tuple(float(values.get(e.key, np.nan)) for e in evidence)
+                            for name, values in words.row_values.items()},
+                description=words))
         offset += n_found[i]
     return explanations if vectorized else explanations[0]
 

@@ -1,19 +1,17 @@
 """A self-contained HTML report of one episode: what the agent saw, the past states it retrieved,
 what it did there and what they were worth (paper Figures 4 and 5).
 
-MuJoCo states are rendered offscreen (``MUJOCO_GL=egl`` unless set: Mesa's software EGL works with no
-display and no GPU) by setting a stored (qpos, qvel) into a separate env. Envs that cannot be
-rendered that way, and rows stored without a simulator state, get a small bar plot of their
-observation vector on their card instead (the current observation marked on each neighbour's).
-Each step shows one row of cards: the current state, the chosen row, then the other neighbours.
-Every image is inlined as a base64 PNG: the HTML file is the whole report.
+One episode of the deterministic policy (:mod:`~sb3_anq.explain.episode`); a few evenly spaced steps
+of it, each a row of cards (the current state, the chosen row, then the other neighbours), pictured
+as rendered MuJoCo frames (:mod:`~sb3_anq.explain.render`) or, where there is no simulator state,
+small bar plots of the observation vector; under the cards how the rule formed the action, in the
+rule's words (:mod:`~sb3_anq.explain.wording`), and the charts. Every image is inlined as a base64
+PNG: the HTML file is the whole report.
 """
 
 from __future__ import annotations
 
-from sb3_anq.common.rendering import lower_offscreen_quality, use_offscreen_gl
-
-use_offscreen_gl()  # gymnasium reads MUJOCO_GL when its first renderer is made
+from sb3_anq.explain.render import StateRenderer, image_data_uri  # first: it sets MUJOCO_GL before any renderer
 
 import base64  # noqa: E402
 import html  # noqa: E402
@@ -23,111 +21,29 @@ import pathlib  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
-from typing import TYPE_CHECKING, Any, ClassVar  # noqa: E402
+from typing import TYPE_CHECKING, Any  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from PIL import Image  # noqa: E402
 
-from sb3_anq.explain.explanation import Explanation, choice_rule  # noqa: E402
-from sb3_anq.common.sim_state import is_mujoco  # noqa: E402
+from sb3_anq.explain.episode import episode_facts, run_episode  # noqa: E402
+from sb3_anq.explain.explanation import Explanation  # noqa: E402
+from sb3_anq.explain.wording import (  # noqa: E402
+    CHOSEN_COLOUR,
+    OTHER_COLOUR,
+    Terms,
+    combination_html,
+    episode_terms,
+    fmt,
+    observation_legend,
+)
 
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecNormalize
 
     from sb3_anq.anq.anq import ANQ
-
-CHOSEN_COLOUR = "#d62728"
-OTHER_COLOUR = "#1f77b4"
-
-#: What each observation dimension is, where gymnasium's docs say (keyed by the env id without its
-#: version); a dimension count that differs (other env kwargs) falls back to ``obs[i]``.
-_JOINTS_2D = ("z of the torso", "angle of the torso")
-OBSERVATION_NAMES: dict[str, tuple[str, ...]] = {
-    "Pendulum": ("cos(theta)", "sin(theta)", "angular velocity"),
-    "MountainCarContinuous": ("position", "velocity"),
-    "InvertedPendulum": ("cart position", "pole angle", "cart velocity", "pole angular velocity"),
-    "Hopper": (*_JOINTS_2D, "thigh angle", "leg angle", "foot angle", "x velocity of the torso", "z velocity of the torso",
-               "angular velocity of the torso", "thigh angular velocity", "leg angular velocity", "foot angular velocity"),
-    "Walker2d": (*_JOINTS_2D, "right thigh angle", "right leg angle", "right foot angle", "left thigh angle", "left leg angle",
-                 "left foot angle", "x velocity of the torso", "z velocity of the torso", "angular velocity of the torso",
-                 "right thigh angular velocity", "right leg angular velocity", "right foot angular velocity",
-                 "left thigh angular velocity", "left leg angular velocity", "left foot angular velocity"),
-    "HalfCheetah": ("z of the front tip", "angle of the front tip", "back thigh angle", "back shin angle", "back foot angle",
-                    "front thigh angle", "front shin angle", "front foot angle", "x velocity of the front tip",
-                    "z velocity of the front tip", "angular velocity of the front tip", "back thigh angular velocity",
-                    "back shin angular velocity", "back foot angular velocity", "front thigh angular velocity",
-                    "front shin angular velocity", "front foot angular velocity"),
-}
-
-
-def observation_names(env_id: str, dim: int) -> list[str]:
-    """A name for each of the ``dim`` observation dimensions of ``env_id``: gymnasium's where known, else ``obs[i]``."""
-    names = OBSERVATION_NAMES.get(env_id.split("/")[-1].split("-v")[0], ())
-    return list(names) if len(names) == dim else [f"obs[{i}]" for i in range(dim)]
-
-
-def observation_legend(env_id: str, dim: int) -> str:
-    """The dimensions of the observation plots, in words (under the cards)."""
-    names = observation_names(env_id, dim)
-    if names[0] == "obs[0]":
-        return f"the bars are obs[0] to obs[{dim - 1}], left to right"
-    return "the bars are " + ", ".join(f"{i} {name}" for i, name in enumerate(names))
-
-
-@dataclass(frozen=True)
-class RuleTerms:
-    """How the pages name things under an acting rule ("q", "elite" or "elite regression")."""
-
-    rule: str
-
-    @property
-    def combines(self) -> bool:
-        """The action is a weighted combination of the rows' actions (not one row's own)."""
-        return self.rule == "elite regression"
-
-    @property
-    def by_distance(self) -> bool:
-        """Nearness is the standardised observation distance (the explanation's similarity is minus it)."""
-        return self.rule.startswith("elite")
-
-    @property
-    def chosen(self) -> str:
-        return "largest weight" if self.combines else "chosen"
-
-    @property
-    def nearness(self) -> str:
-        return "distance" if self.by_distance else "similarity"
-
-    def near(self, similarity: float) -> float:
-        """The number shown for a row's nearness: the similarity, or the distance (minus it) under the elite."""
-        return -similarity if self.by_distance else similarity
-
-    @property
-    def red_row(self) -> str:
-        if self.combines:
-            return "the row of largest weight in the combination (red)"
-        if self.by_distance:
-            return "the nearest state of the best episodes, whose action was repeated (red)"
-        return "the one retrieved state whose action was repeated (red)"
-
-    DISTANCE_NOTE: ClassVar[str] = (
-        "distance: between this state and the row's state, the Euclidean distance of the observations with each "
-        "dimension standardised by the memory's mean and standard deviation at the last learning phase "
-        "(the explanation's similarity is minus it, so that larger is nearer under every rule)")
-
-
-def rule_of(explanations: list[Explanation]) -> str:
-    """The rule the episode was acted by (the first step with evidence; "q" when none had)."""
-    return next((e.rule for e in explanations if not e.random), "q")
-
-
-def unscale(policy_action_space: Any, scaled: np.ndarray) -> np.ndarray:
-    """A scaled action ([-1, 1]) in the env's bounds, as SB3's ``unscale_action``."""
-    low, high = policy_action_space.low, policy_action_space.high
-    return low + 0.5 * (np.asarray(scaled, dtype=np.float64) + 1.0) * (high - low)
 
 
 @dataclass(frozen=True)
@@ -140,88 +56,6 @@ class ReportSummary:
     render_ms_per_frame: float  #: mean, nan when nothing was rendered
     seconds: float
 
-
-def make_render_env(env_id: str, width: int = 240, height: int = 240, fast: bool = True, **env_kwargs: Any) -> gym.Env:
-    """An ``rgb_array`` env for offscreen frames; ``fast`` lowers MuJoCo's shadow and multisample quality."""
-    try:
-        env = gym.make(env_id, render_mode="rgb_array", width=width, height=height, **env_kwargs)
-    except TypeError:  # not a MuJoCo env: no width/height arguments
-        env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
-    if fast and is_mujoco(env.unwrapped):
-        lower_offscreen_quality(env)
-    return env
-
-
-def _viewers_of(env: gym.Env) -> list[Any]:
-    """The offscreen viewers gymnasium's MuJoCo renderer made for ``env`` (none before the first render)."""
-    return list((getattr(getattr(env.unwrapped, "mujoco_renderer", None), "_viewers", None) or {}).values())
-
-
-def close_render_env(env: gym.Env) -> None:
-    """
-    Close an env made by :func:`make_render_env`, freeing MuJoCo's GL objects in their own context
-    first: left to the garbage collector they are freed in whatever context is current then, which
-    deletes the framebuffer of the next renderer made in the process (its frames come out black).
-    """
-    for viewer in _viewers_of(env):
-        if hasattr(viewer, "con") and hasattr(viewer, "make_context_current"):
-            viewer.make_context_current()
-            viewer.con.free()
-    env.close()
-
-
-class StateRenderer:
-    """
-    Renders MuJoCo simulator states ``concat(qpos, qvel)`` into frames, in an env of its own.
-
-    ``shadows=False`` also drops reflections: about 4x faster on a software renderer (15 against
-    58 ms a 128 px Hopper frame), the viewer's setting, where every step of an episode is rendered.
-    """
-
-    def __init__(self, env_id: str, width: int, height: int, shadows: bool = True, **env_kwargs: Any):
-        self.env = make_render_env(env_id, width, height, **env_kwargs)
-        self.unwrapped = self.env.unwrapped
-        if not is_mujoco(self.unwrapped):
-            self.env.close()
-            raise ValueError(f"{env_id} is not a MuJoCo env: its states cannot be rendered.")
-        self.env.reset(seed=0)
-        self.env.render()  # creates the GL context: not counted in the per-frame time
-        if not shadows:
-            import mujoco
-
-            for viewer in _viewers_of(self.env):
-                viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-                viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        self.nq, self.nv = int(self.unwrapped.model.nq), int(self.unwrapped.model.nv)
-        self.seconds = 0.0
-        self.n_frames = 0
-
-    def render(self, sim_state: np.ndarray) -> np.ndarray:
-        state = np.asarray(sim_state, dtype=np.float64).reshape(-1)
-        if state.size != self.nq + self.nv:
-            raise ValueError(f"a simulator state of {state.size} floats does not fit this env (qpos {self.nq} + qvel {self.nv}).")
-        tic = time.perf_counter()
-        self.unwrapped.set_state(state[: self.nq], state[self.nq :])
-        frame = np.asarray(self.env.render())
-        self.seconds += time.perf_counter() - tic
-        self.n_frames += 1
-        return frame
-
-    def close(self) -> None:
-        close_render_env(self.env)
-
-
-# ---------------------------------------------------------------------- images
-def _png(image: np.ndarray) -> str:
-    return image_data_uri(image, "png")
-
-
-def image_data_uri(image: np.ndarray, image_format: str = "png", quality: int = 80) -> str:
-    """An RGB frame as a ``data:`` URI (``png``, or ``jpeg`` at ``quality``: a third of the bytes for frames)."""
-    buffer = io.BytesIO()
-    options = {"quality": quality} if image_format == "jpeg" else {}
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buffer, format=image_format, **options)
-    return f"data:image/{image_format};base64," + base64.b64encode(buffer.getvalue()).decode()
 
 
 def _figure_png(figure: Figure, tight: bool = True) -> str:
@@ -261,7 +95,7 @@ def _evidence_plot(explanation: Explanation, shown: list[int]) -> str:
     Left: the actions of the shown rows (bars per action dimension), and under the elite regression
     the action they combine into (black); right: every row's q, or under the regression its weight.
     """
-    terms = RuleTerms(explanation.rule)
+    terms = Terms.of(explanation)
     figure = Figure(figsize=(6.4, 2.2))
     ax_action, ax_right = figure.subplots(1, 2, gridspec_kw={"width_ratios": [1.3, 1]})
     evidence = explanation.evidence
@@ -300,7 +134,7 @@ def _evidence_plot(explanation: Explanation, shown: list[int]) -> str:
 
 
 def _summary_plot(steps: np.ndarray, nearness: np.ndarray, q: np.ndarray, reward: np.ndarray, sampled: tuple[int, ...],
-                  terms: RuleTerms = RuleTerms("q")) -> str:
+                  terms: Terms) -> str:
     figure = Figure(figsize=(8, 4.6))
     axes = figure.subplots(3, 1, sharex=True)
     labels = (f"{terms.nearness} of the {terms.chosen} row", f"q of the {terms.chosen} row", "reward")
@@ -314,98 +148,7 @@ def _summary_plot(steps: np.ndarray, nearness: np.ndarray, q: np.ndarray, reward
     return _figure_png(figure)
 
 
-# ---------------------------------------------------------------------- the episode
-def _sim_state_of(env: gym.Env) -> np.ndarray | None:
-    unwrapped = env.unwrapped
-    if not is_mujoco(unwrapped):
-        return None
-    return np.concatenate((unwrapped.data.qpos, unwrapped.data.qvel))
-
-
-@dataclass(frozen=True)
-class Episode:
-    """One episode of the deterministic policy, acted from ``explain`` (its action is ``predict``'s)."""
-
-    env_id: str
-    explanations: list[Explanation]
-    observations: list[np.ndarray]  #: as the env returned them (before any VecNormalize)
-    sim_states: list[np.ndarray | None]  #: MuJoCo concat(qpos, qvel) before each step, None elsewhere
-    rewards: list[float]
-
-    @property
-    def episode_return(self) -> float:
-        return float(np.sum(self.rewards))
-
-
-def run_episode(
-    model: ANQ,
-    env: str | gym.Env,
-    vec_normalize: VecNormalize | None = None,
-    max_steps: int = 1_000,
-    seed: int | None = 0,
-    env_kwargs: dict[str, Any] | None = None,
-    env_wrapper: Callable[[gym.Env], gym.Env] | None = None,
-) -> Episode:
-    """Run one episode (at most ``max_steps``) of the deterministic policy; the arguments as :func:`write_report`'s."""
-    if max_steps < 1:
-        raise ValueError(f"max_steps must be at least 1, got {max_steps}.")
-    if not model.memory.is_indexed:
-        raise ValueError("this model has no index yet (no learning phase has run): its actions are random and there is no evidence to show.")
-    env_id = env if isinstance(env, str) else (env.spec.id if env.spec is not None else type(env.unwrapped).__name__)
-    live_env = gym.make(env, **(env_kwargs or {})) if isinstance(env, str) else env
-    if env_wrapper is not None and isinstance(env, str):
-        live_env = env_wrapper(live_env)
-    if live_env.observation_space.shape != model.observation_space.shape:
-        raise ValueError(
-            f"the env's observations {live_env.observation_space.shape} do not fit the model's {model.observation_space.shape}: "
-            "make the env the way the model was trained (wrappers, env kwargs)."
-        )
-    obs, _ = live_env.reset(seed=seed)
-    explanations: list[Explanation] = []
-    observations, states, rewards = [], [], []
-    for _ in range(max_steps):
-        states.append(_sim_state_of(live_env))
-        observations.append(np.asarray(obs, dtype=np.float32))
-        policy_obs = vec_normalize.normalize_obs(obs) if vec_normalize is not None else obs
-        explanation = model.explain(policy_obs)
-        explanations.append(explanation)
-        obs, reward, terminated, truncated, _ = live_env.step(explanation.action)
-        rewards.append(float(reward))
-        if terminated or truncated:
-            break
-    if isinstance(env, str):
-        live_env.close()
-    return Episode(env_id, explanations, observations, states, rewards)
-
-
-def episode_facts(model: ANQ, episode: Episode, vec_normalize: VecNormalize | None) -> dict[str, Any]:
-    """The table at the top of a report: the env, the episode, the memory, the rule."""
-    explanations = episode.explanations
-    terms = RuleTerms(rule_of(explanations))
-    used = sorted({e.n_neighbors for e in explanations if not e.random})
-    what = ("the nearest rows of the best episodes, combined" if terms.combines
-            else "the nearest rows of the best episodes" if terms.by_distance else "retrieved by similarity")
-    facts: dict[str, Any] = {
-        "env": episode.env_id,
-        "episode length": len(explanations),
-        "episode return": f"{episode.episode_return:.2f}",
-        "random actions (no evidence)": sum(e.random for e in explanations),
-        "rows in memory": len(model.memory),
-        "rows used per choice": f"{', '.join(map(str, used)) or '-'} ({what})",
-        "how actions are chosen": choice_rule(model.policy),
-    }
-    elite = getattr(model.policy.acting_rule, "elite", None)
-    if terms.by_distance and elite is not None:
-        facts["best episodes (the elite)"] = (f"{elite.n_episodes} episodes, {len(elite)} rows, returns "
-                                              f"{elite.returns.min():.1f} to {elite.returns.max():.1f}")
-    facts.update({
-        "trained for": f"{model.num_timesteps} env steps",
-        "simulator states kept": "yes" if model.memory.sim_state_dim else "no",
-        "VecNormalize": "yes" if vec_normalize is not None else "no",
-    })
-    return facts
-
-
+# ---------------------------------------------------------------------- the report
 def write_report(
     model: ANQ,
     env: str | gym.Env,
@@ -442,7 +185,7 @@ def write_report(
         episode.env_id, episode.explanations, episode.observations, episode.sim_states, episode.rewards)
     length = len(explanations)
     sampled = tuple(sorted({int(round(x)) for x in np.linspace(0, length - 1, min(n_samples, length))}))
-    terms = RuleTerms(rule_of(explanations))
+    terms = episode_terms(explanations, model.policy.acting_rule)
 
     # 2. Pictures: the sampled steps and their retrieved states.
     renderer = None
@@ -486,7 +229,7 @@ def _step_section(
     """One step: a row of cards (now, the chosen row, the other shown rows), how the action was formed, the charts, the words."""
     if explanation.random:
         return f"<section><h2>Step {step}</h2><pre>{html.escape(str(explanation))}</pre></section>"
-    terms = RuleTerms(explanation.rule)
+    terms = Terms.of(explanation)
     shown = list(range(min(top, len(explanation.evidence))))
     if explanation.chosen_rank not in shown:
         shown.append(explanation.chosen_rank)  # type: ignore[arg-type]
@@ -499,7 +242,7 @@ def _step_section(
     def frame_of(sim_state: np.ndarray | None) -> str | None:
         if renderer is None or sim_state is None or sim_state.size != renderer.nq + renderer.nv:
             return None
-        return _png(renderer.render(sim_state))
+        return image_data_uri(renderer.render(sim_state), "png")
 
     vectors = [np.asarray(observation, dtype=np.float64).reshape(-1)] + [np.asarray(r.observation, dtype=np.float64).reshape(-1) for r in rows]
     limit = 1.1 * max(float(np.max(np.abs(np.concatenate(vectors)))), 1e-6)
@@ -511,18 +254,19 @@ def _step_section(
         plot = _observation_card_plot(vector, colour, limit, width, now)
         return f'<img class="obs" alt="observation vector ({kind})" src="{plot}">'
 
-    how = (f"= clip(&Sigma; weight &times; action) of the {n_used} rows below" if terms.combines
+    plus = "" if explanation.correction is None else f" + {html.escape(terms.words.correction)}"
+    how = (f"= clip(&Sigma; weight &times; scaled action{plus}) of the {n_used} rows below" if terms.combines
            else f"= the stored action of #{explanation.chosen_rank + 1}")  # type: ignore[operator]
     cards = [_card(picture(state, vectors[0], "now", "#444444", None),
-                   f"now (step {step})<br>action {_fmt(explanation.action, 3)}<br>{how}<br>reward {reward:.3f}", "now")]
+                   f"now (step {step})<br>action {fmt(explanation.action, 3)}<br>{how}<br>reward {reward:.3f}", "now")]
     for row, vector in zip(rows, vectors[1:]):
         chosen = row.rank == explanation.chosen_rank
         kind = "chosen" if chosen else "other"
         if terms.combines:
-            action = f"weight {weights[row.rank]:.4f}<br>stored action {_fmt(row.action, 3)}" + (
+            action = f"weight {weights[row.rank]:.4f}<br>stored action {fmt(row.action, 3)}" + (
                 f"<br>(one of the {n_used} combined: not the action taken)" if chosen else "")
         else:
-            action = f"action {_fmt(row.action)}" + (" (the action taken)" if chosen else "")
+            action = f"action {fmt(row.action)}" + (" (the action taken)" if chosen else "")
         caption = (
             f"#{row.rank + 1}{' ' + terms.chosen if chosen else ''}: key {row.key}<br>"
             f"{terms.nearness} {terms.near(row.similarity):.4f}<br>"
@@ -543,74 +287,47 @@ def _step_section(
 def _combination_table(explanation: Explanation, action_space: Any) -> str:
     """
     How the action was formed from the rows, with every number needed to redo it: each row's weight
-    and stored action; under the elite regression the weighted sum and its clip to the bounds.
+    and stored action (in the env's bounds, and where the rule combines rows scaled to [-1, 1] with
+    weight times it), the sentence that makes the action of them, and the rule's nearness.
     """
-    terms = RuleTerms(explanation.rule)
-    weights = explanation.weights
-    head = (f"<tr><th>rank</th><th>key</th><th>{terms.nearness}</th><th>q</th><th>weight</th>"
-            f"<th>stored action</th>{'<th>weight &times; action</th>' if terms.combines else ''}</tr>")
+    terms = Terms.of(explanation)
+    weights, columns = explanation.weights, list(explanation.row_values)
+    combines = terms.combines
+    head = (f"<tr><th>rank</th><th>key</th><th>{html.escape(terms.nearness)}</th><th>q</th><th>weight</th>"
+            "<th>stored action (env's bounds)</th>"
+            + ("<th>stored action (scaled)</th><th>weight &times; scaled action</th>" if combines else "")
+            + "".join(f"<th>{html.escape(name)}</th>" for name in columns) + "</tr>")
     body = []
     for row, weight in zip(explanation.evidence, weights.tolist()):
         chosen = row.rank == explanation.chosen_rank
-        product = f'<td>{_fmt(weight * row.action, 4)}</td>' if terms.combines else ""
+        scaled = (f'<td class="stored-scaled">{fmt(row.scaled_action, 4)}</td><td>{fmt(weight * row.scaled_action, 4)}</td>'
+                  if combines else "")
+        values = "".join(f"<td>{explanation.row_values[name][row.rank]:.3f}</td>" for name in columns)
         body.append(
             f'<tr class="row{" chosen" if chosen else ""}" data-key="{row.key}"><td>{row.rank + 1}{" *" if chosen else ""}</td>'
             f'<td>{row.key}</td><td>{terms.near(row.similarity):.4f}</td><td>{row.q:.3f}</td>'
-            f'<td class="weight">{weight:.4f}</td><td class="stored-action">{_fmt(row.action, 4)}</td>{product}</tr>')
-    n = len(explanation.evidence)
-    if terms.combines and action_space is not None and explanation.weighted_sum is not None:
-        low, high = action_space.low, action_space.high
+            f'<td class="weight">{weight:.4f}</td><td class="stored-action">{fmt(row.action, 4)}</td>{scaled}{values}</tr>')
+    if combines:
+        assert explanation.weighted_sum is not None and explanation.scaled_action is not None
+        plus = "" if explanation.correction is None else f" + {html.escape(terms.words.correction)}"
         before_clip = explanation.weighted_sum if explanation.correction is None else explanation.weighted_sum + explanation.correction
-        total = unscale(action_space, explanation.weighted_sum)
-        clipped = bool((np.abs(before_clip) > 1).any())
-        correction = "" if explanation.correction is None else (
-            f", plus the linear correction of the state M z = <b class=\"correction\">{_fmt(explanation.correction * (high - low) / 2, 4)}</b> "
-            "(z: the state standardised by the best episodes' statistics; M: learnt by random search from the exploring "
-            f"episodes' returns) = {_fmt(unscale(action_space, before_clip), 4)}")
-        summary = (
-            f'<p class="combination">The action is a weighted combination of the stored actions of these {n} rows '
-            "(a locally weighted linear regression of the action on the state, evaluated at this state; the weights "
-            f"sum to {weights.sum():.4f}): &Sigma; weight &times; stored action = "
-            f'<b class="weighted-sum">{_fmt(total, 4)}</b>{correction}, clipped to the action bounds {_bounds(low, high)}'
-            f'{"" if clipped else " (nothing to clip)"}: the action taken, <b class="action">{_fmt(explanation.action, 4)}</b>. '
-            f"The row of largest weight (*, red) is #{explanation.chosen_rank + 1}; its own stored action is not the action.</p>")  # type: ignore[operator]
-        plus = "" if explanation.correction is None else " + M z"
-        sum_row = (f'<tr class="sum"><td colspan="6">&Sigma; weight &times; action{plus}, then clipped to the bounds</td>'
-                   f'<td>{_fmt(unscale(action_space, before_clip), 4)} &rarr; {_fmt(explanation.action, 4)}</td></tr>')
-        body.append(sum_row)
-    else:
-        best = explanation.chosen
-        assert best is not None
-        which = (f"the nearest of the {n} nearest states of the best episodes" if terms.by_distance
-                 else f"the highest q (q = {best.q:.3f}) among the {n} neighbours")
-        summary = (f'<p class="combination">The action is the stored action of row #{best.rank + 1} (*, red; weight 1, '
-                   f'every other row 0), {which}: <b class="action">{_fmt(explanation.action, 4)}</b>.</p>')
-    note = f'<p class="note">{html.escape(terms.DISTANCE_NOTE)}.</p>' if terms.by_distance else ""
-    return (f'<div class="how"><h3>How the action was formed</h3>{summary}'
+        body.append(f'<tr class="sum"><td colspan="7">&Sigma; weight &times; scaled action{plus}, clipped to [-1, 1], in the env\'s bounds</td>'
+                    f"<td>{fmt(before_clip, 4)} &rarr; {fmt(explanation.scaled_action, 4)} &rarr; {fmt(explanation.action, 4)}</td>"
+                    + "<td></td>" * len(columns) + "</tr>")
+    note = f'<p class="note">{html.escape(terms.words.nearness_note)}.</p>' if terms.words.nearness_note else ""
+    return (f'<div class="how"><h3>How the action was formed</h3>{combination_html(explanation, action_space)}'
             f'<table class="rows">{head}{"".join(body)}</table>{note}</div>')
-
-
-def _bounds(low: np.ndarray, high: np.ndarray) -> str:
-    """The action bounds: ``[low, high]`` when every dimension has the same, else per dimension."""
-    low, high = np.asarray(low).reshape(-1), np.asarray(high).reshape(-1)
-    if (low == low[0]).all() and (high == high[0]).all():
-        return f"[{low[0]:.2f}, {high[0]:.2f}]" + (" in every dimension" if len(low) > 1 else "")
-    return f"{_fmt(low)} to {_fmt(high)}"
 
 
 def _card(picture: str, caption: str, kind: str) -> str:
     return f'<figure class="{kind}">{picture}<figcaption>{caption}</figcaption></figure>'
 
 
-def _fmt(values: np.ndarray, digits: int = 2) -> str:
-    return html.escape("[" + ", ".join(f"{v:.{digits}f}" for v in np.asarray(values).reshape(-1)) + "]")
-
-
-def _page(env_id: str, facts: dict[str, Any], summary_png: str, sections: list[str], card_width: int = 240,
-          terms: RuleTerms = RuleTerms("q")) -> str:
+def _page(env_id: str, facts: dict[str, Any], summary_png: str, sections: list[str], card_width: int, terms: Terms) -> str:
     rows = "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>" for k, v in facts.items())
     how = ("the rows it combined (red: the one of largest weight; blue: the others most similar), with their weights, "
-           "stored actions and q values, and the sum they make" if terms.combines
+           "stored actions and q values, and the sum they make (in scaled units: the action bounds mapped to [-1, 1], "
+           "where the rule computes)" if terms.combines
            else f"{terms.red_row} and the other most similar retrieved states (blue), with their actions and q values")
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>Why? ANQ on {html.escape(env_id)}</title>

@@ -2,9 +2,11 @@
 own stored episode, and see what forgetting a row would change (issue 20; paper Figures 4 and 5).
 
 The page is one file: the script, the data (JSON) and every frame (JPEG ``data:`` URIs) inline, so
-it opens from ``file://`` and can be mailed. Frames come from the static report's
-:class:`~sb3_anq.explain.report.StateRenderer`, rendered once per memory row and once per step;
-observation plots are drawn by the page itself from the embedded vectors.
+it opens from ``file://`` and can be mailed. It walks the rooms the static report walks: one episode
+(:mod:`~sb3_anq.explain.episode`), frames from :class:`~sb3_anq.explain.render.StateRenderer`
+(once per memory row and once per step), the rule's words and the sentence that forms each action
+(:mod:`~sb3_anq.explain.wording`); observation plots are drawn by the page itself from the
+embedded vectors.
 
 "What if this row were forgotten" is computed when the file is written, by the very code a user
 would run, ``memory.forget([key])`` then ``explain(observation)``, on a copy of the policy whose
@@ -31,20 +33,10 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 
+from sb3_anq.explain.episode import Episode, episode_facts, run_episode
 from sb3_anq.explain.explanation import Explanation, explain
-from sb3_anq.explain.report import (
-    CHOSEN_COLOUR,
-    OTHER_COLOUR,
-    Episode,
-    RuleTerms,
-    StateRenderer,
-    episode_facts,
-    image_data_uri,
-    observation_names,
-    rule_of,
-    run_episode,
-    unscale,
-)
+from sb3_anq.explain.render import StateRenderer, image_data_uri
+from sb3_anq.explain.wording import CHOSEN_COLOUR, OTHER_COLOUR, combination_html, observation_names
 
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecNormalize
@@ -54,6 +46,10 @@ if TYPE_CHECKING:
 
 #: Columns of a memory row the page shows (its frame aside).
 ROW_COLUMNS = ("observation", "action", "reward", "q", "episode_id", "episode_step", "timestep")
+
+#: The words of a rule's description the page uses (``RuleDescription``), by the page's names.
+PAGE_WORDS = {"evidence": "evidence", "chosen": "chosen", "weights": "weights", "nearness": "nearness",
+              "nearnessSign": "nearness_sign", "nearnessNote": "nearness_note", "correction": "correction"}
 
 
 @dataclass(frozen=True)
@@ -159,7 +155,6 @@ def _viewer_data(model: ANQ, episode: Any, shown: _ShownRows, step_frames: list[
     """The page's data: the episode's steps, the rows shown and how the rule formed each action."""
     explanations, length, memory = episode.explanations, len(episode.explanations), model.memory
     row_keys, columns, contexts = shown.keys, shown.columns, shown.contexts
-    terms = RuleTerms(rule_of(explanations))
     observation_dim = int(np.prod(model.observation_space.shape))
     return {
         "env": episode.env_id,
@@ -168,8 +163,9 @@ def _viewer_data(model: ANQ, episode: Any, shown: _ShownRows, step_frames: list[
         "actionDim": len(explanations[0].action),
         "actionLow": _rounded(model.action_space.low),
         "actionHigh": _rounded(model.action_space.high),
-        "rule": terms.rule,
-        "distanceNote": RuleTerms.DISTANCE_NOTE if terms.by_distance else "",
+        # each rule's words, by its name (a step's "rule"; after a forget the rule deciding may be another)
+        "rules": _rule_words([e for e in explanations if not e.random] + [answer["explanation"] for answers in forgotten.values()
+                                                                           for answer in answers.values()]),
         "memoryRows": len(memory),
         "top": top,
         "forgetRows": forget_rows,
@@ -178,6 +174,15 @@ def _viewer_data(model: ANQ, episode: Any, shown: _ShownRows, step_frames: list[
         "steps": [_step_data(step, episode, step_frames[step], forgotten.get(step, {}), top, model.action_space) for step in range(length)],
         "rows": _rows_data(row_keys, columns, row_frames, contexts),
     }
+
+
+def _rule_words(explanations: list[Explanation]) -> dict[str, dict[str, Any]]:
+    """The page's words of each rule that decided one of ``explanations`` (the first description of each name)."""
+    words: dict[str, dict[str, Any]] = {}
+    for explanation in explanations:
+        if not explanation.random and explanation.rule not in words:
+            words[explanation.rule] = {page: getattr(explanation.description, name) for page, name in PAGE_WORDS.items()}
+    return words
 
 
 class _ShownRows(NamedTuple):
@@ -198,7 +203,8 @@ def _shown_rows(model: ANQ, explanations: list[Explanation], forgotten: dict[int
     row_keys = np.array(sorted(evidence_keys | counterfactual_keys | {k for keys in contexts.values() for k in keys}), dtype=np.int64)
     fields = ROW_COLUMNS + (("sim_state",) if memory.sim_state_dim else ())
     columns = memory.get(row_keys, fields=fields) if len(row_keys) else {}
-    if len(row_keys):  # in the env's bounds, as explanations give them (the memory keeps them scaled to [-1, 1])
+    if len(row_keys):  # in the env's bounds, as explanations give them, and scaled to [-1, 1], as the memory keeps them
+        columns["scaled_action"] = columns["action"]
         columns["action"] = model.policy.unscale_action(columns["action"])
     return _ShownRows(row_keys, columns, contexts, card_keys | counterfactual_keys)
 
@@ -247,8 +253,8 @@ def forget_each(
     ``explain`` (the code of ``ANQ.explain``) for every step that covers it.
 
     :return: ``({step: {row: answer}}, forget calls made)``; an answer holds the action, whether it
-        is the same as the step's, the chosen row's key (-1: random), its q and similarity, and the
-        retrieved keys
+        is the same as the step's, the chosen row's key (-1: random), its q, similarity and weight
+        (None where the rule took one row's action), the retrieved keys, and the explanation itself
     """
     covers: dict[int, list[int]] = defaultdict(list)
     for step in steps:
@@ -272,7 +278,8 @@ def forget_each(
                 "same": bool(np.array_equal(without.action, explanations[step].action)),
                 "chosen": -1 if chosen is None else chosen.key,
                 "rule": without.rule,
-                "weight": None if chosen is None or without.rule != "elite regression" else chosen.weight,
+                "explanation": without,
+                "weight": None if chosen is None or not without.combines else chosen.weight,
                 "used": len(without.evidence),
                 "q": None if chosen is None else chosen.q,
                 "similarity": None if chosen is None else chosen.similarity,
@@ -348,7 +355,7 @@ def _rounded(values: Any, digits: int = 7) -> Any:
 def _step_data(step: int, episode: Episode, frame: int, forgotten: dict[int, dict[str, Any]], top: int,
                action_space: Any) -> dict[str, Any]:
     explanation = episode.explanations[step]
-    combined = explanation.weighted_sum is not None and not explanation.random
+    combined = explanation.combines
     return {
         "reward": _rounded(episode.rewards[step]),
         "action": _rounded(explanation.action),
@@ -361,12 +368,13 @@ def _step_data(step: int, episode: Episode, frame: int, forgotten: dict[int, dic
         "similarity": [_rounded(row.similarity) for row in explanation.evidence],
         "rule": explanation.rule,
         "weights": _rounded(explanation.weights) if not explanation.random else [],
-        # the sum before the clip, in the env's units (the rule sums scaled actions; the weights sum to 1)
-        "weightedSum": _rounded(unscale(action_space, explanation.weighted_sum)) if combined else None,
-        # elite_ars's M z in the env's units (a difference of actions: scaled by half the bounds' width)
-        "correction": None if explanation.correction is None or explanation.random else
-        _rounded(explanation.correction * (action_space.high - action_space.low) / 2),
-        "forget": {str(key): {**answer, "action": _rounded(answer["action"]),
+        # how a combining rule formed the action, in scaled units ([-1, 1]) as the rule computes
+        "weightedSum": _rounded(explanation.weighted_sum) if combined else None,
+        "correction": _rounded(explanation.correction) if combined and explanation.correction is not None else None,
+        "scaledAction": _rounded(explanation.scaled_action) if not explanation.random else None,
+        "combination": "" if explanation.random else combination_html(explanation, action_space),
+        "forget": {str(key): {**{name: value for name, value in answer.items() if name != "explanation"},
+                              "action": _rounded(answer["action"]),
                               "q": None if answer["q"] is None else _rounded(answer["q"]),
                               "weight": None if answer["weight"] is None else _rounded(answer["weight"]),
                               "similarity": None if answer["similarity"] is None else _rounded(answer["similarity"])}
@@ -380,6 +388,7 @@ def _rows_data(keys: np.ndarray, columns: dict[str, np.ndarray], frames: dict[in
         rows[str(key)] = {
             "observation": _rounded(columns["observation"][i], 5),
             "action": _rounded(columns["action"][i]),
+            "scaledAction": _rounded(columns["scaled_action"][i]),
             "reward": _rounded(columns["reward"][i]),
             "q": _rounded(columns["q"][i]),
             "episode": int(columns["episode_id"][i]),

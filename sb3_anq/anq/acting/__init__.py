@@ -6,20 +6,20 @@ of the neighbour with the highest q); :class:`EliteRule` (not in the paper) acts
 episodes, and takes the paper's rule in the exploring episodes that do not follow them;
 :class:`EliteARS` adds to the elite's regression a linear correction of the state that Augmented Random
 Search improves from the exploring episodes' returns. Each
-decision carries its evidence (:class:`Decision`), so an explanation is built from the very call
-that acts. A new rule subclasses :class:`ActingRule` and is passed as
+decision carries its evidence and how it formed the action (:class:`Decision`), so an explanation is
+built from the very call that acts; the rule words it (:meth:`ActingRule.describe`). A new rule subclasses :class:`ActingRule` and is passed as
 ``policy_kwargs=dict(acting_rule=MyRule, acting_rule_kwargs=...)``.
 """
 
 import importlib
 
-from sb3_anq.anq.acting.base import ActingRule, Decision, Embed, uniform_actions
+from sb3_anq.anq.acting.base import ActingRule, Decision, Embed, RuleDescription, uniform_actions
 from sb3_anq.anq.acting.best_q import BestQ
 from sb3_anq.anq.acting.elite import EliteEpisodes, EliteRule
 from sb3_anq.anq.acting.elite_ars import EliteARS
 
 __all__ = ["ACTING_RULES", "ActingRule", "BestQ", "Decision", "EliteARS", "EliteEpisodes", "EliteRule", "Embed",
-           "rule_class", "uniform_actions"]
+           "RuleDescription", "rule_class", "uniform_actions"]
 
 #: The rules by the names ``policy_kwargs=dict(acting_rule=...)`` takes (a class works as well).
 ACTING_RULES: dict[str, type[ActingRule]] = {"best_q": BestQ, "elite": EliteRule, "elite_ars": EliteARS}

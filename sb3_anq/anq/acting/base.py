@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -18,19 +18,49 @@ class Decision(NamedTuple):
     What a rule decided for ``n`` observations from ``k`` rows each, and how the action was formed:
     ``weights is None``: each action is the stored action of the row ``chosen``; otherwise it is
     ``clip(weighted_sum, -1, 1)`` with ``weighted_sum = sum_j weights[:, j] * stored_action(keys[:, j])``,
-    or ``clip(weighted_sum + correction, -1, 1)`` where the rule adds a correction.
+    or ``clip(weighted_sum + correction, -1, 1)`` where the rule adds a correction. Every number here
+    is in scaled units (the action bounds mapped to [-1, 1], as the memory stores actions): the rule
+    computes there, and the policy unscales the result to the env's bounds. These fields alone say
+    how an action was formed; an explanation words them with the rule's :meth:`ActingRule.describe`.
     """
 
     actions: np.ndarray  #: (n, action_dim), scaled to [-1, 1]
     chosen: np.ndarray  #: (n,) key of the row whose action was taken (or of largest weight); -1: random
     keys: np.ndarray  #: (n, k) the rows used as evidence, nearest first (-1: none)
-    #: (n, k) cosine similarity of the embeddings; the elite: minus the standardised observation distance
+    #: (n, k) the rule's nearness of each row, larger is nearer (its meaning: ``RuleDescription.nearness``)
     similarities: np.ndarray
-    rule: str  #: "q" (eq. 9), "elite" (the nearest elite row) or "elite regression"
+    rule: str  #: the name of the rule that decided (``ActingRule.name``)
     weights: np.ndarray | None = None  #: (n, k) each row's weight in the action
-    weighted_sum: np.ndarray | None = None  #: (n, action_dim) the sum before the clip (scaled units)
-    #: (n, action_dim) a term added to ``weighted_sum`` before the clip (:class:`EliteARS`: ``M z``)
+    #: (n, action_dim) the sum before the clip (scaled units); given whenever ``weights`` is
+    weighted_sum: np.ndarray | None = None
+    #: (n, action_dim) a term added to ``weighted_sum`` before the clip (scaled units; :class:`EliteARS`: ``M z``)
     correction: np.ndarray | None = None
+
+
+class RuleDescription(NamedTuple):
+    """
+    How a rule's decisions read in words: what an explanation's text, the report and the viewer say
+    beside the numbers of a :class:`Decision` (which alone say how the action was formed, and are
+    shown whatever the words). Each is a phrase that fits the sentence its comment gives.
+    """
+
+    #: "ANQ's policy is its memory: in each state it ..." (how the deterministic policy acts)
+    policy: str = "in each state it forms the action from memory rows by its acting rule"
+    #: "in 10 <evidence>", "the actions I took in the 10 <evidence>": what the rows ``keys`` are
+    evidence: str = "memory rows the rule used"
+    #: "this is what I did in <chosen>" (``weights is None``): why the row ``chosen`` is the one
+    chosen: str = "the row the rule chose"
+    #: "My action combines ...: <weights>" (``weights`` given): what the weights are
+    weights: str = "the rule's weights"
+    #: what ``Decision.similarities`` is called, and its sign: the number shown is ``nearness_sign * similarity``
+    nearness: str = "similarity"
+    nearness_sign: float = 1.0
+    nearness_note: str = ""  #: how the nearness is measured, a sentence (empty: nothing to add)
+    correction: str = "correction"  #: the symbol of ``Decision.correction`` in formulas
+    correction_note: str = "the rule's correction"  #: what it is, in words
+    facts: tuple[tuple[str, str], ...] = ()  #: more lines of the report's facts table (name, value)
+    #: values the rule gives some rows, by key (the elite: each row's episode return), shown as columns
+    row_values: Mapping[str, Mapping[int, float]] = {}
 
 
 class ActingRule:
@@ -62,6 +92,14 @@ class ActingRule:
 
     def explore(self, observations: np.ndarray) -> np.ndarray:
         return self.act(observations).actions
+
+    def describe(self, decision: Decision | None = None) -> RuleDescription:
+        """
+        How ``decision`` (which this rule just made: None, a decision it would make now) reads in
+        words. An explanation shows its numbers exactly whatever this says; a rule overrides it for
+        words of its own (the default names nothing the rule does not say).
+        """
+        return RuleDescription()
 
     def without_noise(self) -> np.ndarray | None:
         """

@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 from gymnasium import spaces
 
-from sb3_anq.anq.acting.base import ActingRule, Decision, Embed, uniform_actions
+from sb3_anq.anq.acting.base import ActingRule, Decision, Embed, RuleDescription, uniform_actions
 
 
 class BestQ(ActingRule):
@@ -21,6 +21,13 @@ class BestQ(ActingRule):
     def __init__(self, action_space: spaces.Box, embed: Embed, n_neighbors: int = 10):
         super().__init__(action_space, embed, n_neighbors)
         self._warned_random = False
+
+    def describe(self, decision: Decision | None = None) -> RuleDescription:
+        return RuleDescription(
+            policy=("in each state it retrieves the most similar past states and repeats the action taken in the one "
+                    "worth the most (the highest q)"),
+            evidence="similar past states", chosen="the one that turned out best (the highest q among the neighbours)",
+            nearness="similarity", nearness_note="similarity: the cosine similarity of the Sim-Encoder's embeddings")
 
     def neighbors(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """SEARCH the memory for the ``n_neighbors`` nearest rows of each observation: ``(keys, similarities)``."""

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from sb3_anq.anq.acting.base import ActingRule, Decision, Embed
+from sb3_anq.anq.acting.base import ActingRule, Decision, Embed, RuleDescription
 from sb3_anq.anq.acting.best_q import BestQ
 from sb3_anq.memory import KeyValueMemory
 
@@ -99,6 +99,13 @@ class EliteEpisodes:
                              self.episode_ids[kept], self.mean, self.std)
 
 
+#: What the elite's nearness is (an explanation's similarity under the elite rules is minus it).
+DISTANCE_NOTE = (
+    "distance: between this state and the row's state, the Euclidean distance of the observations with each "
+    "dimension standardised by the memory's mean and standard deviation at the last learning phase "
+    "(the explanation's similarity is minus it, so that larger is nearer under every rule)")
+
+
 @functools.cache
 def _ridge_penalty(size: int, ridge: float) -> np.ndarray:
     """``ridge`` on the gains' diagonal; the intercept is not shrunk: the weights sum to 1."""
@@ -145,6 +152,26 @@ class EliteRule(ActingRule):
     def attach(self, memory: KeyValueMemory, rng: np.random.Generator | None = None) -> None:
         super().attach(memory, rng)
         self.paper.attach(memory, rng)
+
+    def describe(self, decision: Decision | None = None) -> RuleDescription:
+        elite = self.elite
+        if elite is None:  # the paper's rule acts until the first refresh
+            return self.paper.describe(decision)
+        words = RuleDescription(
+            policy=(f"in each state it repeats the action taken in the most similar state of its {elite.n_episodes} "
+                    "best stored episodes"),
+            evidence="nearest states of my best episodes (the finished episodes of highest return in my memory)",
+            chosen="the nearest of them", nearness="distance", nearness_sign=-1.0, nearness_note=DISTANCE_NOTE,
+            facts=(("best episodes (the elite)", f"{elite.n_episodes} episodes, {len(elite)} rows, returns "
+                                                 f"{elite.returns.min():.1f} to {elite.returns.max():.1f}"),),
+            row_values={"episode return": dict(zip(elite.keys.tolist(), elite.returns.tolist()))})
+        if self.elite_neighbors == 1:
+            return words
+        return words._replace(
+            policy=(f"in each state it combines the actions taken in the {self.elite_neighbors} most similar states of its "
+                    f"{elite.n_episodes} best stored episodes (a locally weighted regression on the state: the action is "
+                    "the weighted sum of their stored actions, clipped to the action bounds)"),
+            weights="a locally weighted linear regression of the action on the state, evaluated here")
 
     def act(self, observations: np.ndarray) -> Decision:
         elite = self.elite

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from sb3_anq.anq.acting.base import Decision, Embed
+from sb3_anq.anq.acting.base import Decision, Embed, RuleDescription
 from sb3_anq.anq.acting.elite import EliteRule
 
 
@@ -78,6 +78,19 @@ class EliteARS(EliteRule):
         correction = z @ gains.T if gains.ndim == 2 else np.einsum("nad,nd->na", gains, z)
         actions = np.clip(decision.weighted_sum + correction, -1.0, 1.0).astype(np.float32)
         return decision._replace(actions=actions, correction=correction)
+
+    def describe(self, decision: Decision | None = None) -> RuleDescription:
+        words = super().describe(decision)
+        if self.elite is None or self.correction is None:
+            return words
+        return words._replace(
+            policy=(f"in each state it combines the actions taken in the {self.elite_neighbors} most similar states of its "
+                    f"{self.elite.n_episodes} best stored episodes (a locally weighted regression on the state: the weighted "
+                    "sum of their stored actions) and adds a linear correction of the state, M z, that random search learnt "
+                    f"from its exploring episodes' returns ({self.updates} updates), clipped to the action bounds"),
+            correction="M z",
+            correction_note=("my linear correction of the state (z: this state standardised by my best episodes' mean and "
+                             "std; M: the matrix random search has learnt from my exploring episodes' returns)"))
 
     def act(self, observations: np.ndarray) -> Decision:
         decision = super().act(observations)
