@@ -72,6 +72,40 @@ def test_the_report_and_the_viewer_show_the_correction(model, tmp_path):
     assert '"correction":[' in (tmp_path / "viewer.html").read_text()
 
 
+def test_the_correction_is_in_scaled_units_everywhere(model, tmp_path):
+    """
+    ``why.correction``, the text's ``M z``, the report's and the viewer's are one number, in scaled
+    units ([-1, 1], where the rule sums): on Pendulum-v1 (bounds [-2, 2]) the env's units would be
+    twice it. Each place says so.
+    """
+    import json
+    import re
+
+    from sb3_anq.explain.episode import run_episode
+    from sb3_anq.explain.report import write_report
+    from sb3_anq.explain.viewer import write_viewer
+
+    assert np.allclose(model.action_space.high, 2.0)
+    numbers = lambda text: [float(x) for x in re.findall(r"-?\d+\.\d+", text)]  # noqa: E731
+    episode = run_episode(model, "Pendulum-v1", max_steps=20)
+    why = episode.explanations[0]
+    assert np.abs(why.correction).max() > 1e-3  # large enough for a factor of 2 to show at 4 decimals
+    text = str(why)
+    assert "In scaled units" in text and np.allclose(numbers(text.split("M z = ")[1])[0], why.correction, atol=5e-5)
+    summary = write_report(model, "Pendulum-v1", tmp_path / "report.html", n_samples=2, top=2, max_steps=20, render=False)
+    sections = summary.path.read_text().split("<section><h2>Step ")[1:]
+    for step, section in zip(summary.sampled_steps, sections):
+        shown = numbers(re.search(r'<b class="correction">(.*?)</b>', section).group(1))
+        assert np.allclose(shown, episode.explanations[step].correction, atol=5e-5) and "in scaled units" in section
+    viewer = write_viewer(model, "Pendulum-v1", tmp_path / "viewer.html", max_steps=20, render=False, forget_rows=0)
+    data = json.loads(re.search(r'<script id="anq-data" type="application/json">(.*?)</script>', viewer.path.read_text(),
+                                flags=re.S).group(1))
+    for step, explanation in zip(data["steps"], episode.explanations):
+        assert np.allclose(step["correction"], explanation.correction, rtol=1e-6, atol=1e-9)
+        assert np.allclose(step["weightedSum"], explanation.weighted_sum, rtol=1e-6, atol=1e-9)
+        assert "in scaled units" in step["combination"]
+
+
 def test_saving_keeps_the_correction_and_learning_goes_on_after_a_load(model, tmp_path):
     model.save(tmp_path / "ars.zip")
     loaded = ANQ.load(tmp_path / "ars.zip", env=make_vec_env("Pendulum-v1", n_envs=1, seed=1))
