@@ -106,6 +106,12 @@ DISTANCE_NOTE = (
     "(the explanation's similarity is minus it, so that larger is nearer under every rule)")
 
 
+def _among(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """Which of ``keys`` are in ``wanted`` (a few: one search of each key among them, faster than ``np.isin`` here)."""
+    wanted = np.unique(wanted)
+    return wanted[np.minimum(np.searchsorted(wanted, keys), len(wanted) - 1)] == keys
+
+
 @functools.cache
 def _ridge_penalty(size: int, ridge: float) -> np.ndarray:
     """``ridge`` on the gains' diagonal; the intercept is not shrunk: the weights sum to 1."""
@@ -157,19 +163,20 @@ class EliteRule(ActingRule):
         elite = self.elite
         if elite is None:  # the paper's rule acts until the first refresh
             return self.paper.describe(decision)
+        n_episodes = elite.n_episodes
+        used = slice(None) if decision is None else _among(elite.keys, decision.keys)  # not a dict of every elite row
         words = RuleDescription(
-            policy=(f"in each state it repeats the action taken in the most similar state of its {elite.n_episodes} "
-                    "best stored episodes"),
+            policy=f"in each state it repeats the action taken in the most similar state of its {n_episodes} best stored episodes",
             evidence="nearest states of my best episodes (the finished episodes of highest return in my memory)",
             chosen="the nearest of them", nearness="distance", nearness_sign=-1.0, nearness_note=DISTANCE_NOTE,
-            facts=(("best episodes (the elite)", f"{elite.n_episodes} episodes, {len(elite)} rows, returns "
+            facts=(("best episodes (the elite)", f"{n_episodes} episodes, {len(elite)} rows, returns "
                                                  f"{elite.returns.min():.1f} to {elite.returns.max():.1f}"),),
-            row_values={"episode return": dict(zip(elite.keys.tolist(), elite.returns.tolist()))})
+            row_values={"episode return": dict(zip(elite.keys[used].tolist(), elite.returns[used].tolist()))})
         if self.elite_neighbors == 1:
             return words
         return words._replace(
             policy=(f"in each state it combines the actions taken in the {self.elite_neighbors} most similar states of its "
-                    f"{elite.n_episodes} best stored episodes (a locally weighted regression on the state: the action is "
+                    f"{n_episodes} best stored episodes (a locally weighted regression on the state: the action is "
                     "the weighted sum of their stored actions, clipped to the action bounds)"),
             weights="a locally weighted linear regression of the action on the state, evaluated here")
 
