@@ -315,7 +315,7 @@ def _combination_table(explanation: Explanation, action_space: Any) -> str:
                     f"<td>{fmt(before_clip, 4)} &rarr; {fmt(explanation.scaled_action, 4)} &rarr; {fmt(explanation.action, 4)}</td>"
                     + "<td></td>" * len(columns) + "</tr>")
     note = f'<p class="note">{html.escape(terms.words.nearness_note)}.</p>' if terms.words.nearness_note else ""
-    return (f'<div class="how"><h3>How the action was formed</h3>{combination_html(explanation, action_space)}'
+    return (f'<div class="how">{combination_html(explanation, action_space)}'
             f'<table class="rows">{head}{"".join(body)}</table>{note}</div>')
 
 
@@ -341,7 +341,7 @@ figure {{ margin: 0; padding: 4px; border: 3px solid #ccc; font-size: 11px; flex
 figure img {{ display: block; width: 100%; max-width: {card_width}px; height: auto; }}
 figure.now {{ border-color: #222; }} figure.chosen {{ border-color: {CHOSEN_COLOUR}; }} figure.other {{ border-color: #9ecae1; }}
 p.note {{ font-size: 11px; color: #555; margin: 4px 0; }}
-div.how h3 {{ font-size: 14px; margin: 8px 0 2px; }} div.how p.combination {{ font-size: 13px; margin: 2px 0 4px; max-width: 110ch; }}
+div.how p.combination {{ font-size: 13px; margin: 2px 0 4px; max-width: 110ch; }}
 table.rows {{ font-size: 11px; }} table.rows td {{ padding: 1px 8px; font-variant-numeric: tabular-nums; }}
 table.rows tr.chosen td {{ color: {CHOSEN_COLOUR}; font-weight: bold; }} table.rows tr.sum td {{ border-top: 2px solid #888; font-weight: bold; }}
 img.plot {{ display: block; margin-top: 6px; max-width: 100%; }}
