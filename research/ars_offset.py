@@ -26,11 +26,11 @@ class OffsetARS(EliteARS):
         self.alive_bonus_offset, self.noise_free_pairs = float(alive_bonus_offset), bool(noise_free_pairs)
         self._quiet: np.ndarray | None = None
 
-    def score(self, episode: int) -> float:
+    def score(self, episode: int, episode_return: float) -> float:
         memory = self.memory
         assert memory is not None
-        rows = memory.alive & (memory.episode_ids == int(episode))
-        return float(memory.rewards[rows].sum(dtype=np.float64)) + self.alive_bonus_offset * float(rows.sum())
+        steps = np.count_nonzero(memory.alive & (memory.episode_ids == int(episode)))
+        return episode_return + self.alive_bonus_offset * float(steps)
 
     def explore(self, observations: np.ndarray) -> np.ndarray:
         actions = super().explore(observations)

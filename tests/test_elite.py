@@ -49,17 +49,15 @@ def test_the_deterministic_policy_takes_the_nearest_elite_rows_action(elite_mode
     assert "best episodes" in str(explanations[0])
 
 
-class _Episodes:
-    """A memory stand-in for the rule's draw: every env starts an episode at each step."""
+class _Envs:
+    """A memory stand-in for the rule's draw: ``n_envs`` envs."""
 
     def __init__(self, n_envs):
         self.n_envs = n_envs
 
-    def steps_into_episode(self):
-        return np.zeros(self.n_envs, dtype=np.int64)
-
 
 def test_exploring_episodes_draw_whether_they_follow_the_elite(elite_model):
+    """The algorithm tells the rule which episodes ended; each env's next episode draws whether it follows the elite."""
     rule = elite_model.acting_rule
     obs = np.random.default_rng(2).normal(size=(20, 3)).astype(np.float32)
     by_q, from_elite = rule.paper.act(obs), rule.act(obs)
@@ -68,14 +66,18 @@ def test_exploring_episodes_draw_whether_they_follow_the_elite(elite_model):
     assert not set(rule.elite.keys.tolist()) >= set(by_q.chosen.tolist())
     memory, following = rule.memory, rule.following
     try:
-        rule.memory = _Episodes(20)
+        rule.memory = _Envs(20)
         rng_state = rule.rng.bit_generator.state
-        explored = rule.explore(obs)
+        rule.episodes_ended(np.arange(20), np.arange(20), np.zeros(20))
         rule.rng.bit_generator.state = rng_state
-        mask = rule.rng.random(20) < rule.elite_fraction  # the draw explore made, one per episode start
+        mask = rule.rng.random(20) < rule.elite_fraction  # the draw the episode ends made, one per new episode
         assert np.array_equal(rule.following, mask) and 0 < mask.sum() < 20
+        explored = rule.explore(obs)
         assert np.array_equal(explored[mask], from_elite.actions[mask])
         assert np.array_equal(explored[~mask], by_q.actions[~mask])
+        state = rule.rng.bit_generator.state
+        rule.explore(obs)  # no episode ended: no draw, the same envs follow
+        assert rule.rng.bit_generator.state == state and np.array_equal(rule.following, mask)
     finally:
         rule.memory, rule.following = memory, following
 

@@ -166,3 +166,26 @@ def test_trajectory_bound_and_noise_decay_in_a_run():
     has_bound = end != np.arange(len(keys))
     assert has_bound.sum() > len(keys) // 2
     assert (q[has_bound] >= partial[has_bound] + discount[has_bound] * q[end[has_bound]] - 2 * model.q_tolerance).all()
+
+
+def test_the_acting_rule_is_told_of_each_episode_end_with_its_return():
+    """``learn`` calls the rule's ``episodes_ended`` at the step that ended episodes (rows APPENDed), and only then."""
+    from sb3_anq.anq.acting import BestQ
+
+    calls = []
+
+    class Listening(BestQ):
+        def episodes_ended(self, envs, episodes, returns):
+            calls.append((envs.copy(), episodes.copy(), returns.copy(), self.memory.steps_into_episode()[envs].copy()))
+
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), seed=0,
+                **{**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"], "acting_rule": Listening}})
+    model.learn(900)  # 450 steps per env: each env's episodes end (time limit, 200 steps) at its steps 200 and 400
+    assert len(calls) == 2
+    rows = model.memory.get(model.memory.live_keys())
+    for envs, episodes, returns, steps in calls:
+        assert envs.tolist() == [0, 1] and steps.tolist() == [0, 0]  # the envs' next steps begin new episodes
+        for episode, episode_return in zip(episodes, returns):
+            in_episode = rows["episode_id"] == episode
+            assert in_episode.sum() == 200 and rows["truncated"][in_episode].sum() == 1
+            assert episode_return == rows["reward"][in_episode].sum(dtype=np.float64)

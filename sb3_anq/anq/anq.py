@@ -209,7 +209,10 @@ class ANQ(OffPolicyAlgorithm):
             new_obs_, reward_ = vec_normalize.get_original_obs(), vec_normalize.get_original_reward()
         else:
             self._last_original_obs, new_obs_, reward_ = self._last_obs, new_obs, reward
-        replay_buffer.append_step(  # type: ignore[attr-defined]  # APPEND
+        memory: ANQMemory = replay_buffer  # type: ignore[assignment]
+        ended = np.flatnonzero(dones) if dones.any() else None
+        episodes = None if ended is None else memory.current_episodes()[ended]
+        memory.append_step(  # APPEND
             self._last_original_obs, new_obs_, buffer_action, reward_, dones, infos,
             first_timestep=self.num_timesteps - len(dones) + 1, sim_states=getattr(self, "_last_sim_states", None),
             unnormalize=None if vec_normalize is None else vec_normalize.unnormalize_obs,
@@ -217,6 +220,9 @@ class ANQ(OffPolicyAlgorithm):
         self._last_obs = new_obs  # type: ignore[assignment]
         if vec_normalize is not None:
             self._last_original_obs = new_obs_
+        if episodes is not None:  # the acting rule learns from whole episodes there (e.g. ARS's returns)
+            returns = np.array([memory.episode_return(episode) for episode in episodes.tolist()])
+            self.policy.acting_rule.episodes_ended(ended, episodes, returns)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------ the learning loop (Algorithm 1)
     def learn(self: SelfANQ, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 4,

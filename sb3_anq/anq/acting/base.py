@@ -37,7 +37,9 @@ class ActingRule:
     """
     How the policy acts from its memory. ``act`` is the deterministic policy; ``explore`` the
     exploring policy's action before the noise (one row per env, called once per env step by
-    ``learn``); ``refresh`` is Algorithm 1's last step (after policy evaluation); ``forget`` drops rows.
+    ``learn``); ``episodes_ended`` is told by ``learn`` which envs' episodes ended at a step (where a
+    rule learns from whole episodes); ``refresh`` is Algorithm 1's last step (after policy evaluation);
+    ``forget`` drops rows.
 
     :param action_space: the env's action space (uniform actions before any index exists)
     :param embed: the Sim-Encoder's embedding of a batch of observations (``ANQPolicy.embed``)
@@ -70,6 +72,13 @@ class ActingRule:
         noise stream does not depend on this answer.
         """
         return None
+
+    def episodes_ended(self, envs: np.ndarray, episodes: np.ndarray, returns: np.ndarray) -> None:
+        """
+        At the env step that ended them, once its rows are APPENDed: the episodes ``episodes`` (their
+        ``episode_id`` in the memory) of the envs ``envs`` ended, with ``returns`` (the sums of their
+        stored rewards). The envs' next steps begin new episodes.
+        """
 
     def refresh(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
         """

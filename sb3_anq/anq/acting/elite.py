@@ -166,7 +166,7 @@ class EliteRule(ActingRule):
     def explore(self, observations: np.ndarray) -> np.ndarray:
         if self.elite is None:
             return self.paper.act(observations).actions
-        following = self._following(len(observations))
+        following = self._followers(len(observations))
         if not following.any():
             return self.paper.act(observations).actions
         if following.all():
@@ -175,18 +175,33 @@ class EliteRule(ActingRule):
         actions[following] = self.act(observations[following]).actions
         return actions
 
-    def _following(self, n_envs: int) -> np.ndarray:
-        """Which envs' current episodes follow the elite, drawn at each episode's first step."""
-        if len(self.following) != n_envs:
-            self.following = np.zeros(n_envs, dtype=bool)
-        starts = self.memory.steps_into_episode() == 0  # type: ignore[union-attr]
-        if starts.any():
+    def episodes_ended(self, envs: np.ndarray, episodes: np.ndarray, returns: np.ndarray) -> None:
+        if self.elite is not None:
+            self._begin_episodes(envs)
+
+    def _begin_episodes(self, envs: np.ndarray) -> None:
+        """The envs ``envs`` begin an episode: draw which of them follow the elite in it."""
+        following = self._followers(self.memory.n_envs)  # type: ignore[union-attr]
+        if len(envs):
             if self.rng is None:
                 raise RuntimeError("the elite rule draws which episodes follow it from the algorithm's random stream: none attached.")
-            self.following[starts] = self.rng.random(int(starts.sum())) < self.elite_fraction
+            following[envs] = self.rng.random(len(envs)) < self.elite_fraction
+
+    def _followers(self, n_envs: int) -> np.ndarray:
+        """Per env: does its current episode follow the elite (none, for a number of envs not seen before)."""
+        if len(self.following) != n_envs:
+            self.following = np.zeros(n_envs, dtype=bool)
         return self.following
 
     def refresh(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
+        first = self.elite is None
+        logged = self._choose_elite(keys, rows, observations)
+        if first and self.elite is not None:  # the envs whose last step ended an episode begin one with the elite
+            self._begin_episodes(np.flatnonzero(self.memory.steps_into_episode() == 0))  # type: ignore[union-attr]
+        return logged
+
+    def _choose_elite(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
+        """The elite from the memory's live rows ``keys``, as ``refresh`` takes them; returns what to log."""
         positions, returns = self.rank_episodes(keys)
         if not len(positions):
             return {}

@@ -52,7 +52,7 @@ class EliteARS(EliteRule):
         self.directions: np.ndarray | None = None  # the batch's delta_i, (N, action_dim, obs_dim)
         self.results = np.full((self.n_directions, 2), np.nan)  # r_i+ and r_i-
         self.pending: list[tuple[int, int]] = []  # (direction, side) not yet run
-        self.running: dict[int, tuple[int, int, int]] = {}  # env -> (direction, side, episode id)
+        self.running: dict[int, tuple[int, int]] = {}  # env -> (direction, side) of its current episode
 
     def _new_batch(self) -> None:
         assert self.correction is not None and self.rng is not None
@@ -61,8 +61,8 @@ class EliteARS(EliteRule):
         self.pending = [(i, side) for i in range(self.n_directions) for side in (0, 1)]
         self.running = {}
 
-    def refresh(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
-        logged = super().refresh(keys, rows, observations)
+    def _choose_elite(self, keys: np.ndarray, rows: dict[str, np.ndarray], observations: np.ndarray) -> dict[str, float]:
+        logged = super()._choose_elite(keys, rows, observations)
         if self.elite is not None and self.correction is None:
             self.correction = np.zeros((self.action_space.shape[0], self.elite.observations.shape[1]))
         if self.correction is not None and self.directions is None:  # the first batch, or the first after a load
@@ -88,7 +88,7 @@ class EliteARS(EliteRule):
     def explore(self, observations: np.ndarray) -> np.ndarray:
         if self.elite is None or self.correction is None:
             return super().explore(observations)
-        following = self._following(len(observations))
+        following = self._followers(len(observations))
         actions = np.empty((len(observations), self.action_space.shape[0]), dtype=np.float32)
         if not following.all():
             actions[~following] = self.paper.act(observations[~following]).actions
@@ -97,36 +97,33 @@ class EliteARS(EliteRule):
             gains = np.repeat(self.correction[None], len(envs), axis=0)
             for row, env in enumerate(envs):
                 if env in self.running:
-                    direction, side, _ = self.running[env]
+                    direction, side = self.running[env]
                     gains[row] += SIGNS[side] * self.exploration * self.directions[direction]  # type: ignore[index]
             actions[envs] = self._correct(EliteRule.act(self, observations[envs]), observations[envs], gains).actions
         return actions
 
-    def _following(self, n_envs: int) -> np.ndarray:
-        """:class:`EliteRule`'s draw, and each elite-following episode's side of a pair (returns recorded as episodes end)."""
-        memory = self.memory
-        assert memory is not None
-        starts = np.flatnonzero(memory.steps_into_episode() == 0)
-        for env in starts:  # the env's previous episode has ended: record its side's return
-            if int(env) in self.running:
-                direction, side, episode = self.running.pop(int(env))
-                self.results[direction, side] = self.score(episode)
+    def episodes_ended(self, envs: np.ndarray, episodes: np.ndarray, returns: np.ndarray) -> None:
+        """Record the score of each perturbed episode that ended (ARS's step once the batch is complete), then the elite's draw."""
+        for env, episode, episode_return in zip(envs.tolist(), episodes.tolist(), returns.tolist()):
+            if env in self.running:
+                direction, side = self.running.pop(env)
+                self.results[direction, side] = self.score(episode, episode_return)
                 if not np.isnan(self.results).any():  # the batch is complete
                     self._update()
-        following = super()._following(n_envs)
-        if not len(starts):  # most env steps: no episode began, nothing to assign
-            return following
-        episodes = memory.current_episodes()
-        for env in starts:
-            if following[env] and self.pending and self.correction is not None:
-                direction, side = self.pending.pop(0)
-                self.running[int(env)] = (direction, side, int(episodes[env]))
-        return following
+        super().episodes_ended(envs, episodes, returns)
 
-    def score(self, episode: int) -> float:
-        """ARS's score of a perturbed episode that has ended: its return."""
-        assert self.memory is not None
-        return self.memory.episode_return(episode)
+    def _begin_episodes(self, envs: np.ndarray) -> None:
+        """:class:`EliteRule`'s draw, then each elite-following episode's side of a pair, while the batch has one to run."""
+        super()._begin_episodes(envs)
+        if self.correction is None:
+            return
+        for env in envs.tolist():
+            if self.following[env] and self.pending:
+                self.running[env] = self.pending.pop(0)
+
+    def score(self, episode: int, episode_return: float) -> float:
+        """ARS's score of the perturbed episode ``episode``, which has ended with ``episode_return``: that return."""
+        return episode_return
 
     def _update(self) -> None:
         """ARS V2-t's step from the batch's returns, then a new batch."""
