@@ -72,7 +72,7 @@ def test_explain_action_is_predict_exactly(saved_agent, tmp_path):
 def test_evidence_rows_are_the_memory_rows(saved_agent):
     model, _ = saved_agent
     obs = _observations(model, 100, seed=3)
-    keys, sims = model.policy.neighbors(obs)
+    keys, sims = model.acting_rule.neighbors(obs)
     for i, explanation in enumerate(model.explain(obs)):
         evidence_keys = np.array([e.key for e in explanation.evidence])
         np.testing.assert_array_equal(evidence_keys, keys[i])  # all retrieved rows, best first

@@ -177,6 +177,17 @@ def test_hyperparameters_are_checked_at_construction_and_at_load(saved, kwargs, 
             ANQ.load(path, **kwargs)
 
 
+def test_n_neighbors_has_one_owner_the_policy(saved):
+    """ANQ's n_neighbors goes to the policy (its acting rule and the value estimate read it there); twice is refused."""
+    model = ANQ("MlpPolicy", "Pendulum-v1", n_neighbors=7, **{k: v for k, v in TINY.items() if k != "n_neighbors"})
+    assert model.n_neighbors == model.policy.n_neighbors == model.acting_rule.n_neighbors == 7
+    with pytest.raises(ValueError, match="n_neighbors is given twice"):
+        ANQ("MlpPolicy", "Pendulum-v1", **{**TINY, "policy_kwargs": {**TINY["policy_kwargs"], "n_neighbors": 3}})
+    _, path = saved
+    loaded = ANQ.load(path, n_neighbors=3)
+    assert loaded.n_neighbors == loaded.acting_rule.n_neighbors == 3 and "n_neighbors" not in vars(loaded)
+
+
 # ---------------------------------------------------------------------------------------- files
 # ---------------------------------------------------------------------------------------- soak
 @pytest.mark.slow

@@ -143,8 +143,12 @@ def test_vec_normalize_stores_raw_observations():
 def test_sb3_action_noise_object_is_used():
     noise = OrnsteinUhlenbeckActionNoise(mean=np.zeros(1), sigma=0.2 * np.ones(1))
     model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, action_noise=noise, **SMALL)
-    assert model.action_noise is noise and model.policy.action_noise is noise
+    assert model.action_noise is noise and not hasattr(model.policy, "action_noise")  # one owner: the algorithm
     model.learn(600)
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    deterministic = model.predict(obs, deterministic=True)[0]
+    assert not np.array_equal(model.predict(obs)[0], deterministic)  # the algorithm's noise, drawn once
+    assert np.array_equal(model.policy.predict(obs)[0], deterministic)  # the policy alone has none
 
 
 def test_trajectory_bound_and_noise_decay_in_a_run():
@@ -154,7 +158,6 @@ def test_trajectory_bound_and_noise_decay_in_a_run():
     # noise stepped down at each phase: after the last one (at 2000 of 2000 steps) it is the final value
     assert model._n_learning_phases == 4
     assert np.allclose(model.action_noise.sigma, 0.0, atol=1e-6) and model.logger.name_to_value["train/noise_std"] == 0.0
-    assert model.policy.action_noise is model.action_noise
     # every q is at least its row's own-trajectory return bootstrapped by the chain end's q
     from sb3_anq.memory import trajectory_terms
 

@@ -123,7 +123,13 @@ class ANQ(OffPolicyAlgorithm):
             tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed, sde_support=False,
             supported_action_spaces=(spaces.Box,), support_multi_env=True,
         )
-        self.n_neighbors = n_neighbors
+        # n_neighbors is the policy's (its acting rule retrieves that many rows, and the value estimate
+        # takes as many): ANQ passes its argument on, as SB3 passes use_sde, and refuses a second value.
+        given = self.policy_kwargs.get("n_neighbors")
+        if given is not None and given != n_neighbors:
+            raise ValueError(f"n_neighbors is given twice, {n_neighbors} to ANQ and {given} in policy_kwargs: "
+                             "pass it to ANQ only (ANQ(n_neighbors=...)).")
+        self.policy_kwargs = {**self.policy_kwargs, "n_neighbors": n_neighbors}
         self.q_tolerance = q_tolerance
         self.max_q_iterations = max_q_iterations
         self.q_lower_bound = q_lower_bound
@@ -149,18 +155,22 @@ class ANQ(OffPolicyAlgorithm):
         return OffPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
 
     def _setup_model(self) -> None:
+        # ANQ.load(path, n_neighbors=k) sets an attribute (and files written before n_neighbors was the
+        # policy's hold one, equal to their policy_kwargs'): it goes to the policy.
+        if "n_neighbors" in self.__dict__:
+            self.policy_kwargs = {**self.policy_kwargs, "n_neighbors": self.__dict__.pop("n_neighbors")}
         check_hyperparameters(self)
         self.replay_buffer_kwargs = dict(self.replay_buffer_kwargs or {})
         if "sim_state_dim" not in self.replay_buffer_kwargs:  # a loaded model keeps its saved width
             self.replay_buffer_kwargs["sim_state_dim"] = SimStateReader.width(self.env, self.store_sim_state)
-        self.policy_kwargs = {**self.policy_kwargs, "n_neighbors": int(self.n_neighbors)}
+        self.policy_kwargs = {**self.policy_kwargs, "n_neighbors": int(self.policy_kwargs["n_neighbors"])}
         super()._setup_model()
         self.action_noise = with_noise_stream(self.action_noise, int(np.prod(self.action_space.shape)), self._noise_rng)  # type: ignore[arg-type]
         self._attach()
 
     def _attach(self) -> None:
-        """Give the policy the memory, the exploration noise and the acting rule's random stream."""
-        self.policy.attach(self.replay_buffer, self.action_noise, self._rule_rng)
+        """Give the policy the memory and the acting rule's random stream."""
+        self.policy.attach(self.replay_buffer, self._rule_rng)
 
     def load_replay_buffer(self, path: Any, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer`` (a pickled memory), then the policy acts from the loaded memory."""
@@ -177,6 +187,18 @@ class ANQ(OffPolicyAlgorithm):
             warnings.warn("set_parameters copied the Sim-Encoder's weights only: ANQ's policy is its memory, and this "
                           "model's memory is empty, so it acts at random. Use ANQ.load(path) for the whole agent, or "
                           "load_replay_buffer.", stacklevel=2)
+
+    @property
+    def n_neighbors(self) -> int:
+        """Rows retrieved per action choice and per value estimate (paper 10): the policy's."""
+        policy = getattr(self, "policy", None)
+        return policy.n_neighbors if policy is not None else int(self.policy_kwargs["n_neighbors"])
+
+    def predict(self, observation: np.ndarray | dict[str, np.ndarray], state: tuple[np.ndarray, ...] | None = None,
+                episode_start: np.ndarray | None = None, deterministic: bool = False
+                ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``: the policy's action, and with ``deterministic=False`` one draw of the exploration noise added (eq. 10)."""
+        return self.policy.predict(observation, state, episode_start, deterministic, action_noise=self.action_noise)
 
     @property
     def memory(self) -> ANQMemory:  # the same object as replay_buffer
@@ -228,7 +250,6 @@ class ANQ(OffPolicyAlgorithm):
     def learn(self: SelfANQ, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 4,
               tb_log_name: str = "ANQ", reset_num_timesteps: bool = True, progress_bar: bool = False) -> SelfANQ:
         total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        self._attach()  # _setup_learn may have vectorised the action noise
         callback.on_training_start(locals(), globals())
         assert self.env is not None and isinstance(self.train_freq, TrainFreq)
         per_step = self.train_freq.unit == TrainFrequencyUnit.STEP

@@ -210,14 +210,13 @@ class ANQPolicy(BasePolicy):
     :param temperature: temperature of the contrastive loss
     :param optimizer_class: optimiser of the Sim-Encoder (paper: Adam)
     :param optimizer_kwargs: extra optimiser arguments
-    :param n_neighbors: rows retrieved per choice (ANQ sets it from its own ``n_neighbors``)
+    :param n_neighbors: rows retrieved per choice (ANQ passes its ``n_neighbors`` argument)
     :param acting_rule: ``"best_q"`` (the paper's, eq. 8-9), ``"elite"`` (the best stored episodes,
         not in the paper) or an :class:`~sb3_anq.anq.acting.ActingRule` subclass
     :param acting_rule_kwargs: the rule's own settings, e.g. ``dict(elite_episodes=10, elite_neighbors=16)``
     """
 
     memory: KeyValueMemory | None
-    action_noise: ActionNoise | None
     acting_rule: ActingRule
 
     def __init__(
@@ -257,21 +256,18 @@ class ANQPolicy(BasePolicy):
         self.acting_rule_kwargs = dict(acting_rule_kwargs or {})
         self.acting_rule = rule_class(acting_rule)(action_space, self.embed, n_neighbors, **self.acting_rule_kwargs)  # type: ignore[arg-type]
         self._acting_rule_spec = acting_rule
-        self.memory, self.action_noise = None, None  # given by the algorithm: attach()
+        self.memory = None  # given by the algorithm: attach()
         self._numpy_forward: Any = None  # the encoder's numpy forward while it can run in numpy (else False)
         self._set_action_bounds()
 
-    def attach(self, memory: KeyValueMemory, action_noise: ActionNoise | None = None,
-               rng: np.random.Generator | None = None) -> None:
-        """
-        Act from ``memory`` (the algorithm's), explore with ``action_noise`` (``predict(deterministic=False)``),
-        and draw the acting rule's own random choices from ``rng``.
-        """
-        self.memory, self.action_noise = memory, action_noise
+    def attach(self, memory: KeyValueMemory, rng: np.random.Generator | None = None) -> None:
+        """Act from ``memory`` (the algorithm's), and draw the acting rule's own random choices from ``rng``."""
+        self.memory = memory
         self.acting_rule.attach(memory, rng)
 
     @property
     def n_neighbors(self) -> int:
+        """Rows retrieved per choice: the acting rule's (ANQ's value estimate takes as many)."""
         return self.acting_rule.n_neighbors
 
     def _apply(self, *args: Any, **kwargs: Any) -> ANQPolicy:
@@ -329,12 +325,6 @@ class ANQPolicy(BasePolicy):
         return out
 
     # ------------------------------------------------------------------ acting
-    def neighbors(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """SEARCH the memory for the ``n_neighbors`` nearest rows of each observation: ``(keys, similarities)``."""
-        if self.memory is None:
-            raise RuntimeError("the policy has no memory attached: use it through the ANQ algorithm.")
-        return self.memory.search(self.embed(observations), self.n_neighbors, normalized=True)
-
     def choose(self, observations: np.ndarray) -> Decision:
         """The deterministic policy's decision for a batch of observations, with its evidence (the acting rule's ``act``)."""
         return self.acting_rule.act(observations)
@@ -374,14 +364,16 @@ class ANQPolicy(BasePolicy):
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
+        action_noise: ActionNoise | None = None,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """
         SB3's ``predict``: the action in the env's bounds. ``deterministic=True`` returns the acting
-        rule's action (the paper's: exactly the stored action of the best neighbour); otherwise the
-        exploration noise is added once and the result clipped to the bounds.
+        rule's action (the paper's: exactly the stored action of the best neighbour); otherwise one draw
+        of ``action_noise`` (the algorithm's exploration noise, which ``ANQ.predict`` passes) is added and
+        the result clipped to the bounds.
         """
         obs, vectorized = self.check_observation(observation)
-        actions = self.unscale_action(self.scaled_action(obs, None if deterministic else self.action_noise))
+        actions = self.unscale_action(self.scaled_action(obs, None if deterministic else action_noise))
         actions = actions.reshape((-1, *self.action_space.shape))  # type: ignore[misc]
         if not vectorized:
             actions = actions.squeeze(axis=0)
@@ -415,8 +407,8 @@ class ANQPolicy(BasePolicy):
         return obs, vectorized
 
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
-        actions = self.scaled_action(observation.cpu().numpy(), None if deterministic else self.action_noise)
-        return th.as_tensor(actions, device=self.device)
+        # The exploration noise is the algorithm's (ANQ.predict): the policy alone acts deterministically.
+        return th.as_tensor(self.scaled_action(observation.cpu().numpy()), device=self.device)
 
 
 def _clip_to_unit(actions: np.ndarray) -> np.ndarray:
