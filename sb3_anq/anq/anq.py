@@ -28,6 +28,7 @@ from sb3_anq.common.noise import step_noise_schedule, with_noise_stream
 from sb3_anq.common.q_iteration import QIterationResult, iterate_q
 from sb3_anq.common.sim_state import SimStateReader
 from sb3_anq.common.utils import release_free_heap
+from sb3_anq.explain.explanation import Explanation, explain
 from sb3_anq.memory import ANQMemory, episode_returns, sorted_positions
 
 SelfANQ = TypeVar("SelfANQ", bound="ANQ")
@@ -382,14 +383,12 @@ class ANQ(OffPolicyAlgorithm):
         return result
 
     # ------------------------------------------------------------------ explaining
-    def explain(self, observation: np.ndarray) -> Any:
+    def explain(self, observation: np.ndarray) -> Explanation | list[Explanation]:
         """
         Why does the deterministic policy take its action in ``observation``? An :class:`~sb3_anq.explain.Explanation`
         (a list for a batch): the action, exactly ``predict(observation, deterministic=True)``, the rows it came
         from and how they combine.
         """
-        from sb3_anq.explain.explanation import explain
-
         return explain(self.policy, observation)
 
     def forget(self, keys: Any) -> np.ndarray:

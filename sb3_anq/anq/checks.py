@@ -3,18 +3,37 @@
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import TrainFreq
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.common.q_iteration import LOWER_BOUNDS
 
-if TYPE_CHECKING:
-    from sb3_anq.anq.anq import ANQ
+
+class Settings(Protocol):
+    """What the checks read of the algorithm (``ANQ``, which imports this module): its arguments and where learning stands."""
+
+    batch_size: int
+    buffer_size: int
+    gamma: float
+    action_noise: ActionNoise | None
+    q_tolerance: float
+    max_q_iterations: int
+    gradient_steps: int
+    q_lower_bound: str
+    learning_starts: int
+    train_freq: TrainFreq | int | tuple[int, str]
+    env: VecEnv | None
+    num_timesteps: int
+    _steps_since_learning: int
+
+    @property
+    def n_neighbors(self) -> int: ...
 
 
 def check_policy(policy: Any, aliases: dict[str, Any]) -> None:
@@ -54,7 +73,7 @@ def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) ->
         )
 
 
-def check_hyperparameters(model: ANQ) -> None:
+def check_hyperparameters(model: Settings) -> None:
     """Raise a ``ValueError`` naming the first of ANQ's arguments whose value it cannot take."""
     freq = model.train_freq.frequency if isinstance(model.train_freq, TrainFreq) else model.train_freq
     freq = freq[0] if isinstance(freq, tuple) else freq
@@ -79,7 +98,7 @@ def check_hyperparameters(model: ANQ) -> None:
             raise ValueError(message)
 
 
-def warn_if_no_phase_can_run(model: ANQ, total_timesteps: int) -> None:
+def warn_if_no_phase_can_run(model: Settings, total_timesteps: int) -> None:
     """A budget that ends before the first learning phase leaves a policy that acts at random: say so."""
     n_envs = model.env.num_envs  # type: ignore[union-attr]
     per_env = -(-(total_timesteps - model.num_timesteps) // n_envs)
