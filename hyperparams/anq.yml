@@ -26,7 +26,7 @@
 #
 # MuJoCo tasks: the paper's settings (learning rate 3e-4, batch 512, memory of 500,000 rows, HNSW M=16
 # and ef=10, 10 neighbours, 100 encoder minibatches per phase, gamma 0.99) with three changes, chosen
-# in the learning-quality ablation (benchmarks/ablation_300k.sh): train_freq 10000 (the paper: 40000),
+# in the learning-quality ablation (research/ablation_300k.sh): train_freq 10000 (the paper: 40000),
 # q_lower_bound 'trajectory', and the noise (0.1) decayed to 0 over the budget. The zoo's usual 1M
 # steps (the paper ran 10M).
 

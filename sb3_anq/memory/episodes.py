@@ -115,17 +115,14 @@ def episode_returns(
     return EpisodeChains(episode_ids, episode_steps).returns(rewards, terminated, gamma)
 
 
-def best_episodes(episode_ids: np.ndarray, rewards: np.ndarray, finished: np.ndarray, n: int,
-                  step_offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def best_episodes(episode_ids: np.ndarray, rewards: np.ndarray, finished: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """
-    The ``n`` episodes among the rows with the highest return (the sum of their rewards, plus
-    ``step_offset`` per row) that ``finished`` marks as ended at one of their rows: ``(positions of
-    their rows, each row's episode return)``. Ties keep the lower episode id first.
+    The ``n`` episodes among the rows with the highest return (the sum of their rewards) that
+    ``finished`` marks as ended at one of their rows: ``(positions of their rows, each row's episode
+    return)``. Ties keep the lower episode id first.
     """
     episodes, order = np.unique(episode_ids, return_inverse=True)
     totals = np.bincount(order, weights=np.asarray(rewards, dtype=np.float64), minlength=len(episodes))
-    if step_offset:
-        totals = totals + step_offset * np.bincount(order, minlength=len(episodes))
     ended = np.zeros(len(episodes), dtype=bool)
     np.logical_or.at(ended, order, finished)
     ranked = np.flatnonzero(ended)[np.argsort(-totals[ended], kind="stable")][: int(n)]

@@ -238,15 +238,13 @@ class KeyValueMemory:
         slots = np.asarray(keys, dtype=np.int64) % self.capacity
         return next_state_rows(successors, self.observations, self.next_observations, slots)
 
-    def best_episodes(self, keys: np.ndarray, n: int, step_offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    def best_episodes(self, keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """
         The ``n`` finished episodes among the rows ``keys`` (live) with the highest return (the sum
-        of their stored rewards, plus ``step_offset`` per row): ``(positions in keys of their rows,
-        each row's episode return)``.
+        of their stored rewards): ``(positions in keys of their rows, each row's episode return)``.
         """
         slots = np.asarray(keys, dtype=np.int64) % self.capacity
-        return best_episodes(self.episode_ids[slots], self.rewards[slots], self.terminated[slots] | self.truncated[slots],
-                             n, step_offset)
+        return best_episodes(self.episode_ids[slots], self.rewards[slots], self.terminated[slots] | self.truncated[slots], n)
 
     def steps_into_episode(self) -> np.ndarray:
         """For each env, how many steps of its current episode are stored (0: the episode starts now)."""

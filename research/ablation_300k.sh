@@ -8,10 +8,10 @@
 # at commit 2f3ded5, whose anq.yml entries for these three tasks held the paper's settings, the same
 # as anq_paper.yml; their run folders are in the history at 112c2db, results/ablation.)
 #
-#   bash benchmarks/ablation_300k.sh                      # seeds 0 1 2, every column, one seed after another
-#   SEEDS="1" LOCO="paper tf10k" IP="small" bash benchmarks/ablation_300k.sh   # some columns only
-#   SEEDS="1" LOCO_ENVS="Hopper-v4" LOCO="combo-norm" IP="" bash benchmarks/ablation_300k.sh
-#   REPORT=1 bash benchmarks/ablation_300k.sh             # only rebuild the tables from the runs
+#   bash research/ablation_300k.sh                      # seeds 0 1 2, every column, one seed after another
+#   SEEDS="1" LOCO="paper tf10k" IP="small" bash research/ablation_300k.sh   # some columns only
+#   SEEDS="1" LOCO_ENVS="Hopper-v4" LOCO="combo-norm" IP="" bash research/ablation_300k.sh
+#   REPORT=1 bash research/ablation_300k.sh             # only rebuild the tables from the runs
 #
 # Columns (each "paper + one lever" unless it says otherwise):
 #   paper    the paper's settings: a phase every 40k steps, memory 500k, 100 encoder minibatches/phase

@@ -1,8 +1,8 @@
-"""The acting rules under measurement in ``benchmarks/`` (issue 35's option 2) do what their pages say."""
+"""The acting rules under measurement in ``research/`` do what their pages say."""
 
 import numpy as np
 
-from benchmarks.offset_rule import OffsetElite
+from research.offset_rule import OffsetElite
 from sb3_anq.memory import KeyValueMemory
 
 

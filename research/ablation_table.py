@@ -1,6 +1,6 @@
 """One table of the learning-quality ablation over all envs, from the harness's per-env outputs.
 
-    python -m benchmarks.ablation_table --results results/ablation --budget 300000
+    python -m research.ablation_table --results results/ablation --budget 300000
 
 Reads ``<results>/<env>/evaluations.csv`` (written by ``benchmarks.compare``) and prints a markdown
 table: one row per column of the ablation, per env the final return (mean ± std [min, max] over

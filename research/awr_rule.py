@@ -1,6 +1,5 @@
 """
-An acting rule under measurement (not a public option; docs/research/learning-redesign.md, issue 35
-option 1): advantage-weighted regression over stored rows, a nonparametric AWR (Peng et al. 2019).
+An acting rule under measurement (not a public option; docs/research/learning-redesign.md, option 1): advantage-weighted regression over stored rows, a nonparametric AWR (Peng et al. 2019).
 
 At a state s the action is ``clip(sum_j w_j a_j)`` over the ``n_neighbors`` nearest rows j of the
 whole memory (the paper's SEARCH on the Sim-Encoder's embeddings), with
@@ -11,7 +10,7 @@ of ``A`` over the memory times ``temperature``. ``refresh`` (Algorithm 1's last 
 for every live row. Every action is a stated combination of stored rows (``Decision.weights``).
 
     python -m benchmarks.compare --envs Hopper-v4 --algos anq-awr --variant anq-awr=anq \\
-        --hyperparams "anq-awr:policy_kwargs:dict(acting_rule='benchmarks.awr_rule.AdvantageWeighted')" ...
+        --hyperparams "anq-awr:policy_kwargs:dict(acting_rule='research.awr_rule.AdvantageWeighted')" ...
 """
 
 from __future__ import annotations
