@@ -13,8 +13,8 @@ hyperparameters: the zoo's ``config.yml`` of the run, or ``benchmarks.provenance
 and ``evaluations.csv`` (every evaluation). A seed's return is its last evaluation (10 deterministic
 episodes) at or before the budget; a cell is the mean ± std over seeds (population std, as in
 ``benchmarks.compare``). A figure whose folder is not in the tree yet is shown as "not in results/
-yet", never as a number from elsewhere. ``options`` (docs/results.md) pairs each of issue 35's options
-with the entry seed by seed on one CPU model and gives the verdict of the option's rule.
+yet", never as a number from elsewhere. (The table of the options under measurement, ``options`` in
+docs/results.md, is research's: ``python -m research.options_table``.)
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import difflib
 import json
 import re
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,40 +54,16 @@ class Figure:
         return Path(self.folder).name
 
 
-# Issue 35's options pair by seed with the entry on the same CPU model (runs are deterministic on one
-# machine kind, not across kinds): the entry's seeds on the machine the options ran on.
-ENTRY_XEON = Figure("hopper", "results/hopper_entry_300k_xeon/Hopper-v4", 300_000,
-                    "the elite entry of 0.2 (acting_rule elite) on Intel Xeon, the baseline of issue 35's options",
-                    readme=False,
-                    command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
-                            "--seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out results/hopper_entry_300k_xeon")
-AWR_300K = Figure("hopper", "results/hopper_awr_300k/Hopper-v4", 300_000,
-                  "issue 35 option 1: the advantage-weighted rule (benchmarks/awr_rule.py), a screen", labels=("anq-awr",),
-                  readme=False,
-                  command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-awr --variant anq-awr=anq --hyperparams "
-                          "\"anq-awr:policy_kwargs:dict(acting_rule='benchmarks.awr_rule.AdvantageWeighted')\" "
-                          "--n-timesteps 300000 --seeds 0")
-
-# Run at 30c0eef as benchmarks/ars_rule.py's ARSCorrected, since then sb3-anq's elite_ars (the same
-# arithmetic: tests/test_elite_ars.py) and the Hopper entry.
+# Run at 30c0eef as an acting rule of the benchmarks (ARSCorrected, under the label anq-ars), since then
+# sb3-anq's elite_ars, bit for bit (the same arithmetic: tests/test_elite_ars.py), and the Hopper entry:
+# the command runs the same configuration today.
 ARS_300K = Figure("hopper", "results/hopper_ars_300k/Hopper-v4", 300_000,
                   "the entry (elite_ars: the elite regression with an ARS correction, 250,000-row memory)",
                   labels=("anq-ars",),
                   command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-ars --variant anq-ars=anq --hyperparams "
-                          "\"anq-ars:policy_kwargs:dict(acting_rule='benchmarks.ars_rule.ARSCorrected', "
+                          "\"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', "
                           "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))\" "
                           "--n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out results/hopper_ars_300k")
-OFFSETS_300K = tuple(
-    Figure("hopper", "results/hopper_offset_300k/Hopper-v4", 300_000,
-           f"issue 35 option 2: the elite ranked by return {offset} a step (benchmarks/offset_rule.py), a screen",
-           labels=(f"anq-offset{offset}",), readme=False,
-           command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-offset-0.25 anq-offset-0.75 --variant "
-                   "anq-offset-0.25=anq anq-offset-0.75=anq --hyperparams " + " ".join(
-                       f"\"anq-offset{o}:policy_kwargs:dict(acting_rule='benchmarks.offset_rule.OffsetElite', "
-                       f"acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, offset={o}))\"" for o in ("-0.25", "-0.75"))
-                   + " --n-timesteps 300000 --seeds 0 1 2 3 --jobs 2 --out results/hopper_offset_300k")
-    for offset in ("-0.25", "-0.75"))
-
 FIGURES: tuple[Figure, ...] = (
     ARS_300K,
     Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the elite entry of 0.2 (250,000-row memory)",
@@ -98,9 +73,6 @@ FIGURES: tuple[Figure, ...] = (
     Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the elite entry of 0.2 (250,000-row memory)",
            labels=("anq", "anq-m250"),
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2"),
-    ENTRY_XEON,
-    AWR_300K,
-    *OFFSETS_300K,
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the entry (elite, normalised inputs)",
            command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo --n-timesteps 300000 "
                    "--seeds 0 1 2 --jobs 2"),
@@ -136,51 +108,6 @@ FIGURES: tuple[Figure, ...] = (
 )
 
 PENDING = "not in results/ yet"
-
-def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Callable[[np.ndarray, np.ndarray], str]:
-    """A screen on the first ``seeds`` paired seeds: ``passes(option finals, entry finals)``."""
-    def decide(option: np.ndarray, entry: np.ndarray) -> str:
-        if len(option) < seeds:
-            return f"screen in progress ({len(option)} of {seeds} seeds)"
-        return "screen passed" if passes(option[:seeds], entry[:seeds]) else "screen not passed"
-    return decide
-
-
-def judged(option: np.ndarray, entry: np.ndarray) -> str:
-    """Ten seeds: kept if the paired mean difference is >= +100 and >= 1.5 SE; futile below -100 after 4."""
-    difference = option - entry
-    if len(difference) >= 4 and difference[:4].mean() < -100:
-        return "stopped for futility"
-    if len(difference) < 10:
-        return f"in progress ({len(difference)} of 10 seeds)"
-    mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
-    return "kept" if mean >= 100 and mean >= 1.5 * se else "not kept"
-
-
-@dataclass(frozen=True)
-class Paired:
-    """An option's runs against the entry's, paired by seed: the differences decide by ``rule``."""
-
-    name: str  # the option, as issue 35 numbers it
-    option: Figure
-    entry: Figure
-    rule: str  # in words
-    decide: Callable[[np.ndarray, np.ndarray], str]
-
-
-OPTION_3 = "3: the ARS-corrected elite regression (run as benchmarks/ars_rule.py, now elite_ars)"
-PAIRED: tuple[Paired, ...] = (
-    Paired("1: the advantage-weighted rule (benchmarks/awr_rule.py)", AWR_300K, ENTRY_XEON,
-           "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
-           screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
-    *(Paired(f"2: the elite ranked by return {offset} a step (benchmarks/offset_rule.py)", figure, ENTRY_XEON,
-             "screen: seeds 0-3, paired mean difference > 0", screen(4, lambda o, e: (o - e).mean() > 0))
-      for offset, figure in zip(("-0.25", "-0.75"), OFFSETS_300K)),
-    Paired(OPTION_3, ARS_300K, ENTRY_XEON, "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
-           screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
-    Paired(OPTION_3, ARS_300K, ENTRY_XEON, "judged: seeds 0-9, paired mean difference >= +100 and >= 1.5 SE; "
-           "futile below -100 after seeds 0-3", judged),
-)
 
 
 @dataclass
@@ -320,34 +247,9 @@ def task_table(table: str, root: Path | None = None) -> str:
     return "\n".join(lines) + "\n\n```bash\n" + "\n".join(dict.fromkeys(commands)) + "\n```"
 
 
-def options_table(root: Path | None = None) -> str:
-    """One row per paired option: the seeds both have on one CPU model, their difference and the rule's verdict."""
-    lines = ["| issue 35 option | rule | seeds | option, per seed | entry, per seed | paired difference ± SE | verdict "
-             "| machine | commit |", "|---|---|---:|---|---|---:|---|---|---|"]
-    for paired in PAIRED:
-        option, entry = load_seeds(paired.option, root) or [], load_seeds(paired.entry, root) or []
-        entry_by_seed = {s.seed: s for s in entry}
-        pairs = [(o, entry_by_seed[o.seed]) for o in option if o.seed in entry_by_seed
-                 and entry_by_seed[o.seed].cpu == o.cpu]
-        if not pairs:
-            verdict = "entry not measured on this machine kind yet" if option else "not run yet"
-            cells = "-", " / ".join(f"{o.final:.0f}" for o in option) or "-", "-", "-", verdict
-        else:
-            o_finals, e_finals = (np.array([p[i].final for p in pairs]) for i in (0, 1))
-            difference = o_finals - e_finals
-            se = f" ± {difference.std(ddof=1) / np.sqrt(len(pairs)):.0f}" if len(pairs) > 1 else ""
-            cells = (", ".join(str(o.seed) for o, _ in pairs), " / ".join(f"{v:.0f}" for v in o_finals),
-                     " / ".join(f"{v:.0f}" for v in e_finals), f"{difference.mean():+.0f}{se}",
-                     paired.decide(o_finals, e_finals))
-        machine = _counted([s.cpu for s in option]) if option else "-"
-        commit = ", ".join(sorted({s.commit for s in option + [e for _, e in pairs]})) or "-"
-        lines.append(f"| {paired.name} | {paired.rule} | {' | '.join(cells)} | {machine} | {commit} |")
-    return "\n".join(lines)
-
-
 def tables(root: Path | None = None) -> dict[str, str]:
     """{marker name: table text} for every marker this script fills."""
-    built = {"readme": readme_table(root), **({"options": options_table(root)} if PAIRED else {})}
+    built = {"readme": readme_table(root)}
     for figure in FIGURES:
         built.setdefault(figure.table, task_table(figure.table, root))
     return built

@@ -103,7 +103,6 @@ def test_check_finds_a_published_figure_that_differs(tmp_path, monkeypatch):
     (tmp_path / "docs" / "results.md").write_text("# R\n<!-- table:fake -->\nold\n<!-- /table:fake -->\ntail\n")
     monkeypatch.setattr(table, "ROOT", tmp_path)
     monkeypatch.setattr(table, "FIGURES", (FAKE,))
-    monkeypatch.setattr(table, "PAIRED", ())
     assert table.main(["--check"]) == 1  # the tables are empty or stale
     assert table.main([]) == 0 and table.main(["--check"]) == 0  # rebuilt, then equal
     text = (tmp_path / "docs" / "results.md").read_text()
@@ -129,25 +128,3 @@ def test_provenance_resolves_the_entry_at_a_commit_like_the_zoo():
                                                                                 "gamma": 0.9999}
     kept = REPO / "results" / "hopper_300k" / "Hopper-v4"
     assert load_config(kept / "config_anq-m250_seed0.yml") == load_config(kept / "config_anq_seed9.yml")
-
-
-def test_options_pair_with_the_entry_by_seed_and_take_their_rules_verdict(tmp_path, monkeypatch):
-    from dataclasses import replace
-
-    _fake_folder(tmp_path, {0: [100, 1000], 1: [100, 400], 2: [100, 900]}, label="anq")
-    _fake_folder(tmp_path, {0: [100, 900], 1: [100, 1000]}, label="anq-x")
-    entry, option = replace(FAKE, labels=("anq",)), replace(FAKE, labels=("anq-x",), what="option x")
-    rule = table.screen(2, lambda o, e: (o - e).mean() > 0)
-    monkeypatch.setattr(table, "PAIRED", (table.Paired("option x", option, entry, "seeds 0-1, paired mean > 0", rule),))
-    row = table.options_table(tmp_path).splitlines()[2]
-    # differences -100 and +600: mean +250, SE = std (ddof 1) 495 / sqrt(2)
-    assert row.startswith("| option x | seeds 0-1, paired mean > 0 | 0, 1 | 900 / 1000 | 1000 / 400 | +250 ± 350 | screen passed |")
-    assert rule(np.array([900.0]), np.array([1000.0])) == "screen in progress (1 of 2 seeds)"
-
-
-def test_the_judged_rule_keeps_a_gain_of_100_at_one_and_a_half_standard_errors():
-    entry = np.full(10, 800.0)
-    assert table.judged(entry + np.array([150, 250] * 5), entry) == "kept"  # +200, SE 16
-    assert table.judged(entry + np.array([-300, 500] * 5), entry) == "not kept"  # +100, SE 133
-    assert table.judged(entry[:4] - 150, entry[:4]) == "stopped for futility"
-    assert table.judged(entry[:6] + 300, entry[:6]) == "in progress (6 of 10 seeds)"

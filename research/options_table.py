@@ -1,0 +1,146 @@
+"""The options under measurement, paired seed by seed with the entry: the table ``options`` of docs/results.md.
+
+    python -m research.options_table            # rewrite the table in docs/results.md
+    python -m research.options_table --check    # exit 1 (and show the difference) where it differs
+
+Runs are deterministic on one CPU model, not across models, so each option's seed is compared with the
+entry's same seed on the same model; a row gives the seeds both have, their paired difference and the
+verdict of the option's rule (docs/research/learning-redesign.md, written before its first result). The
+figures are read as ``benchmarks.table`` reads the published ones; the run folders of the options are
+under ``research/results/``, and the commands that made them follow the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.table import ARS_300K, ROOT, Figure, _counted, load_seeds, problems, replace_between
+
+#: The entry of 0.2 on the machine kind the options ran on (Intel Xeon): the baseline they pair with.
+ENTRY_XEON = Figure("hopper", "research/results/hopper_entry_300k_xeon/Hopper-v4", 300_000,
+                    "the elite entry of 0.2 (acting_rule elite) on Intel Xeon", readme=False,
+                    command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
+                            "--seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out research/results/hopper_entry_300k_xeon")
+AWR_300K = Figure("hopper", "research/results/hopper_awr_300k/Hopper-v4", 300_000,
+                  "the advantage-weighted rule (research/awr_rule.py), a screen", labels=("anq-awr",), readme=False,
+                  command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-awr --variant anq-awr=anq --hyperparams "
+                          "\"anq-awr:policy_kwargs:dict(acting_rule='research.awr_rule.AdvantageWeighted')\" "
+                          "--n-timesteps 300000 --seeds 0 --out research/results/hopper_awr_300k")
+OFFSETS_300K = tuple(
+    Figure("hopper", "research/results/hopper_offset_300k/Hopper-v4", 300_000,
+           f"the elite ranked by return {offset} a step (research/offset_rule.py), a screen",
+           labels=(f"anq-offset{offset}",), readme=False,
+           command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-offset-0.25 anq-offset-0.75 --variant "
+                   "anq-offset-0.25=anq anq-offset-0.75=anq --hyperparams " + " ".join(
+                       f"\"anq-offset{o}:policy_kwargs:dict(acting_rule='research.offset_rule.OffsetElite', "
+                       f"acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, offset={o}))\"" for o in ("-0.25", "-0.75"))
+                   + " --n-timesteps 300000 --seeds 0 1 2 3 --jobs 2 --out research/results/hopper_offset_300k")
+    for offset in ("-0.25", "-0.75"))
+#: Every run folder of research/results/ is one of these.
+FIGURES: tuple[Figure, ...] = (ENTRY_XEON, AWR_300K, *OFFSETS_300K)
+
+
+def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Callable[[np.ndarray, np.ndarray], str]:
+    """A screen on the first ``seeds`` paired seeds: ``passes(option finals, entry finals)``."""
+    def decide(option: np.ndarray, entry: np.ndarray) -> str:
+        if len(option) < seeds:
+            return f"screen in progress ({len(option)} of {seeds} seeds)"
+        return "screen passed" if passes(option[:seeds], entry[:seeds]) else "screen not passed"
+    return decide
+
+
+def judged(option: np.ndarray, entry: np.ndarray) -> str:
+    """Ten seeds: kept if the paired mean difference is >= +100 and >= 1.5 SE; futile below -100 after 4."""
+    difference = option - entry
+    if len(difference) >= 4 and difference[:4].mean() < -100:
+        return "stopped for futility"
+    if len(difference) < 10:
+        return f"in progress ({len(difference)} of 10 seeds)"
+    mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
+    return "kept" if mean >= 100 and mean >= 1.5 * se else "not kept"
+
+
+@dataclass(frozen=True)
+class Paired:
+    """An option's runs against the entry's, paired by seed: the differences decide by ``rule``."""
+
+    name: str  # the option, as the research page numbers it
+    option: Figure
+    entry: Figure
+    rule: str  # in words
+    decide: Callable[[np.ndarray, np.ndarray], str]
+
+
+OPTION_3 = "3: the ARS-corrected elite regression (now elite_ars)"
+PAIRED: tuple[Paired, ...] = (
+    Paired("1: the advantage-weighted rule (research/awr_rule.py)", AWR_300K, ENTRY_XEON,
+           "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
+           screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
+    *(Paired(f"2: the elite ranked by return {offset} a step (research/offset_rule.py)", figure, ENTRY_XEON,
+             "screen: seeds 0-3, paired mean difference > 0", screen(4, lambda o, e: (o - e).mean() > 0))
+      for offset, figure in zip(("-0.25", "-0.75"), OFFSETS_300K)),
+    Paired(OPTION_3, ARS_300K, ENTRY_XEON, "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
+           screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
+    Paired(OPTION_3, ARS_300K, ENTRY_XEON, "judged: seeds 0-9, paired mean difference >= +100 and >= 1.5 SE; "
+           "futile below -100 after seeds 0-3", judged),
+)
+
+
+def options_table(root: Path | None = None) -> str:
+    """One row per paired option: the seeds both have on one CPU model, their difference and the rule's verdict;
+    then the commands of the runs."""
+    lines = ["| option | rule | seeds | option, per seed | entry, per seed | paired difference ± SE | verdict "
+             "| machine | commit |", "|---|---|---:|---|---|---:|---|---|---|"]
+    commands = []
+    for paired in PAIRED:
+        option, entry = load_seeds(paired.option, root) or [], load_seeds(paired.entry, root) or []
+        entry_by_seed = {s.seed: s for s in entry}
+        pairs = [(o, entry_by_seed[o.seed]) for o in option if o.seed in entry_by_seed
+                 and entry_by_seed[o.seed].cpu == o.cpu]
+        if not pairs:
+            verdict = "entry not measured on this machine kind yet" if option else "not run yet"
+            cells = "-", " / ".join(f"{o.final:.0f}" for o in option) or "-", "-", "-", verdict
+        else:
+            o_finals, e_finals = (np.array([p[i].final for p in pairs]) for i in (0, 1))
+            difference = o_finals - e_finals
+            se = f" ± {difference.std(ddof=1) / np.sqrt(len(pairs)):.0f}" if len(pairs) > 1 else ""
+            cells = (", ".join(str(o.seed) for o, _ in pairs), " / ".join(f"{v:.0f}" for v in o_finals),
+                     " / ".join(f"{v:.0f}" for v in e_finals), f"{difference.mean():+.0f}{se}",
+                     paired.decide(o_finals, e_finals))
+        machine = _counted([s.cpu for s in option]) if option else "-"
+        commit = ", ".join(sorted({s.commit for s in option + [e for _, e in pairs]})) or "-"
+        lines.append(f"| {paired.name} | {paired.rule} | {' | '.join(cells)} | {machine} | {commit} |")
+        commands += [figure.command for figure in (paired.option, paired.entry) if figure in FIGURES]
+    return "\n".join(lines) + "\n\n```bash\n" + "\n".join(dict.fromkeys(commands)) + "\n```"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m research.options_table", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 where the table differs")
+    args = parser.parse_args(argv)
+    untraceable = [problem for figure in FIGURES for problem in problems(figure, ROOT)]
+    for problem in untraceable:
+        print(problem)
+    path = ROOT / "docs" / "results.md"
+    old = path.read_text()
+    new = replace_between(old, "options", options_table(ROOT))
+    if old != new and args.check:
+        sys.stdout.writelines(difflib.unified_diff(old.splitlines(True), new.splitlines(True), str(path), f"{path} (rebuilt)"))
+    elif old != new:
+        path.write_text(new)
+        print(f"rewrote the options table of {path.relative_to(ROOT)}")
+    stale = len(untraceable) + int(old != new and args.check)
+    if stale:
+        print("\nthe options table differs from research/results/: run python -m research.options_table")
+    return 1 if stale else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
