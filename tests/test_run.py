@@ -182,7 +182,7 @@ def test_the_acting_rule_is_told_of_each_episode_end_with_its_return():
             calls.append((envs.copy(), episodes.copy(), returns.copy(), self.memory.steps_into_episode()[envs].copy()))
 
     model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), seed=0,
-                **{**SMALL, "policy_kwargs": {**SMALL["policy_kwargs"], "acting_rule": Listening}})
+                **{**SMALL, "train_freq": 200, "policy_kwargs": {**SMALL["policy_kwargs"], "acting_rule": Listening}})
     model.learn(900)  # 450 steps per env: each env's episodes end (time limit, 200 steps) at its steps 200 and 400
     assert len(calls) == 2
     rows = model.memory.get(model.memory.live_keys())
