@@ -143,8 +143,12 @@ def test_vec_normalize_stores_raw_observations():
 def test_sb3_action_noise_object_is_used():
     noise = OrnsteinUhlenbeckActionNoise(mean=np.zeros(1), sigma=0.2 * np.ones(1))
     model = ANQ("MlpPolicy", "Pendulum-v1", seed=0, action_noise=noise, **SMALL)
-    assert model.action_noise is noise and model.policy.action_noise is noise
+    assert model.action_noise is noise and not hasattr(model.policy, "action_noise")  # one owner: the algorithm
     model.learn(600)
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    deterministic = model.predict(obs, deterministic=True)[0]
+    assert not np.array_equal(model.predict(obs)[0], deterministic)  # the algorithm's noise, drawn once
+    assert np.array_equal(model.policy.predict(obs)[0], deterministic)  # the policy alone has none
 
 
 def test_trajectory_bound_and_noise_decay_in_a_run():
@@ -154,7 +158,6 @@ def test_trajectory_bound_and_noise_decay_in_a_run():
     # noise stepped down at each phase: after the last one (at 2000 of 2000 steps) it is the final value
     assert model._n_learning_phases == 4
     assert np.allclose(model.action_noise.sigma, 0.0, atol=1e-6) and model.logger.name_to_value["train/noise_std"] == 0.0
-    assert model.policy.action_noise is model.action_noise
     # every q is at least its row's own-trajectory return bootstrapped by the chain end's q
     from sb3_anq.memory import trajectory_terms
 
@@ -166,3 +169,26 @@ def test_trajectory_bound_and_noise_decay_in_a_run():
     has_bound = end != np.arange(len(keys))
     assert has_bound.sum() > len(keys) // 2
     assert (q[has_bound] >= partial[has_bound] + discount[has_bound] * q[end[has_bound]] - 2 * model.q_tolerance).all()
+
+
+def test_the_acting_rule_is_told_of_each_episode_end_with_its_return():
+    """``learn`` calls the rule's ``episodes_ended`` at the step that ended episodes (rows APPENDed), and only then."""
+    from sb3_anq.anq.acting import BestQ
+
+    calls = []
+
+    class Listening(BestQ):
+        def episodes_ended(self, envs, episodes, returns):
+            calls.append((envs.copy(), episodes.copy(), returns.copy(), self.memory.steps_into_episode()[envs].copy()))
+
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=2, seed=0), seed=0,
+                **{**SMALL, "train_freq": 200, "policy_kwargs": {**SMALL["policy_kwargs"], "acting_rule": Listening}})
+    model.learn(900)  # 450 steps per env: each env's episodes end (time limit, 200 steps) at its steps 200 and 400
+    assert len(calls) == 2
+    rows = model.memory.get(model.memory.live_keys())
+    for envs, episodes, returns, steps in calls:
+        assert envs.tolist() == [0, 1] and steps.tolist() == [0, 0]  # the envs' next steps begin new episodes
+        for episode, episode_return in zip(episodes, returns):
+            in_episode = rows["episode_id"] == episode
+            assert in_episode.sum() == 200 and rows["truncated"][in_episode].sum() == 1
+            assert episode_return == rows["reward"][in_episode].sum(dtype=np.float64)

@@ -29,7 +29,7 @@ def test_an_episode_is_scored_by_its_return_plus_the_offset_per_step(model):
     episode = int(memory.episode_ids[memory.alive].min())
     rows = memory.alive & (memory.episode_ids == episode)
     by_hand = sum(float(r) for r in memory.rewards[rows]) - 1.0 * int(rows.sum())
-    assert rows.sum() == 200 and rule.score(episode) == pytest.approx(by_hand, abs=1e-9)
+    assert rows.sum() == 200 and rule.score(episode, memory.episode_return(episode)) == pytest.approx(by_hand, abs=1e-9)
     assert rule.updates >= 1
 
 
