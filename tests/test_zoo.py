@@ -564,3 +564,14 @@ def test_fast_offscreen_rendering_wrapper():
     default = gym.make("InvertedPendulum-v4").unwrapped.model.vis.quality
     assert training.unwrapped.model.vis.quality.shadowsize == default.shadowsize
     FastOffscreenRendering(gym.make("Pendulum-v1", render_mode="rgb_array"))  # not MuJoCo: passed through
+
+
+@pytest.mark.slow
+def test_train_with_a_ring_turned_over_since_the_last_phase_writes_its_model(tmp_path):
+    # buffer_size < train_freq: at the checkpoints and at the end no live row has an embedding.
+    zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "1700", "--seed", "0", "--eval-freq", "-1",
+        "--save-freq", "600", "-params", "buffer_size:500", "train_freq:1000", "gradient_steps:5", "batch_size:64",
+        cwd=tmp_path)
+    run_dir = tmp_path / "logs" / "anq" / "Pendulum-v1_1"
+    assert memory_rows(run_dir / "Pendulum-v1.zip") == 500
+    assert memory_rows(run_dir / "rl_model_1200_steps.zip") == 500

@@ -542,7 +542,9 @@ def encode_memory(memory: KeyValueMemory, embed: Embed | None = None) -> Iterato
     if "embeddings" in state:
         embeddings = _rows(state["embeddings"], np.flatnonzero(state["has_embedding"]))
         yield "embedding_dim", np.array(embeddings.shape[1])
-        if embed is not None and _reproduces(embed, observations[state["has_embedding"]], embeddings):
+        # No embedded row (the ring turned over since the last phase, or every row forgotten): nothing
+        # for the Sim-Encoder to give again, the empty planes are stored.
+        if embed is not None and len(embeddings) and _reproduces(embed, observations[state["has_embedding"]], embeddings):
             digest = _in_thread(_checksum, embeddings)  # beside the graph's encoding
         else:
             yield from _float_planes("embeddings", embeddings)
