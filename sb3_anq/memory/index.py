@@ -228,7 +228,7 @@ class RowIndex:
             sims, ids = self.hnsw.search(queries, k)
         else:
             sims, ids = self.hnsw.search(queries, k, self._search_parameters(k))
-        return self._live_results(sims, ids, oldest_key)
+        return self._search_again_where_none_is_live(queries, k, oldest_key, *self._live_results(sims, ids, oldest_key))
 
     def search_from(
         self, queries: np.ndarray, entry_keys: np.ndarray, k: int, oldest_key: int, vectors_of: Callable[[np.ndarray], np.ndarray]
@@ -251,7 +251,36 @@ class RowIndex:
             if not (inside.all() and (self.keys[np.where(inside, entries, 0)] == entry_keys).all()):
                 raise KeyError("entry_keys must be rows of the index (indexed at the last index()).")
             sims[given], ids[given] = self.hnsw.search_from(np.ascontiguousarray(queries[given]), entries, vectors_of(entry_keys), k, params)
-        return self._live_results(sims, ids, oldest_key)
+        return self._search_again_where_none_is_live(queries, k, oldest_key, *self._live_results(sims, ids, oldest_key))
+
+    def _search_again_where_none_is_live(self, queries: np.ndarray, k: int, oldest_key: int, keys: np.ndarray,
+                                         sims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        ``(keys, sims)``, with the queries whose every neighbour found was overwritten since the build
+        (the ring turned over past them) searched again among the live rows only: so that a search
+        finds live rows whenever the index holds some, and a choice made from them depends on the
+        query and the memory alone. Rare, and slower than the plain search (FAISS's ID selector).
+        """
+        first_live = self.first_live_id(oldest_key)
+        if first_live == 0 or first_live >= len(self.keys):  # none overwritten, or all
+            return keys, sims
+        lost = keys.max(axis=1) < 0
+        if not lost.any():
+            return keys, sims
+        assert self.hnsw is not None
+        live_ids = faiss.IDSelectorRange(first_live, len(self.keys))
+        selector = live_ids
+        if self.kept is not None:
+            bits = np.packbits(self.kept, bitorder="little")
+            kept = faiss.IDSelectorBitmap(len(self.kept), swig_ptr(bits))
+            selector = faiss.IDSelectorAnd(live_ids, kept)
+        params = faiss.SearchParametersHNSW(sel=selector)
+        params.efSearch = max(self.hnsw.ef_search, int(k))
+        again_sims, again_ids = self.hnsw.search(np.ascontiguousarray(queries[lost]), k, params)
+        found = again_ids >= 0
+        keys[lost] = np.where(found, self.keys[again_ids], -1)
+        sims[lost] = np.where(found, again_sims, -np.inf)
+        return keys, sims
 
     def _live_results(self, sims: np.ndarray, ids: np.ndarray, oldest_key: int) -> tuple[np.ndarray, np.ndarray]:
         keys = self.keys[ids]  # ids of -1 pick the last key here; masked just below

@@ -470,12 +470,15 @@ class KeyValueMemory:
     def index(self) -> None:
         """
         INDEX: rebuild the HNSW index over the embeddings of the live rows that have one.
-        Rows appended later are searchable only after the next ``index()``.
+        Rows appended later are searchable only after the next ``index()``. The new graph is built
+        beside the old one, which searches serve until the new one is complete: a build that does not
+        finish (Ctrl-C) leaves the last complete index in place, for the price of both graphs in
+        memory during the build.
         """
         keys = self.live_keys()
         keys = keys[self.has_embedding[keys % self.capacity]]
-        self._index = RowIndex()  # the old graph goes first: two at once would double the index's memory
         if len(keys) == 0 or self.embeddings is None:
+            self._index = RowIndex()
             return
         hnsw = HNSWIndex(self.embeddings.shape[1], self.hnsw_m, self.ef_search, self.ef_construction)
         hnsw.add(self.embeddings[keys % self.capacity])

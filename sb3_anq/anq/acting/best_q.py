@@ -20,7 +20,7 @@ class BestQ(ActingRule):
 
     def __init__(self, action_space: spaces.Box, embed: Embed, n_neighbors: int = 10):
         super().__init__(action_space, embed, n_neighbors)
-        self._warned_random = False
+        self._warned_random: set[bool] = set()
 
     def neighbors(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """SEARCH the memory for the ``n_neighbors`` nearest rows of each observation: ``(keys, similarities)``."""
@@ -46,14 +46,21 @@ class BestQ(ActingRule):
         chosen = np.where(rows_with, picked, -1)
         actions = np.empty((n, self.action_space.shape[0]), dtype=np.float32)
         actions[rows_with] = memory.action_of(picked[rows_with])
-        if not rows_with.all():  # no neighbour at all (nothing indexed yet)
-            if not memory.is_indexed and not self._warned_random:
-                warnings.warn(
-                    "ANQ acts uniformly at random (also with deterministic=True): no learning phase has run yet, "
-                    "so the memory has no index to act from. The first phase comes after train_freq env steps "
-                    "of learn(); train longer or lower train_freq.",
-                    stacklevel=4,
-                )
-                self._warned_random = True
+        if not rows_with.all():  # no live row to act from: nothing indexed yet, or every indexed row gone
+            self._warn_random(memory.is_indexed)
             actions[~rows_with] = uniform_actions(self.action_space, int((~rows_with).sum()))
         return Decision(actions, chosen, keys, sims, "q")
+
+    def _warn_random(self, indexed: bool) -> None:
+        """Say once per cause why some actions are uniformly random."""
+        if indexed in self._warned_random:
+            return
+        self._warned_random.add(indexed)
+        if not indexed:
+            why = ("no learning phase has completed yet, so the memory has no index to act from. The first phase comes "
+                   "after train_freq env steps of learn(); train longer or lower train_freq.")
+        else:
+            why = ("every row of the memory's index was overwritten or forgotten since the last learning phase, so no "
+                   "stored row is found to act from until the next phase indexes the rows stored since; a buffer_size "
+                   "larger than train_freq keeps some indexed rows.")
+        warnings.warn(f"ANQ acts uniformly at random (also with deterministic=True): {why}", stacklevel=5)
