@@ -9,6 +9,7 @@ naming the problem, or handled with no data lost; none takes the process down.
 from __future__ import annotations
 
 import sys
+import zlib
 import warnings
 
 import numpy as np
@@ -112,3 +113,97 @@ def test_the_deterministic_policy_is_a_function_of_the_observation_when_its_neig
     assert np.array_equal(first, second)
     assert (decision.chosen >= 0).all() and memory.contains(decision.chosen).all()
     assert memory.contains(decision.keys[decision.keys >= 0]).all()
+
+
+# ---------------------------------------------------------------------------------------- edited files
+def edited(path, tmp_path, label: str, **arrays: np.ndarray):
+    """A copy of the model file at ``path`` with the memory's ``arrays`` replaced, its SHA-256 recomputed."""
+    from test_bad_files import members_of, npy, with_memory, zip_of
+
+    members = members_of(path.read_bytes())
+    memory = members_of(dict(members)["anq_memory.npz"])
+    replaced = []
+    for name, data in memory:
+        array_name = name.removesuffix(".zlib").removesuffix(".npy")
+        if array_name in arrays:
+            data = npy(np.asarray(arrays.pop(array_name)))
+            data = zlib.compress(data) if name.endswith(".zlib") else data
+        replaced.append((name, data))
+    assert not arrays, f"no such arrays: {list(arrays)}"
+    out = tmp_path / f"{label}.zip"
+    out.write_bytes(zip_of(with_memory(members, replaced)))
+    return out
+
+
+def memory_arrays(path) -> dict[str, np.ndarray]:
+    from test_bad_files import members_of
+
+    from sb3_anq.common.save_util import read_memory_arrays
+
+    return read_memory_arrays(dict(members_of(path.read_bytes()))["anq_memory.npz"])
+
+
+def refused(path, *words: str) -> str:
+    """Loading ``path`` raises one ValueError naming the file and ``words``; its message."""
+    with pytest.raises(ValueError) as caught:
+        ANQ.load(path)
+    message = str(caught.value)
+    assert str(path) in message and all(word in message for word in words), message
+    return message
+
+
+# ---------------------------------------------------------------------------------------- 4. crafted graphs
+def graph_cases(path):
+    """``(label, arrays to replace, words the error names)``: graph values FAISS would crash or hang on."""
+    from sb3_anq.common import save_util
+
+    arrays = memory_arrays(path)
+    n = len(arrays["index_levels"])
+    offsets = np.concatenate([[0], np.cumsum(arrays["index_list_lengths"], dtype=np.int64)]).astype(np.uint64)
+    streams = {name: arrays[f"index_neighbor_{name}"] for name in ("kinds", "ids", "ranks")}
+    neighbors = save_util._decode_neighbors(streams, offsets)
+    entry, build, hnsw = arrays["index_entry"], arrays["index_build"], arrays["hnsw"]
+
+    def with_neighbor(value):
+        changed = neighbors.copy()
+        changed[np.flatnonzero(changed >= 0)[7]] = value
+        return {f"index_neighbor_{name}": stream for name, stream in save_util._encode_neighbors(changed, offsets).items()}
+
+    levels = arrays["index_levels"].copy()
+    levels[3] = 40
+    lengths = arrays["index_list_lengths"].copy()
+    lengths[5] += 4
+    return [
+        ("neighbor-beyond", with_neighbor(n + 5), (str(n + 5), "neighbour id")),
+        ("neighbor-far-beyond", with_neighbor(2**30), (str(2**30), "neighbour id")),
+        ("entry-beyond", {"index_entry": np.array([n + 3, entry[1]])}, (str(n + 3), "entry point")),
+        ("entry-negative", {"index_entry": np.array([-1, entry[1]])}, ("-1", "entry point")),
+        ("max-level-huge", {"index_entry": np.array([entry[0], 10**6])}, ("1000000", "top level")),
+        ("node-level-huge", {"index_levels": levels}, ("40 levels",)),
+        ("list-longer", {"index_list_lengths": lengths}, ("neighbour lists",)),
+        ("build-other-m", {"index_build": np.array([8, build[1]])}, ("M=8", "hnsw_m is 16")),
+        ("hnsw-m-0", {"hnsw": np.array([0, hnsw[1], hnsw[2]])}, ("hnsw_m", "got 0")),
+        ("hnsw-m-1", {"hnsw": np.array([1, hnsw[1], hnsw[2]])}, ("hnsw_m", "got 1")),
+        ("ef-search-0", {"hnsw": np.array([hnsw[0], 0, hnsw[2]])}, ("ef_search", "got 0")),
+        ("ef-search-1e9", {"hnsw": np.array([hnsw[0], 10**9, hnsw[2]])}, ("ef_search", "got 1000000000")),
+        ("ef-construction-0", {"hnsw": np.array([hnsw[0], hnsw[1], 0])}, ("ef_construction", "got 0")),
+    ]
+
+
+def test_crafted_graph_values_are_refused_before_faiss_sees_them(saved, tmp_path):
+    model, path = saved
+    for label, arrays, words in graph_cases(path):
+        refused(edited(path, tmp_path, label, **arrays), *words)
+    # the unedited arrays, written the same way, load: the edits are what is refused
+    assert_same_model(model, ANQ.load(edited(path, tmp_path, "unedited", index_entry=memory_arrays(path)["index_entry"])))
+
+
+def test_memory_settings_faiss_cannot_run_are_refused_at_construction():
+    from sb3_anq.memory import ANQMemory
+    from gymnasium import spaces
+
+    box = spaces.Box(-1, 1, (3,))
+    for kwargs, words in ((dict(hnsw_m=1), "hnsw_m must lie in [2, 1024], got 1"),
+                          (dict(ef_search=10**9), "ef_search must lie in [1, 65536], got 1000000000")):
+        with pytest.raises(ValueError, match=words.replace("[", r"\[").replace("]", r"\]")):
+            ANQMemory(10, box, box, **kwargs)

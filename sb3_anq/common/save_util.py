@@ -38,6 +38,8 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_anq.memory import MEMORY_FORMAT_VERSION, EpisodeChains, HNSWIndex, KeyValueMemory
+from sb3_anq.memory.index import check_graph
+from sb3_anq.memory.storage import check_hnsw_settings
 
 MEMORY_MEMBER = "anq_memory.npz"
 CHECKSUM_MEMBER = "anq_memory.sha256"
@@ -619,6 +621,7 @@ def check_arrays(arrays: dict[str, np.ndarray]) -> None:
 def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> tuple[dict[str, np.ndarray], HNSWIndex | None]:
     """The memory's ``state_dict`` and its index again, from ``encode_memory``'s arrays (``check_arrays``)."""
     check_arrays(arrays)
+    check_hnsw_settings(*(int(x) for x in arrays["hnsw"]))  # before any of them reaches FAISS
     state = {name: arrays[name] for name in (*_OTHERS, *_ROW_COLUMNS)}
     state["format_version"] = np.array(MEMORY_FORMAT_VERSION)
     state.update({name: np.cumsum(arrays[f"{name}_steps"], dtype=np.int64) for name in _COUNTING_COLUMNS})
@@ -672,10 +675,14 @@ def _decode_index(arrays: dict[str, np.ndarray], state: dict[str, np.ndarray]) -
     vectors = np.empty((len(index_keys), dim), dtype=np.float32)
     vectors[~from_row] = _float_column(arrays, "index_vectors", (dim,))
     vectors[from_row] = state["embeddings"][np.searchsorted(state["keys"], index_keys[from_row])]
-    offsets = np.concatenate([[0], np.cumsum(arrays["index_list_lengths"])]).astype(np.uint64)
-    streams = {name: arrays[f"index_neighbor_{name}"] for name in ("kinds", "ids", "ranks")}
+    offsets = np.concatenate([[0], np.cumsum(arrays["index_list_lengths"], dtype=np.int64)]).astype(np.uint64)
     graph = {"levels": np.asarray(arrays["index_levels"], dtype=np.int32), "offsets": offsets,
-             "neighbors": _decode_neighbors(streams, offsets), "entry": arrays["index_entry"], "build": arrays["index_build"]}
+             "entry": arrays["index_entry"], "build": arrays["index_build"]}
+    if int(graph["build"][0]) != int(arrays["hnsw"][0]):
+        raise ValueError(f"its graph was built with M={int(graph['build'][0])}, the memory's hnsw_m is {int(arrays['hnsw'][0])}")
+    check_graph(graph, len(vectors))  # the lists' lengths before they are decoded: FAISS trusts them all
+    streams = {name: arrays[f"index_neighbor_{name}"] for name in ("kinds", "ids", "ranks")}
+    graph["neighbors"] = _decode_neighbors(streams, offsets)
     return HNSWIndex.from_graph(vectors, graph, int(arrays["hnsw"][1]))
 
 

@@ -22,6 +22,10 @@ import faiss
 import numpy as np
 from faiss import swig_ptr
 
+#: The HNSW settings a memory takes, ``[low, high]``: FAISS's graph of degree M = 1 crashes its build;
+#: above these a search allocates efSearch candidates, a graph M links a node, for no gain.
+HNSW_LIMITS = {"hnsw_m": (2, 1024), "ef_search": (1, 2**16), "ef_construction": (1, 2**16)}
+
 
 class HNSWIndex:
     """
@@ -130,7 +134,12 @@ class HNSWIndex:
 
     @classmethod
     def from_graph(cls, vectors: np.ndarray, graph: dict[str, np.ndarray], ef_search: int) -> HNSWIndex:
-        """The index ``graph()`` describes, over ``vectors`` (``(n, d)``, in id order), without a build."""
+        """
+        The index ``graph()`` describes, over ``vectors`` (``(n, d)``, in id order), without a build.
+        The graph is checked first (``check_graph``): FAISS trusts every value and crashes on one
+        out of range.
+        """
+        check_graph(graph, len(vectors))
         m, ef_construction = (int(x) for x in graph["build"])
         index = cls(vectors.shape[1], m, ef_search, ef_construction)
         hnsw = index.faiss_index.hnsw
@@ -159,6 +168,57 @@ class HNSWIndex:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(HNSWIndex.deserialize(state["serialized"], state["ef_search"]).__dict__)
+
+
+def list_lengths(m: int, levels: np.ndarray) -> np.ndarray:
+    """
+    The length of each node's neighbour list in FAISS's HNSW of degree ``m`` (2m slots at the bottom
+    level, m at each level above), for nodes of ``levels`` (top level + 1); a ``ValueError`` where a
+    level is one FAISS's graph of that degree does not have.
+    """
+    hnsw = faiss.HNSW(int(m))  # held: its vector is read in place
+    cumulative = faiss.vector_to_array(hnsw.cum_nneighbor_per_level).astype(np.int64)
+    levels = np.asarray(levels, dtype=np.int64)
+    if len(levels) and (levels.min() < 1 or levels.max() >= len(cumulative)):
+        bad = levels[(levels < 1) | (levels >= len(cumulative))][0]
+        raise ValueError(f"its graph has a node of {bad} levels, where a graph of degree M={m} has 1 to {len(cumulative) - 1}")
+    return cumulative[levels]
+
+
+def check_graph(graph: dict[str, np.ndarray], n_nodes: int) -> None:
+    """
+    That ``graph`` (``HNSWIndex.graph()``'s arrays; ``neighbors`` may be left out) is an HNSW graph
+    over ``n_nodes`` vectors that FAISS can search: a degree M it supports, a level for each node, each
+    node's neighbour list as long as its levels make it, neighbour ids ``-1`` or in ``[0, n_nodes)``,
+    the entry point a node of the top level. A ``ValueError`` names the value that is not.
+    """
+    m, ef_construction = (int(x) for x in graph["build"])
+    for name, value in (("hnsw_m", m), ("ef_construction", ef_construction)):
+        low, high = HNSW_LIMITS[name]
+        if not low <= value <= high:
+            raise ValueError(f"its graph was built with {name}={value}, outside [{low}, {high}]")
+    levels = np.asarray(graph["levels"], dtype=np.int64)
+    if levels.shape != (n_nodes,):
+        raise ValueError(f"its graph has levels for {len(levels)} nodes, where it has {n_nodes} vectors")
+    offsets = np.asarray(graph["offsets"], dtype=np.int64)
+    if not np.array_equal(offsets, np.concatenate([[0], np.cumsum(list_lengths(m, levels))])):
+        raise ValueError(f"its graph's neighbour lists are not as long as their nodes' levels make them (M={m})")
+    entry_point, max_level = (int(x) for x in graph["entry"])
+    if n_nodes == 0:
+        if (entry_point, max_level) != (-1, -1):
+            raise ValueError(f"its empty graph has the entry point {entry_point} at level {max_level}, where it has none")
+    elif not 0 <= entry_point < n_nodes:
+        raise ValueError(f"its graph's entry point {entry_point} is not one of its {n_nodes} nodes")
+    elif max_level != levels.max() - 1 or levels[entry_point] != levels.max():
+        raise ValueError(f"its graph's top level {max_level} and entry point {entry_point} (of level "
+                         f"{levels[entry_point] - 1}) are not the top level of its nodes ({levels.max() - 1})")
+    if "neighbors" in graph:
+        neighbors = np.asarray(graph["neighbors"])
+        if neighbors.shape != (int(offsets[-1]),):
+            raise ValueError(f"its graph has {neighbors.size} neighbour slots, where its lists make {int(offsets[-1])}")
+        if len(neighbors) and (neighbors.min() < -1 or neighbors.max() >= n_nodes):
+            bad = neighbors[(neighbors < -1) | (neighbors >= n_nodes)][0]
+            raise ValueError(f"its graph has a neighbour id {bad}, not one of its {n_nodes} nodes")
 
 
 def sorted_positions(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ import faiss
 import numpy as np
 
 from sb3_anq.memory.episodes import EpisodeChains, best_episodes, next_state_rows
-from sb3_anq.memory.index import HNSWIndex, RowIndex
+from sb3_anq.memory.index import HNSW_LIMITS, HNSWIndex, RowIndex
 
 #: Columns returned by :meth:`KeyValueMemory.get` (besides ``key``).
 ROW_FIELDS = (
@@ -59,6 +59,14 @@ _COLUMNS = {
 
 #: Version of the layout written by :meth:`KeyValueMemory.state_dict`.
 MEMORY_FORMAT_VERSION = 1
+
+
+def check_hnsw_settings(hnsw_m: int, ef_search: int, ef_construction: int) -> None:
+    """A ``ValueError`` naming the first of the HNSW settings outside ``HNSW_LIMITS``."""
+    for name, value in (("hnsw_m", hnsw_m), ("ef_search", ef_search), ("ef_construction", ef_construction)):
+        low, high = HNSW_LIMITS[name]
+        if not low <= int(value) <= high:
+            raise ValueError(f"{name} must lie in [{low}, {high}], got {value}.")
 
 
 class NonFiniteError(ValueError):
@@ -100,9 +108,7 @@ class KeyValueMemory:
     ):
         if int(capacity) < 1:
             raise ValueError(f"buffer_size must be at least 1, got {capacity}.")
-        for name, value in (("hnsw_m", hnsw_m), ("ef_search", ef_search), ("ef_construction", ef_construction)):
-            if int(value) < 1:
-                raise ValueError(f"{name} must be at least 1, got {value}.")
+        check_hnsw_settings(hnsw_m, ef_search, ef_construction)
         self.capacity = int(capacity)
         self.obs_shape = tuple(obs_shape)
         self.action_dim = int(action_dim)
@@ -573,6 +579,8 @@ class KeyValueMemory:
                 f"saved memory spans {keys[-1] - keys[0] + 1} keys, more than this memory's capacity {self.capacity}: "
                 "load it with a buffer_size at least as large as when it was saved."
             )
+        hnsw_m, ef_search, ef_construction = (int(x) for x in state["hnsw"])
+        check_hnsw_settings(hnsw_m, ef_search, ef_construction)
         self.reset()
         slots = keys % self.capacity
         self.keys[slots] = keys
@@ -588,7 +596,7 @@ class KeyValueMemory:
         self.n_live = len(keys)
         self._load_episodes(state)
         self._added_timesteps = int(state["added_timesteps"])
-        self.hnsw_m, self.ef_search, self.ef_construction = (int(x) for x in state["hnsw"])
+        self.hnsw_m, self.ef_search, self.ef_construction = hnsw_m, ef_search, ef_construction
         if "faiss_index" in state:
             index = HNSWIndex.deserialize(state["faiss_index"], self.ef_search)
         index_keys = np.asarray(state["index_keys"], dtype=np.int64)
