@@ -207,3 +207,75 @@ def test_memory_settings_faiss_cannot_run_are_refused_at_construction():
                           (dict(ef_search=10**9), "ef_search must lie in [1, 65536], got 1000000000")):
         with pytest.raises(ValueError, match=words.replace("[", r"\[").replace("]", r"\]")):
             ANQMemory(10, box, box, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------- 5. values that do not fit
+def float_planes(name: str, array: np.ndarray) -> dict[str, np.ndarray]:
+    from sb3_anq.common import save_util
+
+    return dict(save_util._float_planes(name, np.ascontiguousarray(array, dtype=np.float32)))
+
+
+def value_cases(path):
+    """``(label, arrays to replace, words the error names)``: values a trained memory never holds."""
+    from sb3_anq.common import save_util
+
+    arrays = memory_arrays(path)
+    n = len(arrays["keys_steps"])
+    keys = np.cumsum(arrays["keys_steps"])
+    cases = []
+    for name, shape in (("observations", (3,)), ("actions", (1,)), ("rewards", ()), ("q_values", ())):
+        column = save_util._float_column(arrays, name, shape).copy()
+        for label, value in (("nan", np.nan), ("inf", np.inf), ("-inf", -np.inf)):
+            edited_column = column.copy()
+            edited_column[4] = value
+            cases.append((f"{name}-{label}", float_planes(name, edited_column), (name, str(int(keys[4])), "NaN or infinite")))
+    if "next_observations_high_bytes" in arrays and len(arrays["next_observations_high_bytes"][0, 0]):
+        column = save_util._float_column(arrays, "next_observations", (3,)).copy()
+        column[0] = np.nan
+        cases.append(("next-observation-nan", float_planes("next_observations", column), ("next_observations", "NaN or infinite")))
+    if "index_vectors_high_bytes" in arrays and arrays["index_vectors_high_bytes"].shape[2]:
+        column = save_util._float_column(arrays, "index_vectors", (arrays["index_vectors_high_bytes"].shape[1],)).copy()
+        column[0, 0] = np.inf
+        cases.append(("index-vector-inf", float_planes("index_vectors", column), ("index vectors", "NaN or infinite")))
+    next_key = int(arrays["next_key"])
+    steps = arrays["keys_steps"]
+    for label, new_keys, words in (
+        ("keys-beyond-next-key", keys + (next_key - keys[-1]), ("keys", str(next_key), "outside")),
+        ("keys-negative", keys - keys[0] - 1, ("keys", "-1", "outside")),
+        ("keys-repeated", np.concatenate([keys[:1], keys[:-1]]), ("keys", "ascending")),
+    ):
+        cases.append((label, {"keys_steps": np.diff(new_keys, prepend=0)}, words))
+    cases.append(("next-key-small", {"next_key": np.array(int(keys[-1]))}, ("next_key", "outside")))
+    envs = arrays["env_indices"].copy()
+    envs[2] = 3
+    cases.append(("env-index-3", {"env_indices": envs}, ("env_indices", "[3]", "n_envs=1")))
+    envs = envs.copy()
+    envs[2] = -1
+    cases.append(("env-index-negative", {"env_indices": envs}, ("env_indices", "[-1]")))
+    index_keys = np.cumsum(arrays["index_keys_steps"])
+    cases.append(("index-keys-beyond", {"index_keys_steps": np.diff(index_keys + next_key, prepend=0)}, ("index_keys", "outside")))
+    assert len(steps) == n and len(cases) >= 20
+    return cases
+
+
+def test_values_a_trained_memory_never_holds_are_refused_at_load(saved, tmp_path):
+    model, path = saved
+    for label, arrays, words in value_cases(path):
+        refused(edited(path, tmp_path, label, **arrays), *words)
+
+
+def test_non_finite_stored_embeddings_and_index_vectors_are_refused_at_load(tmp_path):
+    from sb3_anq.common import save_util
+
+    model = tiny()
+    model.learn(200)
+    model.forget(model.memory.live_keys()[:10])  # their index vectors are stored apart
+    path = tmp_path / "stored.zip"
+    model.save(path, store_embeddings=True)
+    arrays = memory_arrays(path)
+    for name, words in (("embeddings", ("embeddings", "NaN or infinite")), ("index_vectors", ("index vectors", "NaN or infinite"))):
+        column = save_util._float_column(arrays, name, (8,)).copy()
+        assert len(column), name
+        column[1, 3] = np.nan
+        refused(edited(path, tmp_path, name, **float_planes(name, column)), *words)

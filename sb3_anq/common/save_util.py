@@ -39,7 +39,7 @@ from gymnasium import spaces
 
 from sb3_anq.memory import MEMORY_FORMAT_VERSION, EpisodeChains, HNSWIndex, KeyValueMemory
 from sb3_anq.memory.index import check_graph
-from sb3_anq.memory.storage import check_hnsw_settings
+from sb3_anq.memory.storage import check_hnsw_settings, check_saved_keys
 
 MEMORY_MEMBER = "anq_memory.npz"
 CHECKSUM_MEMBER = "anq_memory.sha256"
@@ -652,6 +652,7 @@ def decode_memory(arrays: dict[str, np.ndarray], embed: Embed | None = None) -> 
             digest = _in_thread(_checksum, embeddings)  # beside the graph's decoding
         state["embeddings"] = np.zeros((len(observations), dim), dtype=np.float32)
         state["embeddings"][has_embedding] = embeddings
+    check_saved_keys(state, state["keys"])  # the index's vectors are looked up by key
     index = _decode_index(arrays, state) if "index_neighbor_kinds" in arrays else None
     if digest is not None and digest.result() != int(arrays["embeddings_crc32"]):
         warnings.warn(
@@ -674,7 +675,13 @@ def _decode_index(arrays: dict[str, np.ndarray], state: dict[str, np.ndarray]) -
     dim = int(arrays["embedding_dim"]) if "embedding_dim" in arrays else arrays["index_vectors_high_bytes"].shape[1]
     vectors = np.empty((len(index_keys), dim), dtype=np.float32)
     vectors[~from_row] = _float_column(arrays, "index_vectors", (dim,))
-    vectors[from_row] = state["embeddings"][np.searchsorted(state["keys"], index_keys[from_row])]
+    rows = np.searchsorted(state["keys"], index_keys[from_row])
+    if len(rows) and (rows.max() >= len(state["keys"]) or (state["keys"][rows] != index_keys[from_row]).any()):
+        raise ValueError("saved memory is inconsistent: an index vector is left to a row it does not hold")
+    vectors[from_row] = state["embeddings"][rows]
+    if not np.isfinite(vectors).all():
+        bad = np.flatnonzero(~np.isfinite(vectors).all(axis=1))
+        raise ValueError(f"saved memory is inconsistent: its index vectors of key(s) {index_keys[bad[:5]].tolist()} are NaN or infinite")
     offsets = np.concatenate([[0], np.cumsum(arrays["index_list_lengths"], dtype=np.int64)]).astype(np.uint64)
     graph = {"levels": np.asarray(arrays["index_levels"], dtype=np.int32), "offsets": offsets,
              "entry": arrays["index_entry"], "build": arrays["index_build"]}

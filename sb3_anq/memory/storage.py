@@ -579,6 +579,7 @@ class KeyValueMemory:
                 f"saved memory spans {keys[-1] - keys[0] + 1} keys, more than this memory's capacity {self.capacity}: "
                 "load it with a buffer_size at least as large as when it was saved."
             )
+        check_saved_rows(state, keys)
         hnsw_m, ef_search, ef_construction = (int(x) for x in state["hnsw"])
         check_hnsw_settings(hnsw_m, ef_search, ef_construction)
         self.reset()
@@ -615,6 +616,47 @@ class KeyValueMemory:
             self._env_episode_ids = np.arange(start, start + self.n_envs, dtype=np.int64)
             self._env_episode_steps = np.zeros(self.n_envs, dtype=np.int64)
             self._next_episode_id = start + self.n_envs
+
+
+def check_saved_keys(state: dict[str, np.ndarray], keys: np.ndarray) -> None:
+    """The key part of ``check_saved_rows`` (what a decoder needs before it looks rows up by key)."""
+    next_key, n_envs = int(state["next_key"]), int(state["n_envs"])
+    if n_envs < 1:
+        raise ValueError(f"saved memory is inconsistent: it has {n_envs} envs.")
+    for name, column in (("keys", keys), ("index_keys", np.asarray(state["index_keys"], dtype=np.int64))):
+        bad = np.flatnonzero((column < 0) | (column >= next_key))
+        if len(bad):
+            raise ValueError(f"saved memory is inconsistent: its {name} hold {column[bad[:5]].tolist()}, outside "
+                             f"[0, next_key={next_key}).")
+        if (np.diff(column) <= 0).any():
+            at = int(np.flatnonzero(np.diff(column) <= 0)[0])
+            raise ValueError(f"saved memory is inconsistent: its {name} are not ascending and unique "
+                             f"({int(column[at])} then {int(column[at + 1])}).")
+
+
+def check_saved_rows(state: dict[str, np.ndarray], keys: np.ndarray) -> None:
+    """
+    That the saved rows obey what ``append``, ``update`` and ``set_embeddings`` make every row obey:
+    keys and index keys ascending, none repeated, none negative or from ``next_key`` on; every stored
+    float finite (the simulator states, NaN where the env had none, aside); each row's env one of the
+    saved ``n_envs``. A ``ValueError`` names the column and the first rows at fault.
+    """
+    check_saved_keys(state, keys)
+    n_envs = int(state["n_envs"])
+    columns = [("observations", state["observations"]), ("next_observations", state["next_observations"]),
+               ("actions", state["actions"]), ("rewards", state["rewards"]), ("q_values", state["q_values"])]
+    if "embeddings" in state:
+        columns.append(("embeddings", np.where(np.asarray(state["has_embedding"], dtype=bool).reshape(-1, 1), state["embeddings"], 0)))
+    for name, column in columns:
+        if not np.isfinite(column).all():  # not empty, then: the rows can be told apart
+            bad = np.flatnonzero(~np.isfinite(np.asarray(column).reshape(len(keys), -1)).all(axis=1))
+            raise ValueError(f"saved memory is inconsistent: its {name} of key(s) {keys[bad[:5]].tolist()} "
+                             f"{'...' if len(bad) > 5 else ''}are NaN or infinite, which append and update refuse.")
+    envs = np.asarray(state["env_indices"], dtype=np.int64)
+    bad = np.flatnonzero((envs < 0) | (envs >= n_envs))
+    if len(bad):
+        raise ValueError(f"saved memory is inconsistent: its env_indices of key(s) {keys[bad[:5]].tolist()} are "
+                         f"{envs[bad[:5]].tolist()}, outside [0, n_envs={n_envs}).")
 
 
 #: The row columns of ``state_dict`` besides the keys, the embeddings and the simulator states.
