@@ -575,3 +575,34 @@ def test_train_with_a_ring_turned_over_since_the_last_phase_writes_its_model(tmp
     run_dir = tmp_path / "logs" / "anq" / "Pendulum-v1_1"
     assert memory_rows(run_dir / "Pendulum-v1.zip") == 500
     assert memory_rows(run_dir / "rl_model_1200_steps.zip") == 500
+
+
+def test_a_torn_journal_record_is_set_aside_and_the_study_goes_on(tmp_path, capsys):
+    from sb3_anq.zoo import tuning
+
+    path = tmp_path / "study.log"
+    study = optuna.create_study(study_name="torn", storage=tuning.make_storage(str(path)))
+    study.optimize(lambda trial: trial.suggest_float("x", 0, 1), n_trials=2)
+    whole = path.read_bytes()
+    lines = whole.count(b"\n")
+    # a write cut mid-line, as a worker killed while it appended leaves it
+    torn = b'{"op_code":5,"worker_id":"w","trial_id":2,"par'
+    path.write_bytes(whole + torn)
+    study = optuna.load_study(study_name="torn", storage=tuning.make_storage(str(path)))
+    assert f"{path} line {lines + 1} was cut mid-record" in capsys.readouterr().err
+    study.optimize(lambda trial: trial.suggest_float("x", 0, 1), n_trials=1)
+    assert (tmp_path / "study.log.torn").read_bytes() == torn + b"\n"  # kept, not deleted
+    # the same, once a writer that did not look (plain Optuna) appended a record to the cut one
+    whole = path.read_bytes()
+    lines = whole.count(b"\n")
+    last_record = whole.splitlines(keepends=True)[-1]  # again: a no-op for the study
+    path.write_bytes(whole + torn + last_record + last_record)
+    with pytest.raises(ValueError):  # what Optuna alone makes of it from then on
+        optuna.load_study(study_name="torn", storage=optuna.storages.JournalStorage(
+            optuna.storages.journal.JournalFileBackend(str(path)))).trials
+    study = optuna.load_study(study_name="torn", storage=tuning.make_storage(str(path)))
+    assert f"{path} line {lines + 1} was cut mid-record" in capsys.readouterr().err
+    study.optimize(lambda trial: trial.suggest_float("x", 0, 1), n_trials=1)
+    states = [trial.state for trial in optuna.load_study(study_name="torn", storage=tuning.make_storage(str(path))).trials]
+    assert states == [optuna.trial.TrialState.COMPLETE] * 4
+    assert (tmp_path / "study.log.torn").read_bytes() == (torn + b"\n") * 2

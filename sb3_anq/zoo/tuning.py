@@ -15,10 +15,15 @@ one with a heartbeat:
 Optuna fails stale trials at the start of each trial and queues a copy of each (same parameters,
 ``WAITING``), which the next free worker runs. A worker also does so before the zoo counts the
 trials, waiting up to the grace period when the study looks full only because of RUNNING trials.
+
+A journal record cut mid-line (a worker killed while it wrote, a full disk) would make the journal
+unreadable once the next record is appended to it: :class:`RepairingJournalFileBackend` sets such
+a record aside (into ``<journal>.torn``, kept) before each append and when a worker opens the journal.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import sys
@@ -30,6 +35,7 @@ import optuna
 from optuna.storages import BaseStorage, JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.storages._heartbeat import BaseHeartbeat
 from optuna.storages.journal import JournalFileBackend, JournalFileSymlinkLock
+from optuna.storages.journal._file import get_lock_file
 from optuna.trial import FrozenTrial, TrialState
 
 #: Seconds between two heartbeats of a running trial (environment: SB3_ANQ_HEARTBEAT_INTERVAL).
@@ -63,8 +69,93 @@ def make_storage(storage: str) -> BaseStorage:
         if storage.endswith(".log"):  # the zoo's rule for a journal file
             os.makedirs(os.path.dirname(os.path.abspath(storage)), exist_ok=True)
             lock = JournalFileSymlinkLock(storage, grace_period=JOURNAL_LOCK_GRACE_PERIOD)
-            return HeartbeatJournalStorage(JournalFileBackend(storage, lock_obj=lock), interval, grace, retry)
+            return HeartbeatJournalStorage(RepairingJournalFileBackend(storage, lock_obj=lock), interval, grace, retry)
         return RDBStorage(storage, heartbeat_interval=interval, grace_period=grace, heartbeat_stale_trial_callback=retry)
+
+
+class RepairingJournalFileBackend(JournalFileBackend):
+    """
+    Optuna's journal file, whose records cut mid-line are set aside, not built upon: before each
+    append and when it is opened (both under the journal's lock, so no writer is mid-record), a last
+    line without its newline, and a line that does not parse but ends in a whole record (a record
+    appended to a cut one, by a writer that did not look), lose their cut part to ``<journal>.torn``,
+    with a message naming the journal and the line. A line with no whole record in it is an error
+    naming both.
+    """
+
+    def __init__(self, file_path: str, lock_obj: Any = None) -> None:
+        super().__init__(file_path, lock_obj)
+        with get_lock_file(self._lock):
+            self._set_aside_torn_records(whole_file=True)
+
+    def append_logs(self, logs: list[dict[str, Any]]) -> None:
+        with get_lock_file(self._lock):
+            self._set_aside_torn_records(whole_file=False)
+            data = "".join(json.dumps(log, separators=(",", ":")) + "\n" for log in logs)
+            with open(self._file_path, "ab") as file:
+                file.write(data.encode("utf-8"))
+                file.flush()
+                os.fsync(file.fileno())
+
+    def read_logs(self, log_number_from: int) -> Any:
+        try:
+            yield from super().read_logs(log_number_from)
+        except ValueError as error:  # json's JSONDecodeError is one
+            raise ValueError(f"the Optuna journal {self._file_path} holds a record that does not parse ({error}) after "
+                             f"record {log_number_from}: start a worker again to set it aside into {self._file_path}.torn"
+                             ) from None
+
+    def _set_aside_torn_records(self, whole_file: bool) -> None:
+        with open(self._file_path, "rb") as file:
+            if not whole_file:  # before an append: only the last byte, the usual case
+                if file.seek(0, os.SEEK_END) == 0 or (file.seek(-1, os.SEEK_END) >= 0 and file.read(1) == b"\n"):
+                    return
+                file.seek(0)
+            data = file.read()
+        if not data:
+            return
+        lines = data.split(b"\n")
+        kept, torn = [], []
+        for number, line in enumerate(lines[:-1], start=1):
+            whole = line if whole_file else None
+            if whole_file and not _parses(line):
+                start = line.rfind(b'{"op_code":')
+                whole = line[start:] if start > 0 and _parses(line[start:]) else None
+                if whole is None:
+                    raise ValueError(f"the Optuna journal {self._file_path} line {number} is not a record "
+                                     f"({line[:80]!r}...): repair or remove that line")
+                torn.append((number, line[:start]))
+            kept.append(line if whole is None else whole)
+        if lines[-1]:
+            torn.append((len(lines), lines[-1]))
+        if not torn:
+            return
+        with open(f"{self._file_path}.torn", "ab") as side:
+            side.write(b"".join(part + b"\n" for _, part in torn))
+            side.flush()
+            os.fsync(side.fileno())
+        repaired = b"".join(line + b"\n" for line in kept)
+        if data.startswith(repaired):  # a cut tail only: the records before stay where they are
+            os.truncate(self._file_path, len(repaired))
+        else:
+            temporary = f"{self._file_path}.repair-{os.getpid()}"
+            with open(temporary, "wb") as file:
+                file.write(repaired)
+                file.flush()
+                os.fsync(file.fileno())
+            os.replace(temporary, self._file_path)
+        self._log_number_offset = {0: 0}
+        for number, part in torn:
+            print(f"sb3-anq: the Optuna journal {self._file_path} line {number} was cut mid-record (a writer killed "
+                  f"mid-line); its {len(part)} bytes are set aside in {self._file_path}.torn and the study goes on",
+                  file=sys.stderr)
+
+
+def _parses(line: bytes) -> bool:
+    try:
+        return isinstance(json.loads(line), dict)
+    except ValueError:
+        return False
 
 
 class HeartbeatJournalStorage(JournalStorage, BaseHeartbeat):
