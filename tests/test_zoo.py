@@ -606,3 +606,77 @@ def test_a_torn_journal_record_is_set_aside_and_the_study_goes_on(tmp_path, caps
     states = [trial.state for trial in optuna.load_study(study_name="torn", storage=tuning.make_storage(str(path))).trials]
     assert states == [optuna.trial.TrialState.COMPLETE] * 4
     assert (tmp_path / "study.log.torn").read_bytes() == (torn + b"\n") * 2
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
+def test_the_stopping_count_waits_for_a_zombie_inside_its_grace_period(tmp_path, monkeypatch):
+    """A killed worker's trial, RUNNING with a fresh heartbeat, does not end the study early: it is failed and retried."""
+    from sb3_anq.zoo import tuning
+
+    for name, value in FAST_HEARTBEAT.items():
+        monkeypatch.setenv(name, value)
+    counted = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.RUNNING)
+    outcomes = {}
+    for callback in (optuna.study.MaxTrialsCallback, tuning.MaxTrialsWithHeartbeat):
+        storage = tuning.make_storage(str(tmp_path / f"{callback.__name__}.log"))
+        study = optuna.create_study(storage=storage)
+        zombie = study.ask({"x": optuna.distributions.FloatDistribution(0, 1)})
+        beat = {"trial_id": zombie._trial_id, "time": time.time(), "host": "another-host", "pid": 1, "start": None}
+        storage.set_trial_system_attr(zombie._trial_id, tuning.HEARTBEAT_KEY, beat)  # killed just now
+        study.optimize(lambda trial: trial.suggest_float("x", 0, 1), callbacks=[callback(2, states=counted)])
+        outcomes[callback] = study.trials
+    # Optuna's callback alone: the zombie counts as live and the study ends with it RUNNING.
+    assert [t.state.name for t in outcomes[optuna.study.MaxTrialsCallback]] == ["RUNNING", "COMPLETE"]
+    trials = outcomes[tuning.MaxTrialsWithHeartbeat]
+    assert [t.state.name for t in trials] == ["FAIL", "COMPLETE", "COMPLETE"]
+    assert trials[2].system_attrs["failed_trial"] == 0 and trials[2].params == trials[0].params
+
+
+def storage_down_for(monkeypatch, calls: int) -> None:
+    """The next ``calls`` sessions of Optuna's RDB storage fail as during a database restart (all, for -1)."""
+    import contextlib
+
+    import sqlalchemy.exc
+    from optuna.storages._rdb import storage as rdb
+
+    real = rdb._create_scoped_session
+    left = [calls]
+
+    @contextlib.contextmanager
+    def session(*args, **kwargs):
+        if left[0] != 0:
+            left[0] -= 1
+            error = sqlalchemy.exc.OperationalError("SELECT 1", {}, Exception("server closed the connection unexpectedly"))
+            raise optuna.exceptions.StorageInternalError("An exception is raised during the commit.") from error
+        with real(*args, **kwargs) as inside:
+            yield inside
+
+    monkeypatch.setattr(rdb, "_create_scoped_session", session)
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
+def test_a_database_restart_during_a_trial_is_waited_out_or_named(tmp_path, monkeypatch, capsys):
+    from sb3_anq.zoo import tuning
+
+    storage = tuning.make_storage(f"sqlite:///{tmp_path / 'study.db'}")
+    study = optuna.create_study(storage=storage)
+
+    def objective(trial):
+        storage_down_for(monkeypatch, 4)  # the trial ends while the server restarts
+        return trial.suggest_float("x", 0, 1)
+
+    study.optimize(objective, n_trials=1)
+    monkeypatch.undo()
+    assert [t.state.name for t in study.trials] == ["COMPLETE"]
+    assert "the Optuna storage does not answer" in capsys.readouterr().err
+    monkeypatch.setattr(tuning, "STORAGE_RETRY_SECONDS", 1.0)
+
+    def objective_down(trial):
+        storage_down_for(monkeypatch, -1)  # and does not come back
+        return trial.suggest_float("x", 0, 1)
+
+    with pytest.raises(tuning.StorageUnavailableError, match=r"did not answer for \d+ s .*start the worker again"):
+        try:
+            study.optimize(objective_down, n_trials=1)
+        except UnboundLocalError as error:  # Optuna's own, over ours: what optimize_with_heartbeat unwraps for the zoo
+            raise error.__context__ from None

@@ -23,6 +23,7 @@ a record aside (into ``<journal>.torn``, kept) before each append and when a wor
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import socket
@@ -70,7 +71,72 @@ def make_storage(storage: str) -> BaseStorage:
             os.makedirs(os.path.dirname(os.path.abspath(storage)), exist_ok=True)
             lock = JournalFileSymlinkLock(storage, grace_period=JOURNAL_LOCK_GRACE_PERIOD)
             return HeartbeatJournalStorage(RepairingJournalFileBackend(storage, lock_obj=lock), interval, grace, retry)
-        return RDBStorage(storage, heartbeat_interval=interval, grace_period=grace, heartbeat_stale_trial_callback=retry)
+        # pool_pre_ping: connections that a restart of the server closed are opened again, not used
+        return RetryingRDBStorage(storage, engine_kwargs={"pool_pre_ping": True}, heartbeat_interval=interval,
+                                  grace_period=grace, heartbeat_stale_trial_callback=retry)
+
+
+#: Seconds a database storage call is tried again for while the server does not answer (a restart).
+STORAGE_RETRY_SECONDS = 60.0
+
+
+class StorageUnavailableError(RuntimeError):
+    """The database of a study did not answer for ``STORAGE_RETRY_SECONDS``."""
+
+
+class RetryingRDBStorage(RDBStorage):
+    """
+    Optuna's ``RDBStorage`` whose calls are tried again, with growing pauses up to
+    ``STORAGE_RETRY_SECONDS``, while the database does not answer (a restart, a dropped connection):
+    without, a trial that ends during a restart takes its worker down with Optuna's
+    ``UnboundLocalError``. After that time a :class:`StorageUnavailableError` says what happened.
+    A write the server committed but whose answer was lost is retried like any other: Optuna refuses
+    the repeat of a trial's end (``UpdateFinishedTrialError``), other writes repeat a value.
+    """
+
+
+def _unavailable(error: BaseException) -> bool:
+    """Whether ``error`` is the database not answering (rather than a query it refused)."""
+    import sqlalchemy.exc
+
+    cause = error.__cause__ if isinstance(error, optuna.exceptions.StorageInternalError) else error
+    return isinstance(cause, (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError)) or (
+        isinstance(cause, sqlalchemy.exc.DBAPIError) and cause.connection_invalidated)
+
+
+def _retrying(name: str) -> Callable[..., Any]:
+    method = getattr(RDBStorage, name)
+
+    @functools.wraps(method)
+    def call(self: RetryingRDBStorage, *args: Any, **kwargs: Any) -> Any:
+        import sqlalchemy.engine
+
+        started, pause = time.monotonic(), 0.5
+        while True:
+            try:
+                return method(self, *args, **kwargs)
+            except Exception as error:  # noqa: PERF203  (a loop of retries)
+                if not _unavailable(error):
+                    raise
+                waited = time.monotonic() - started
+                if waited >= STORAGE_RETRY_SECONDS:
+                    url = sqlalchemy.engine.make_url(self.url).render_as_string(hide_password=True)
+                    raise StorageUnavailableError(
+                        f"the Optuna storage {url} did not answer for {waited:.0f} s ({type(error.__cause__ or error).__name__} "
+                        f"in {name}): start the worker again once the database is back; a trial it ran is failed "
+                        "and tried again by the heartbeat") from error
+                print(f"sb3-anq: the Optuna storage does not answer ({name}): trying again in {pause:.1f} s", file=sys.stderr)
+                time.sleep(pause)
+                pause = min(2 * pause, 8.0)
+
+    return call
+
+
+# The public calls, the heartbeat's, and those Optuna's cache in front of the storage (_CachedStorage) makes.
+for _name in [name for name in dir(BaseStorage) if not name.startswith("_") and name != "remove_session"] + [
+        "record_heartbeat", "_get_stale_trial_ids", "_create_new_trial", "_set_trial_param", "_get_trials",
+        "_get_best_trial_id"]:
+    setattr(RetryingRDBStorage, _name, _retrying(_name))
 
 
 class RepairingJournalFileBackend(JournalFileBackend):
@@ -272,8 +338,33 @@ def optimize_with_heartbeat(manager: Any, original: Callable[[Any], None]) -> No
         recover_stale_trials(study, manager.max_total_trials)
         return study
 
+    import rl_zoo3.exp_manager
+
+    zoo_callback = rl_zoo3.exp_manager.MaxTrialsCallback
     optuna.create_study = create_study  # the zoo calls optuna.create_study once, in this call
+    rl_zoo3.exp_manager.MaxTrialsCallback = MaxTrialsWithHeartbeat
     try:
         original(manager)
+    except UnboundLocalError as error:  # Optuna's, where the storage failed as a trial ended: say why instead
+        context = error.__context__
+        while context is not None and not isinstance(context, StorageUnavailableError):
+            context = context.__context__
+        if context is None:
+            raise
+        raise context from None
     finally:
         optuna.create_study = zoo_create_study
+        rl_zoo3.exp_manager.MaxTrialsCallback = zoo_callback
+
+
+class MaxTrialsWithHeartbeat(optuna.study.MaxTrialsCallback):
+    """
+    The zoo's stop at ``--max-total-trials``, which counts RUNNING trials, once their workers are
+    known alive: when running trials are what fills the study, the stale ones among them (a killed
+    worker's, inside its grace period at first) are waited for and failed (``recover_stale_trials``),
+    and their retries run before the worker stops.
+    """
+
+    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        recover_stale_trials(study, self._n_trials)
+        super().__call__(study, trial)
