@@ -279,3 +279,118 @@ def test_non_finite_stored_embeddings_and_index_vectors_are_refused_at_load(tmp_
         assert len(column), name
         column[1, 3] = np.nan
         refused(edited(path, tmp_path, name, **float_planes(name, column)), *words)
+
+
+# ---------------------------------------------------------------------------------------- 7. smaller
+def test_a_huge_finite_reward_is_named_with_its_step():
+    import gymnasium as gym
+
+    class Huge(gym.Wrapper):
+        steps = 0
+
+        def step(self, action):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            Huge.steps += 1
+            return observation, 3e38 if Huge.steps == 150 else reward, terminated, truncated, info
+
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0, wrapper_class=Huge), seed=0, **TINY)
+    with pytest.raises(ValueError, match=r"largest reward among them is 3e\+38, at env step 150 .*overflow float32"):
+        model.learn(200)
+
+
+def test_saving_through_a_symbolic_link_writes_the_file_it_points_to(saved, tmp_path):
+    model, _ = saved
+    target = tmp_path / "models" / "anq.zip"
+    target.parent.mkdir()
+    link = tmp_path / "latest.zip"
+    link.symlink_to(target)
+    model.save(link)
+    assert link.is_symlink() and target.is_file()
+    assert_same_model(model, ANQ.load(link))
+
+
+def test_a_read_only_file_or_a_fifo_at_the_path_is_not_replaced(saved, tmp_path):
+    import os
+
+    model, original = saved
+    read_only = tmp_path / "kept.zip"
+    read_only.write_bytes(b"someone's file")
+    read_only.chmod(0o444)
+    with pytest.raises(PermissionError, match=f"{read_only}: the file is read-only"):
+        model.save(read_only)
+    assert read_only.read_bytes() == b"someone's file"
+    fifo = tmp_path / "pipe.zip"
+    os.mkfifo(fifo)
+    with pytest.raises(OSError, match=f"{fifo}: it is a FIFO"):
+        model.save(fifo)
+    assert fifo.is_fifo()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.zip", "pipe.zip"]  # no temporary file left
+
+
+def test_a_254_byte_file_name_saves_and_its_killed_temporary_file_is_removed(saved, tmp_path):
+    import subprocess
+
+    from sb3_anq.common.save_util import temporary_name
+
+    model, _ = saved
+    path = tmp_path / ("m" * 250 + ".zip")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / temporary_name(path.name, int(dead.stdout))
+    stale.write_bytes(b"half a model")  # as a save killed mid-write leaves it
+    model.save(path)
+    assert_same_model(model, ANQ.load(path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
+def test_a_directory_that_cannot_be_written_names_the_model_path(saved, tmp_path, monkeypatch):
+    from sb3_anq.common import save_util
+
+    model, _ = saved
+    path = tmp_path / "anq.zip"
+    real_open = open
+
+    def refusing(file, *args, **kwargs):
+        if ".tmp-" in str(file):
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, *args, **kwargs)
+
+    monkeypatch.setattr(save_util, "open", refusing, raising=False)
+    with pytest.raises(PermissionError) as error:
+        model.save(path)
+    assert error.value.filename == str(path) and ".tmp-" not in str(error.value)
+
+
+def test_another_models_optimizer_state_is_refused_at_load(saved, tmp_path):
+    from test_bad_files import members_of, zip_of
+
+    model, path = saved
+    other = tiny(policy_kwargs=dict(net_arch=[24, 24, 24], embedding_dim=8))  # as many weights, of other widths
+    other.learn(250)
+    other.save(tmp_path / "other.zip")
+    theirs = dict(members_of((tmp_path / "other.zip").read_bytes()))["policy.optimizer.pth"]
+    crafted = tmp_path / "crafted.zip"
+    crafted.write_bytes(zip_of([(name, theirs if name == "policy.optimizer.pth" else data)
+                                for name, data in members_of(path.read_bytes())]))
+    refused(crafted, "policy.optimizer.pth", "another model's")
+
+
+@pytest.mark.parametrize("kind", ["fifo", "directory", "device", "sparse"])
+def test_loading_what_is_not_a_model_file_is_refused_without_reading_it(tmp_path, kind):
+    import os
+    import pathlib
+    import resource
+
+    path = tmp_path / "model.zip"
+    if kind == "fifo":
+        os.mkfifo(path)  # a read would wait for a writer forever
+    elif kind == "directory":
+        path.mkdir()
+    elif kind == "device":
+        path = pathlib.Path("/dev/zero")  # a read would never end
+    else:
+        with open(path, "wb") as file:  # 3 GiB of nothing, taking no disk
+            file.truncate(3 * 2**30)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ValueError, match=f"{path} is not an ANQ model file"):
+        ANQ.load(path)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200 * 1024  # KiB: nothing read whole

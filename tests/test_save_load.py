@@ -218,11 +218,12 @@ def test_save_is_atomic_when_killed_mid_write(tmp_path):
         child.stdout.close()
     assert child.returncode == -signal.SIGKILL
     # The previous file is untouched and loads; the half-written temporary file is left beside it,
-    # hidden, until the next save of the same path removes it (its process is gone).
+    # hidden, until the next load or save of the same path removes it (its process is gone).
     assert hashlib.sha256(path.read_bytes()).hexdigest() == first_hash
+    assert len(list(tmp_path.glob(".anq.zip.tmp-*"))) == 1
     loaded = ANQ.load(path)
     assert loaded.num_timesteps == int(first_timesteps) == len(loaded.memory)
-    assert len(list(tmp_path.glob(".anq.zip.tmp-*"))) == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["anq.zip"]
     loaded.save(path)
     assert ANQ.load(path).num_timesteps == int(first_timesteps)
     assert [p.name for p in tmp_path.iterdir()] == ["anq.zip"]

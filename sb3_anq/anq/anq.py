@@ -21,7 +21,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_anq.anq.acting import ActingRule
-from sb3_anq.anq.checks import check_hyperparameters, check_policy, check_spaces, warn_if_no_phase_can_run
+from sb3_anq.anq.checks import check_hyperparameters, check_optimizer_state, check_policy, check_spaces, warn_if_no_phase_can_run
 from sb3_anq.anq.policies import ANQPolicy, contrastive_loss
 from sb3_anq.common import save_util
 from sb3_anq.common.noise import step_noise_schedule, with_noise_stream
@@ -384,7 +384,7 @@ class ANQ(OffPolicyAlgorithm):
         """
         Save the model, its memory and its acting rule's state in one zip file (docs/file-format.md),
         atomically: a crash or a kill during save leaves any previous file intact (a killed save's
-        ``.<name>.tmp-<pid>`` file is removed by the next save of the same path). A failed write (a full
+        ``.<name>.tmp-<pid>`` file is removed by the next load or save of the same path). A failed write (a full
         disk) is an ``OSError`` naming the path.
 
         :param store_embeddings: keep the memory's embeddings in the file (about 100 MB more at 500k rows)
@@ -434,6 +434,7 @@ class ANQ(OffPolicyAlgorithm):
                                      print_system_info=print_system_info, force_reset=force_reset, **kwargs)
         except Exception as error:  # e.g. an env whose spaces differ; the members were checked before
             raise ValueError(f"cannot load {path}: {error}") from error
+        check_optimizer_state(model.policy, path)
         save_util.load_memory(model.replay_buffer, memory_bytes, model.policy.embed, path)
         rule_state = model.__dict__.pop("_acting_rule_state", None)
         if rule_state:

@@ -93,3 +93,21 @@ def warn_if_no_phase_can_run(model: ANQ, total_timesteps: int) -> None:
             "uniformly random, also with deterministic=True. Raise the budget or lower train_freq.",
             stacklevel=3,
         )
+
+
+def check_optimizer_state(policy: Any, path: Any) -> None:
+    """
+    A ``ValueError`` naming ``path`` where the optimiser's saved state (``policy.optimizer.pth``) is
+    not of the Sim-Encoder's weights: torch's ``load_state_dict`` checks the number of weights only,
+    so another model's state of as many weights loads, and ``learn`` fails on tensor sizes later.
+    """
+    for group in policy.optimizer.param_groups:
+        for parameter in group["params"]:
+            for name, value in policy.optimizer.state.get(parameter, {}).items():
+                shape = getattr(value, "shape", None)
+                if shape is not None and len(shape) and tuple(shape) != tuple(parameter.shape):
+                    raise ValueError(
+                        f"cannot load {path}: its optimiser state (policy.optimizer.pth) holds a {name} of shape "
+                        f"{tuple(shape)} for a weight of shape {tuple(parameter.shape)}: it is another model's "
+                        "(its Sim-Encoder of other widths). Use the file as ANQ.save wrote it."
+                    )

@@ -18,12 +18,16 @@ so a model file must come from a trusted source. The layout and the checks: docs
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
+import errno
+import glob
 import hashlib
 import io
 import json
 import math
 import os
 import pathlib
+import stat
 import struct
 import threading
 import warnings
@@ -254,10 +258,13 @@ def add_anq_members(
 def write_atomically(path: str | pathlib.Path | io.BufferedIOBase, data: bytes) -> None:
     """
     Write ``data`` to ``path`` (``.zip`` added where it has no suffix, as SB3 does) so that a crash
-    or a kill leaves any previous file intact: a temporary file beside it (``.<name>.tmp-<pid>``)
-    is filled and fsynced, then renamed over ``path``. Temporary files of ``path`` that processes no
-    longer running left (killed during a save) are removed first. A failed write (a full disk) is an
-    ``OSError`` naming ``path``, and leaves no temporary file. A file object is written as it is.
+    or a kill leaves any previous file intact: a temporary file beside it (``temporary_name``) is
+    filled and fsynced, then renamed over ``path``. Temporary files of ``path`` that processes no
+    longer running left (killed during a save) are removed first. A symbolic link is followed: the
+    file it points to is written, the link stays. Only a regular file that can be written is
+    replaced: a read-only file, a FIFO, a device or a directory at ``path`` is an ``OSError`` naming
+    it. A failed write (a full disk, a directory that cannot be written) is an ``OSError`` naming
+    ``path``, and leaves no temporary file. A file object is written as it is.
     """
     if isinstance(path, io.BufferedIOBase):
         path.write(data)
@@ -265,9 +272,12 @@ def write_atomically(path: str | pathlib.Path | io.BufferedIOBase, data: bytes) 
     path = pathlib.Path(path)
     if path.suffix == "":
         path = path.with_suffix(".zip")
+    if path.is_symlink():
+        path = pathlib.Path(os.path.realpath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
+    _check_replaceable(path)
     remove_stale_temporary_files(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(temporary_name(path.name, os.getpid()))
     try:
         with open(tmp, "wb") as file:
             file.write(data)
@@ -276,29 +286,60 @@ def write_atomically(path: str | pathlib.Path | io.BufferedIOBase, data: bytes) 
         os.replace(tmp, path)
         _fsync_directory(path.parent)  # the rename itself survives a power cut too
     except OSError as error:
-        if error.filename is not None or error.errno is None:
+        if error.errno is None:
             raise
-        # Python's own errors name the file (``open``); a failed write or fsync does not.
+        # The temporary file is this function's business: an error names the path saved to (errno's subclass:
+        # PermissionError, ...). A failed write or fsync names no file at all.
         raise OSError(error.errno, error.strerror, str(path)) from error
     finally:
         if tmp.exists():
             tmp.unlink()
 
 
+def _check_replaceable(path: pathlib.Path) -> None:
+    """An ``OSError`` naming ``path`` where something other than a writable regular file is there."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return
+    if not stat.S_ISREG(mode):
+        kind = "a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+        raise OSError(errno.EEXIST, f"cannot save the model to {path}: it is {kind}, which a save does not replace", str(path))
+    if not mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH) or not os.access(path, os.W_OK):  # root may write any
+        raise PermissionError(errno.EACCES, f"cannot save the model to {path}: the file is read-only, which a save "
+                              "does not replace (make it writable or remove it first)", str(path))
+
+
+#: The longest file name most file systems take.
+_NAME_MAX = 255
+
+
+def temporary_name(name: str, pid: int) -> str:
+    """
+    The name of a save's temporary file of the file ``name``: ``.<name>.tmp-<pid>``, or, where that
+    would be longer than a file name may be, ``.<SHA-1 of name>.tmp-<pid>``.
+    """
+    plain = f".{name}.tmp-{pid}"
+    if len(plain.encode()) <= _NAME_MAX:
+        return plain
+    return f".{hashlib.sha1(name.encode()).hexdigest()}.tmp-{pid}"
+
+
 def remove_stale_temporary_files(path: pathlib.Path) -> list[pathlib.Path]:
     """
-    Remove the temporary files of ``path`` (``.<name>.tmp-<pid>``) whose process is not running: left
+    Remove the temporary files of ``path`` (``temporary_name``) whose process is not running: left
     by a save that was killed. Those of running processes (another save of the same path) stay.
     """
     removed = []
-    for tmp in path.parent.glob(f".{path.name}.tmp-*"):
-        pid = tmp.name.rpartition("-")[2]
-        if pid.isdigit() and int(pid) != os.getpid() and not _is_running(int(pid)):
-            try:
-                tmp.unlink()
-                removed.append(tmp)
-            except FileNotFoundError:  # removed meanwhile by another save of the same path
-                pass
+    for prefix in (f".{path.name}.tmp", f".{hashlib.sha1(path.name.encode()).hexdigest()}.tmp"):
+        for tmp in path.parent.glob(f"{glob.escape(prefix)}-*"):
+            pid = tmp.name.rpartition("-")[2]
+            if pid.isdigit() and int(pid) != os.getpid() and not _is_running(int(pid)):
+                try:
+                    tmp.unlink()
+                    removed.append(tmp)
+                except FileNotFoundError:  # removed meanwhile by another save of the same path
+                    pass
     return removed
 
 
@@ -321,7 +362,25 @@ def read_model_file(path: str | pathlib.Path | io.BufferedIOBase) -> bytes:
         path = path.with_suffix(path.suffix + ".zip")
     if not path.exists():
         raise FileNotFoundError(f"no ANQ model at {path}")
-    return path.read_bytes()
+    mode = os.stat(path).st_mode
+    if not stat.S_ISREG(mode):  # a FIFO would block the read until a writer came, a device never end
+        kind = "a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "a device or socket"
+        raise ValueError(f"{path} is not an ANQ model file: it is {kind}, not a regular file")
+    with contextlib.suppress(OSError):  # a directory this process may not write: the next save's business
+        remove_stale_temporary_files(path)
+    with open(path, "rb") as file:
+        # A zip ends with its directory's end record: without one in the last bytes, the file (e.g. a
+        # large sparse one) is refused before it is read whole.
+        size = file.seek(0, os.SEEK_END)
+        file.seek(max(0, size - _END_RECORD_SEARCH))
+        if b"PK\x05\x06" not in file.read():
+            raise ValueError(f"{path} is not an ANQ model file: not a readable zip archive {_DAMAGED}")
+        file.seek(0)
+        return file.read()
+
+
+#: How far from the end of a zip its end record can begin: 22 bytes and a comment of up to 65,535.
+_END_RECORD_SEARCH = 22 + 65_535
 
 
 def read_anq_members(raw: bytes, path: Any) -> tuple[bytes, dict[str, Any]]:

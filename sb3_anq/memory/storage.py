@@ -459,7 +459,15 @@ class KeyValueMemory:
         slots = self._slots(keys)
         q = np.asarray(q_values, dtype=np.float32).reshape(slots.shape)
         if not np.isfinite(q).all():
-            raise ValueError("update refused: q values contain NaN or inf.")
+            bad = np.asarray(slots)[~np.isfinite(q)]
+            steps = ", ".join(str(t) for t in self.timesteps[bad[:5]]) + (" ..." if len(bad) > 5 else "")
+            largest = bad[np.argmax(np.abs(self.rewards[bad]))]
+            raise ValueError(
+                f"update refused: the q values of {len(bad)} row(s), of env step(s) {steps}, are NaN or infinite; "
+                f"nothing was written. The largest reward among them is {float(self.rewards[largest]):.3g}, at env step "
+                f"{int(self.timesteps[largest])} (key {int(self.keys[largest])}): a q value sums rewards (eq. 7), and "
+                "rewards this large overflow float32; scale them down (e.g. VecNormalize(norm_reward=True))."
+            )
         self.q_values[slots] = q
 
     def set_embeddings(self, keys: Any, embeddings: np.ndarray) -> None:
