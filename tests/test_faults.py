@@ -394,3 +394,19 @@ def test_loading_what_is_not_a_model_file_is_refused_without_reading_it(tmp_path
     with pytest.raises(ValueError, match=f"{path} is not an ANQ model file"):
         ANQ.load(path)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200 * 1024  # KiB: nothing read whole
+
+
+def test_another_models_sim_encoder_is_refused_not_blamed_on_float_rounding(saved, tmp_path):
+    from test_bad_files import members_of, zip_of
+
+    model, path = saved
+    other = tiny()
+    other.learn(250)  # the same architecture, other weights
+    other.save(tmp_path / "other.zip")
+    theirs = dict(members_of((tmp_path / "other.zip").read_bytes()))["policy.pth"]
+    crafted = tmp_path / "crafted.zip"
+    crafted.write_bytes(zip_of([(name, theirs if name == "policy.pth" else data) for name, data in members_of(path.read_bytes())]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning of float rounding: an error naming the member
+        message = refused(crafted, "'policy.pth' is not the Sim-Encoder its memory was saved with")
+    assert "rounding" not in message

@@ -46,6 +46,7 @@ from sb3_anq.memory.index import check_graph
 from sb3_anq.memory.storage import check_hnsw_settings, check_saved_keys
 
 MEMORY_MEMBER = "anq_memory.npz"
+POLICY_MEMBER = "policy.pth"
 CHECKSUM_MEMBER = "anq_memory.sha256"
 STATE_MEMBER = "anq_state.json"
 #: The one format this version writes and reads (docs/file-format.md).
@@ -247,7 +248,10 @@ def add_anq_members(
 ) -> bytes:
     """Append ANQ's members (the memory, its checksum, ANQ's state) to the zip SB3 wrote; returns the whole file."""
     memory_bytes = memory_to_bytes(memory, embed)
-    state = {"format_version": FILE_FORMAT_VERSION, **rng_state(action_space)}
+    with zipfile.ZipFile(sb3_zip, mode="r") as archive:
+        policy = archive.read(POLICY_MEMBER)
+    # The Sim-Encoder the memory's embeddings come from: a policy.pth of another model is told apart at load.
+    state = {"format_version": FILE_FORMAT_VERSION, **rng_state(action_space), "policy_sha256": hashlib.sha256(policy).hexdigest()}
     with zipfile.ZipFile(sb3_zip, mode="a") as archive:
         archive.writestr(MEMORY_MEMBER, memory_bytes)
         archive.writestr(CHECKSUM_MEMBER, hashlib.sha256(memory_bytes).hexdigest())
@@ -417,6 +421,11 @@ def read_anq_members(raw: bytes, path: Any) -> tuple[bytes, dict[str, Any]]:
     if hashlib.sha256(memory_bytes).hexdigest() != checksum:
         raise ValueError(f"{path} is corrupted: its member {MEMORY_MEMBER} does not match its SHA-256 checksum "
                          f"({CHECKSUM_MEMBER}) {_DAMAGED}")
+    policy_sha256 = state.get("policy_sha256")
+    if policy_sha256 is not None and hashlib.sha256(members[POLICY_MEMBER]).hexdigest() != policy_sha256:
+        raise ValueError(f"{path} does not fit together: its member {POLICY_MEMBER!r} is not the Sim-Encoder its memory "
+                         f"was saved with (its SHA-256 is not the one {STATE_MEMBER} records): another model's weights? "
+                         "The memory's embeddings and index come from the saved Sim-Encoder: use the file as ANQ.save wrote it.")
     _parse_member(path, "data", members["data"], _check_data)
     for name in members:
         if name.endswith(".pth"):
@@ -485,6 +494,9 @@ def _check_state(text: str) -> dict[str, Any]:
         if generator is None:
             raise ValueError(f"an RNG state of unknown kind {rng['bit_generator']!r}")
         generator().state = rng
+    digest = state.get("policy_sha256")  # written since the check of policy.pth; files before it have none
+    if digest is not None and not (isinstance(digest, str) and len(digest) == 64):
+        raise ValueError(f"its policy_sha256 {digest!r} is not a SHA-256")
     return state
 
 
