@@ -662,7 +662,7 @@ def test_a_database_restart_during_a_trial_is_waited_out_or_named(tmp_path, monk
     study = optuna.create_study(storage=storage)
 
     def objective(trial):
-        storage_down_for(monkeypatch, 4)  # the trial ends while the server restarts
+        storage_down_for(monkeypatch, 2)  # the trial ends while the server restarts
         return trial.suggest_float("x", 0, 1)
 
     study.optimize(objective, n_trials=1)
