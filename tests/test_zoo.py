@@ -271,6 +271,10 @@ def test_distributed_tuning_journal_file(tmp_path):
         assert model.policy.embedding_dim == trial["embedding_dim"]
 
 
+#: Restarts the server of ``postgres_url`` (``restart(down_seconds)``), while the fixture is up.
+POSTGRES_RESTART: list = []
+
+
 @pytest.fixture(scope="module")
 def postgres_url():
     """A throw-away PostgreSQL server on 127.0.0.1 (run as the `postgres` user when we are root)."""
@@ -300,9 +304,17 @@ def postgres_url():
     pg(os.path.join(bindir, "initdb"), "-D", pgdata, "-U", "postgres", "-A", "trust", "--no-sync")
     pg(os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-l", logfile, "-w", "-t", "60",
        "-o", f"-c listen_addresses=127.0.0.1 -p {port} -k {datadir} -c fsync=off", "start")
+    def restart(down_seconds: float) -> None:  # the server stopped for a while, as in a restart
+        pg(os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-m", "fast", "-w", "stop")
+        time.sleep(down_seconds)
+        pg(os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-l", logfile, "-w", "-t", "60",
+           "-o", f"-c listen_addresses=127.0.0.1 -p {port} -k {datadir} -c fsync=off", "start")
+
+    POSTGRES_RESTART.append(restart)
     try:
         yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
     finally:
+        POSTGRES_RESTART.clear()
         subprocess.run([*as_user, os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-m", "immediate", "-w", "stop"],
                        capture_output=True, timeout=60)
         shutil.rmtree(datadir, ignore_errors=True)
@@ -680,3 +692,61 @@ def test_a_database_restart_during_a_trial_is_waited_out_or_named(tmp_path, monk
             study.optimize(objective_down, n_trials=1)
         except UnboundLocalError as error:  # Optuna's own, over ours: what optimize_with_heartbeat unwraps for the zoo
             raise error.__context__ from None
+
+
+def wait_for_a_running_trial(worker: subprocess.Popen, study_name: str, storage: str) -> None:
+    deadline = time.monotonic() + 240
+    while True:
+        assert worker.poll() is None, "the worker ended before its trial could be interrupted"
+        assert time.monotonic() < deadline, "the worker started no trial in 240 s"
+        try:
+            trials = optuna.load_study(study_name=study_name, storage=storage).trials
+        except KeyError:
+            trials = []
+        if any(trial.state == optuna.trial.TrialState.RUNNING for trial in trials):
+            return
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_a_worker_restarted_inside_the_grace_period_finishes_the_study_postgresql(tmp_path, postgres_url):
+    """The issue's case: killed 1.5 s into a trial, started again at once, --max-total-trials above the count.
+    The grace period is longer than a worker's start-up, so the zombie is still live when the restarted
+    worker opens the study (with FAST_HEARTBEAT's 4 s it is stale by then, and failed at once)."""
+    heartbeat = {"SB3_ANQ_HEARTBEAT_INTERVAL": "2", "SB3_ANQ_HEARTBEAT_GRACE": "20"}
+    optuna.create_study(study_name="anq-zombie", storage=postgres_url, direction="maximize")
+    command = [sys.executable, "-m", *tuning_command("--max-total-trials", "2", "--storage", postgres_url,
+                                                     "--study-name", "anq-zombie")]
+    worker = subprocess.Popen(command, cwd=tmp_path, env=zoo_env(**heartbeat), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        wait_for_a_running_trial(worker, "anq-zombie", postgres_url)
+        time.sleep(1.5)
+    finally:
+        worker.kill()
+        worker.wait()
+    result = run(command, tmp_path, env=zoo_env(**heartbeat), timeout=400)
+    assert "fill the study to --max-total-trials 2" in result.stderr  # it waited for the zombie
+    trials = optuna.load_study(study_name="anq-zombie", storage=postgres_url).trials
+    states = [trial.state.name for trial in trials]
+    assert states[0] == "FAIL" and "RUNNING" not in states, states
+    finished = [trial for trial in trials if trial.state.name in ("COMPLETE", "PRUNED")]
+    assert len(finished) == 2 and any(trial.system_attrs.get("failed_trial") == 0 for trial in finished), states
+
+
+@pytest.mark.slow
+def test_a_postgresql_restart_during_a_trial_is_waited_out(tmp_path, postgres_url):
+    optuna.create_study(study_name="anq-restart", storage=postgres_url, direction="maximize")
+    command = [sys.executable, "-m", *tuning_command("--n-trials", "1", "--storage", postgres_url,
+                                                     "--study-name", "anq-restart")]
+    worker = subprocess.Popen(command, cwd=tmp_path, env=zoo_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True)
+    try:
+        wait_for_a_running_trial(worker, "anq-restart", postgres_url)
+        POSTGRES_RESTART[0](6.0)  # the server is gone for 6 s while the trial runs (and, mostly, while it ends)
+        output, _ = worker.communicate(timeout=300)
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+    assert worker.returncode == 0 and "UnboundLocalError" not in output, output[-4000:]
+    assert [trial.state.name for trial in optuna.load_study(study_name="anq-restart", storage=postgres_url).trials] == ["COMPLETE"]
