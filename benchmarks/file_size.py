@@ -40,6 +40,7 @@ import torch as th
 from benchmarks.speed import _quiet_logger
 from sb3_anq import ANQ
 from sb3_anq.common import save_util
+from sb3_anq.memory import graph_codec
 from sb3_anq.memory import HNSWIndex
 
 LOAD = """
@@ -180,9 +181,9 @@ def main() -> None:
             live_index_keys = memory.index_keys[memory.contains(memory.index_keys)]
             embed_s = timed(model.policy.embed, memory.get(live_index_keys, fields=("observation",))["observation"])
             vectors, graph = index.vectors(), index.graph()
-            planes = save_util._encode_neighbors(graph["neighbors"], graph["offsets"])
+            planes = graph_codec.encode_neighbors(graph["neighbors"], graph["offsets"])
             tic = time.perf_counter()
-            decoded = HNSWIndex.from_graph(vectors, {**graph, "neighbors": save_util._decode_neighbors(planes, graph["offsets"])}, memory.ef_search)
+            decoded = HNSWIndex.from_graph(vectors, {**graph, "neighbors": graph_codec.decode_neighbors(planes, graph["offsets"])}, memory.ef_search)
             decode_s = time.perf_counter() - tic
             tic = time.perf_counter()
             rebuilt = HNSWIndex(vectors.shape[1], int(graph["build"][0]), memory.ef_search, int(graph["build"][1]))

@@ -155,19 +155,19 @@ def refused(path, *words: str) -> str:
 # ---------------------------------------------------------------------------------------- 4. crafted graphs
 def graph_cases(path):
     """``(label, arrays to replace, words the error names)``: graph values FAISS would crash or hang on."""
-    from sb3_anq.common import save_util
+    from sb3_anq.memory import graph_codec
 
     arrays = memory_arrays(path)
     n = len(arrays["index_levels"])
     offsets = np.concatenate([[0], np.cumsum(arrays["index_list_lengths"], dtype=np.int64)]).astype(np.uint64)
     streams = {name: arrays[f"index_neighbor_{name}"] for name in ("kinds", "ids", "ranks")}
-    neighbors = save_util._decode_neighbors(streams, offsets)
+    neighbors = graph_codec.decode_neighbors(streams, offsets)
     entry, build, hnsw = arrays["index_entry"], arrays["index_build"], arrays["hnsw"]
 
     def with_neighbor(value):
         changed = neighbors.copy()
         changed[np.flatnonzero(changed >= 0)[7]] = value
-        return {f"index_neighbor_{name}": stream for name, stream in save_util._encode_neighbors(changed, offsets).items()}
+        return {f"index_neighbor_{name}": stream for name, stream in graph_codec.encode_neighbors(changed, offsets).items()}
 
     levels = arrays["index_levels"].copy()
     levels[3] = 40
@@ -211,31 +211,31 @@ def test_memory_settings_faiss_cannot_run_are_refused_at_construction():
 
 # ---------------------------------------------------------------------------------------- 5. values that do not fit
 def float_planes(name: str, array: np.ndarray) -> dict[str, np.ndarray]:
-    from sb3_anq.common import save_util
+    from sb3_anq.memory import planes
 
-    return dict(save_util._float_planes(name, np.ascontiguousarray(array, dtype=np.float32)))
+    return dict(planes.float_planes(name, np.ascontiguousarray(array, dtype=np.float32)))
 
 
 def value_cases(path):
     """``(label, arrays to replace, words the error names)``: values a trained memory never holds."""
-    from sb3_anq.common import save_util
+    from sb3_anq.memory import planes
 
     arrays = memory_arrays(path)
     n = len(arrays["keys_steps"])
     keys = np.cumsum(arrays["keys_steps"])
     cases = []
     for name, shape in (("observations", (3,)), ("actions", (1,)), ("rewards", ()), ("q_values", ())):
-        column = save_util._float_column(arrays, name, shape).copy()
+        column = planes.float_column(arrays, name, shape).copy()
         for label, value in (("nan", np.nan), ("inf", np.inf), ("-inf", -np.inf)):
             edited_column = column.copy()
             edited_column[4] = value
             cases.append((f"{name}-{label}", float_planes(name, edited_column), (name, str(int(keys[4])), "NaN or infinite")))
     if "next_observations_high_bytes" in arrays and len(arrays["next_observations_high_bytes"][0, 0]):
-        column = save_util._float_column(arrays, "next_observations", (3,)).copy()
+        column = planes.float_column(arrays, "next_observations", (3,)).copy()
         column[0] = np.nan
         cases.append(("next-observation-nan", float_planes("next_observations", column), ("next_observations", "NaN or infinite")))
     if "index_vectors_high_bytes" in arrays and arrays["index_vectors_high_bytes"].shape[2]:
-        column = save_util._float_column(arrays, "index_vectors", (arrays["index_vectors_high_bytes"].shape[1],)).copy()
+        column = planes.float_column(arrays, "index_vectors", (arrays["index_vectors_high_bytes"].shape[1],)).copy()
         column[0, 0] = np.inf
         cases.append(("index-vector-inf", float_planes("index_vectors", column), ("index vectors", "NaN or infinite")))
     next_key = int(arrays["next_key"])
@@ -266,7 +266,7 @@ def test_values_a_trained_memory_never_holds_are_refused_at_load(saved, tmp_path
 
 
 def test_non_finite_stored_embeddings_and_index_vectors_are_refused_at_load(tmp_path):
-    from sb3_anq.common import save_util
+    from sb3_anq.memory import planes
 
     model = tiny()
     model.learn(200)
@@ -275,7 +275,7 @@ def test_non_finite_stored_embeddings_and_index_vectors_are_refused_at_load(tmp_
     model.save(path, store_embeddings=True)
     arrays = memory_arrays(path)
     for name, words in (("embeddings", ("embeddings", "NaN or infinite")), ("index_vectors", ("index vectors", "NaN or infinite"))):
-        column = save_util._float_column(arrays, name, (8,)).copy()
+        column = planes.float_column(arrays, name, (8,)).copy()
         assert len(column), name
         column[1, 3] = np.nan
         refused(edited(path, tmp_path, name, **float_planes(name, column)), *words)

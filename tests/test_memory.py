@@ -6,14 +6,9 @@ from gymnasium import spaces
 
 from sb3_anq.memory import ANQMemory
 from sb3_anq.memory import HNSWIndex
-from sb3_anq.common.save_util import (
-    _decode_neighbors,
-    _encode_neighbors,
-    decode_memory,
-    encode_memory,
-    memory_from_bytes,
-    memory_to_bytes,
-)
+from sb3_anq.common.save_util import memory_from_bytes, memory_to_bytes
+from sb3_anq.memory.codec import decode_memory, encode_memory
+from sb3_anq.memory.graph_codec import decode_neighbors, encode_neighbors
 
 OBS = spaces.Box(-np.inf, np.inf, (3,), np.float32)
 ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -212,8 +207,8 @@ def test_the_graph_codec_is_exact(n_rows):
     if n_rows:
         index.add(x / np.linalg.norm(x, axis=1, keepdims=True))
     graph = index.graph()
-    planes = _encode_neighbors(graph["neighbors"], graph["offsets"])
-    assert np.array_equal(_decode_neighbors(planes, graph["offsets"]), graph["neighbors"])
+    planes = encode_neighbors(graph["neighbors"], graph["offsets"])
+    assert np.array_equal(decode_neighbors(planes, graph["offsets"]), graph["neighbors"])
     again = HNSWIndex.from_graph(index.vectors(), graph, 10)
     assert again.serialize().tobytes() == index.serialize().tobytes()
 
