@@ -9,8 +9,8 @@ naming the problem, or handled with no data lost; none takes the process down.
 from __future__ import annotations
 
 import sys
-import zlib
 import warnings
+import zlib
 
 import numpy as np
 import pytest
@@ -138,7 +138,7 @@ def edited(path, tmp_path, label: str, **arrays: np.ndarray):
 def memory_arrays(path) -> dict[str, np.ndarray]:
     from test_bad_files import members_of
 
-    from sb3_anq.common.save_util import read_memory_arrays
+    from sb3_anq.memory.npz import read_memory_arrays
 
     return read_memory_arrays(dict(members_of(path.read_bytes()))["anq_memory.npz"])
 
@@ -199,8 +199,9 @@ def test_crafted_graph_values_are_refused_before_faiss_sees_them(saved, tmp_path
 
 
 def test_memory_settings_faiss_cannot_run_are_refused_at_construction():
-    from sb3_anq.memory import ANQMemory
     from gymnasium import spaces
+
+    from sb3_anq.memory import ANQMemory
 
     box = spaces.Box(-1, 1, (3,))
     for kwargs, words in ((dict(hnsw_m=1), "hnsw_m must lie in [2, 1024], got 1"),

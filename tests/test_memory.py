@@ -4,11 +4,10 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from sb3_anq.memory import ANQMemory
-from sb3_anq.memory import HNSWIndex
-from sb3_anq.common.save_util import memory_from_bytes, memory_to_bytes
+from sb3_anq.memory import ANQMemory, HNSWIndex
 from sb3_anq.memory.codec import decode_memory, encode_memory
 from sb3_anq.memory.graph_codec import decode_neighbors, encode_neighbors
+from sb3_anq.memory.npz import memory_from_bytes, memory_to_bytes
 
 OBS = spaces.Box(-np.inf, np.inf, (3,), np.float32)
 ACT = spaces.Box(-1.0, 1.0, (2,), np.float32)

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 
 from sb3_anq.memory import ANQMemory
-from sb3_anq.common.save_util import memory_from_bytes, memory_to_bytes
+from sb3_anq.memory.npz import memory_from_bytes, memory_to_bytes
 
 OBS = spaces.Box(-np.inf, np.inf, (2,), np.float32)
 ACT = spaces.Box(-1.0, 1.0, (1,), np.float32)

@@ -29,7 +29,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_anq import ANQ
 from sb3_anq.common.noise import DecayingGaussianActionNoise
-from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER, read_memory_arrays
+from sb3_anq.common.save_util import CHECKSUM_MEMBER, MEMORY_MEMBER, STATE_MEMBER
+from sb3_anq.memory.npz import read_memory_arrays
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -312,7 +313,7 @@ def test_load_rejects_other_format_versions(saved, tmp_path):
     np.savez(buffer, **{**memory, "format_version": np.array(7)})
     data = buffer.getvalue()
     _rewrite(path, tmp_path / "m7.zip", **{MEMORY_MEMBER: data, CHECKSUM_MEMBER: hashlib.sha256(data).hexdigest()})
-    with pytest.raises(ValueError, match=r"m7.zip: its memory \(anq_memory.npz\) is damaged or does not fit this model: its arrays are of layout 7; file format 2 has layout 2"):
+    with pytest.raises(ValueError, match=r"m7.zip: its memory \(anq_memory.npz\) is damaged or does not fit this model: its arrays are of layout 7; this sb3-anq reads layout 2"):
         ANQ.load(tmp_path / "m7.zip")
 
 
