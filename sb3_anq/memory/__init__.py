@@ -3,7 +3,8 @@
 from sb3_anq.memory.buffer import ANQMemory, step_transitions
 from sb3_anq.memory.episodes import EpisodeChains, episode_returns, trajectory_terms
 from sb3_anq.memory.index import HNSWIndex, RowIndex, sorted_positions
-from sb3_anq.memory.storage import MEMORY_FORMAT_VERSION, ROW_FIELDS, KeyValueMemory, NonFiniteError
+from sb3_anq.memory.persistence import MEMORY_FORMAT_VERSION, NonFiniteError
+from sb3_anq.memory.storage import ROW_FIELDS, KeyValueMemory
 
 __all__ = [
     "MEMORY_FORMAT_VERSION",

@@ -13,7 +13,8 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_anq.memory.storage import KeyValueMemory, NonFiniteError
+from sb3_anq.memory.persistence import NonFiniteError
+from sb3_anq.memory.storage import KeyValueMemory
 
 
 class ANQMemory(KeyValueMemory, ReplayBuffer):

@@ -21,14 +21,10 @@ import numpy as np
 
 from sb3_anq.memory.episodes import EpisodeChains
 from sb3_anq.memory.graph_codec import decode_neighbors, encode_graph
-from sb3_anq.memory.index import HNSWIndex, check_graph
+from sb3_anq.memory.index import HNSWIndex, check_graph, check_hnsw_settings
+from sb3_anq.memory.persistence import MEMORY_FORMAT_VERSION, check_saved_keys
 from sb3_anq.memory.planes import STORED_SUFFIX, float_column, float_planes
-from sb3_anq.memory.storage import (
-    MEMORY_FORMAT_VERSION,
-    KeyValueMemory,
-    check_hnsw_settings,
-    check_saved_keys,
-)
+from sb3_anq.memory.storage import KeyValueMemory
 
 #: The Sim-Encoder as the memory sees it: observations in, embeddings out.
 Embed = Callable[[np.ndarray], np.ndarray]

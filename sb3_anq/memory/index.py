@@ -27,6 +27,14 @@ from faiss import swig_ptr
 HNSW_LIMITS = {"hnsw_m": (2, 1024), "ef_search": (1, 2**16), "ef_construction": (1, 2**16)}
 
 
+def check_hnsw_settings(hnsw_m: int, ef_search: int, ef_construction: int) -> None:
+    """A ``ValueError`` naming the first of the HNSW settings outside ``HNSW_LIMITS``."""
+    for name, value in (("hnsw_m", hnsw_m), ("ef_search", ef_search), ("ef_construction", ef_construction)):
+        low, high = HNSW_LIMITS[name]
+        if not low <= int(value) <= high:
+            raise ValueError(f"{name} must lie in [{low}, {high}], got {value}.")
+
+
 class HNSWIndex:
     """
     ``faiss.IndexHNSWFlat`` with the inner product as similarity (cosine on unit-norm vectors).
