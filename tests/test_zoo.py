@@ -271,6 +271,10 @@ def test_distributed_tuning_journal_file(tmp_path):
         assert model.policy.embedding_dim == trial["embedding_dim"]
 
 
+#: Restarts the server of ``postgres_url`` (``restart(down_seconds)``), while the fixture is up.
+POSTGRES_RESTART: list = []
+
+
 @pytest.fixture(scope="module")
 def postgres_url():
     """A throw-away PostgreSQL server on 127.0.0.1 (run as the `postgres` user when we are root)."""
@@ -300,9 +304,17 @@ def postgres_url():
     pg(os.path.join(bindir, "initdb"), "-D", pgdata, "-U", "postgres", "-A", "trust", "--no-sync")
     pg(os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-l", logfile, "-w", "-t", "60",
        "-o", f"-c listen_addresses=127.0.0.1 -p {port} -k {datadir} -c fsync=off", "start")
+    def restart(down_seconds: float) -> None:  # the server stopped for a while, as in a restart
+        pg(os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-m", "fast", "-w", "stop")
+        time.sleep(down_seconds)
+        pg(os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-l", logfile, "-w", "-t", "60",
+           "-o", f"-c listen_addresses=127.0.0.1 -p {port} -k {datadir} -c fsync=off", "start")
+
+    POSTGRES_RESTART.append(restart)
     try:
         yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
     finally:
+        POSTGRES_RESTART.clear()
         subprocess.run([*as_user, os.path.join(bindir, "pg_ctl"), "-D", pgdata, "-m", "immediate", "-w", "stop"],
                        capture_output=True, timeout=60)
         shutil.rmtree(datadir, ignore_errors=True)
@@ -564,3 +576,177 @@ def test_fast_offscreen_rendering_wrapper():
     default = gym.make("InvertedPendulum-v4").unwrapped.model.vis.quality
     assert training.unwrapped.model.vis.quality.shadowsize == default.shadowsize
     FastOffscreenRendering(gym.make("Pendulum-v1", render_mode="rgb_array"))  # not MuJoCo: passed through
+
+
+@pytest.mark.slow
+def test_train_with_a_ring_turned_over_since_the_last_phase_writes_its_model(tmp_path):
+    # buffer_size < train_freq: at the checkpoints and at the end no live row has an embedding.
+    zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "1700", "--seed", "0", "--eval-freq", "-1",
+        "--save-freq", "600", "-params", "buffer_size:500", "train_freq:1000", "gradient_steps:5", "batch_size:64",
+        cwd=tmp_path)
+    run_dir = tmp_path / "logs" / "anq" / "Pendulum-v1_1"
+    assert memory_rows(run_dir / "Pendulum-v1.zip") == 500
+    assert memory_rows(run_dir / "rl_model_1200_steps.zip") == 500
+
+
+def test_a_torn_journal_record_is_set_aside_and_the_study_goes_on(tmp_path, capsys):
+    from sb3_anq.zoo import tuning
+
+    path = tmp_path / "study.log"
+    study = optuna.create_study(study_name="torn", storage=tuning.make_storage(str(path)))
+    study.optimize(lambda trial: trial.suggest_float("x", 0, 1), n_trials=2)
+    whole = path.read_bytes()
+    lines = whole.count(b"\n")
+    # a write cut mid-line, as a worker killed while it appended leaves it
+    torn = b'{"op_code":5,"worker_id":"w","trial_id":2,"par'
+    path.write_bytes(whole + torn)
+    study = optuna.load_study(study_name="torn", storage=tuning.make_storage(str(path)))
+    assert f"{path} line {lines + 1} was cut mid-record" in capsys.readouterr().err
+    study.optimize(lambda trial: trial.suggest_float("x", 0, 1), n_trials=1)
+    assert (tmp_path / "study.log.torn").read_bytes() == torn + b"\n"  # kept, not deleted
+    # the same, once a writer that did not look (plain Optuna) appended a record to the cut one
+    whole = path.read_bytes()
+    lines = whole.count(b"\n")
+    last_record = whole.splitlines(keepends=True)[-1]  # again: a no-op for the study
+    path.write_bytes(whole + torn + last_record + last_record)
+    with pytest.raises(ValueError):  # what Optuna alone makes of it from then on
+        optuna.load_study(study_name="torn", storage=optuna.storages.JournalStorage(
+            optuna.storages.journal.JournalFileBackend(str(path)))).trials
+    study = optuna.load_study(study_name="torn", storage=tuning.make_storage(str(path)))
+    assert f"{path} line {lines + 1} was cut mid-record" in capsys.readouterr().err
+    study.optimize(lambda trial: trial.suggest_float("x", 0, 1), n_trials=1)
+    states = [trial.state for trial in optuna.load_study(study_name="torn", storage=tuning.make_storage(str(path))).trials]
+    assert states == [optuna.trial.TrialState.COMPLETE] * 4
+    assert (tmp_path / "study.log.torn").read_bytes() == (torn + b"\n") * 2
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
+def test_the_stopping_count_waits_for_a_zombie_inside_its_grace_period(tmp_path, monkeypatch):
+    """A killed worker's trial, RUNNING with a fresh heartbeat, does not end the study early: it is failed and retried."""
+    from sb3_anq.zoo import tuning
+
+    for name, value in FAST_HEARTBEAT.items():
+        monkeypatch.setenv(name, value)
+    counted = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.RUNNING)
+    outcomes = {}
+    for callback in (optuna.study.MaxTrialsCallback, tuning.MaxTrialsWithHeartbeat):
+        storage = tuning.make_storage(str(tmp_path / f"{callback.__name__}.log"))
+        study = optuna.create_study(storage=storage)
+        zombie = study.ask({"x": optuna.distributions.FloatDistribution(0, 1)})
+        beat = {"trial_id": zombie._trial_id, "time": time.time(), "host": "another-host", "pid": 1, "start": None}
+        storage.set_trial_system_attr(zombie._trial_id, tuning.HEARTBEAT_KEY, beat)  # killed just now
+        study.optimize(lambda trial: trial.suggest_float("x", 0, 1), callbacks=[callback(2, states=counted)])
+        outcomes[callback] = study.trials
+    # Optuna's callback alone: the zombie counts as live and the study ends with it RUNNING.
+    assert [t.state.name for t in outcomes[optuna.study.MaxTrialsCallback]] == ["RUNNING", "COMPLETE"]
+    trials = outcomes[tuning.MaxTrialsWithHeartbeat]
+    assert [t.state.name for t in trials] == ["FAIL", "COMPLETE", "COMPLETE"]
+    assert trials[2].system_attrs["failed_trial"] == 0 and trials[2].params == trials[0].params
+
+
+def storage_down_for(monkeypatch, calls: int) -> None:
+    """The next ``calls`` sessions of Optuna's RDB storage fail as during a database restart (all, for -1)."""
+    import contextlib
+
+    import sqlalchemy.exc
+    from optuna.storages._rdb import storage as rdb
+
+    real = rdb._create_scoped_session
+    left = [calls]
+
+    @contextlib.contextmanager
+    def session(*args, **kwargs):
+        if left[0] != 0:
+            left[0] -= 1
+            error = sqlalchemy.exc.OperationalError("SELECT 1", {}, Exception("server closed the connection unexpectedly"))
+            raise optuna.exceptions.StorageInternalError("An exception is raised during the commit.") from error
+        with real(*args, **kwargs) as inside:
+            yield inside
+
+    monkeypatch.setattr(rdb, "_create_scoped_session", session)
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage is supposed to be used with Study.optimize")
+def test_a_database_restart_during_a_trial_is_waited_out_or_named(tmp_path, monkeypatch, capsys):
+    from sb3_anq.zoo import tuning
+
+    storage = tuning.make_storage(f"sqlite:///{tmp_path / 'study.db'}")
+    study = optuna.create_study(storage=storage)
+
+    def objective(trial):
+        storage_down_for(monkeypatch, 2)  # the trial ends while the server restarts
+        return trial.suggest_float("x", 0, 1)
+
+    study.optimize(objective, n_trials=1)
+    monkeypatch.undo()
+    assert [t.state.name for t in study.trials] == ["COMPLETE"]
+    assert "the Optuna storage does not answer" in capsys.readouterr().err
+    monkeypatch.setattr(tuning, "STORAGE_RETRY_SECONDS", 1.0)
+
+    def objective_down(trial):
+        storage_down_for(monkeypatch, -1)  # and does not come back
+        return trial.suggest_float("x", 0, 1)
+
+    with pytest.raises(tuning.StorageUnavailableError, match=r"did not answer for \d+ s .*start the worker again"):
+        try:
+            study.optimize(objective_down, n_trials=1)
+        except UnboundLocalError as error:  # Optuna's own, over ours: what optimize_with_heartbeat unwraps for the zoo
+            raise error.__context__ from None
+
+
+def wait_for_a_running_trial(worker: subprocess.Popen, study_name: str, storage: str) -> None:
+    deadline = time.monotonic() + 240
+    while True:
+        assert worker.poll() is None, "the worker ended before its trial could be interrupted"
+        assert time.monotonic() < deadline, "the worker started no trial in 240 s"
+        try:
+            trials = optuna.load_study(study_name=study_name, storage=storage).trials
+        except KeyError:
+            trials = []
+        if any(trial.state == optuna.trial.TrialState.RUNNING for trial in trials):
+            return
+        time.sleep(0.2)
+
+
+@pytest.mark.slow
+def test_a_worker_restarted_inside_the_grace_period_finishes_the_study_postgresql(tmp_path, postgres_url):
+    """The issue's case: killed 1.5 s into a trial, started again at once, --max-total-trials above the count.
+    The grace period is longer than a worker's start-up, so the zombie is still live when the restarted
+    worker opens the study (with FAST_HEARTBEAT's 4 s it is stale by then, and failed at once)."""
+    heartbeat = {"SB3_ANQ_HEARTBEAT_INTERVAL": "2", "SB3_ANQ_HEARTBEAT_GRACE": "20"}
+    optuna.create_study(study_name="anq-zombie", storage=postgres_url, direction="maximize")
+    command = [sys.executable, "-m", *tuning_command("--max-total-trials", "2", "--storage", postgres_url,
+                                                     "--study-name", "anq-zombie")]
+    worker = subprocess.Popen(command, cwd=tmp_path, env=zoo_env(**heartbeat), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        wait_for_a_running_trial(worker, "anq-zombie", postgres_url)
+        time.sleep(1.5)
+    finally:
+        worker.kill()
+        worker.wait()
+    result = run(command, tmp_path, env=zoo_env(**heartbeat), timeout=400)
+    assert "fill the study to --max-total-trials 2" in result.stderr  # it waited for the zombie
+    trials = optuna.load_study(study_name="anq-zombie", storage=postgres_url).trials
+    states = [trial.state.name for trial in trials]
+    assert states[0] == "FAIL" and "RUNNING" not in states, states
+    finished = [trial for trial in trials if trial.state.name in ("COMPLETE", "PRUNED")]
+    assert len(finished) == 2 and any(trial.system_attrs.get("failed_trial") == 0 for trial in finished), states
+
+
+@pytest.mark.slow
+def test_a_postgresql_restart_during_a_trial_is_waited_out(tmp_path, postgres_url):
+    optuna.create_study(study_name="anq-restart", storage=postgres_url, direction="maximize")
+    command = [sys.executable, "-m", *tuning_command("--n-trials", "1", "--storage", postgres_url,
+                                                     "--study-name", "anq-restart")]
+    worker = subprocess.Popen(command, cwd=tmp_path, env=zoo_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True)
+    try:
+        wait_for_a_running_trial(worker, "anq-restart", postgres_url)
+        POSTGRES_RESTART[0](6.0)  # the server is gone for 6 s while the trial runs (and, mostly, while it ends)
+        output, _ = worker.communicate(timeout=300)
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+    assert worker.returncode == 0 and "UnboundLocalError" not in output, output[-4000:]
+    assert [trial.state.name for trial in optuna.load_study(study_name="anq-restart", storage=postgres_url).trials] == ["COMPLETE"]
