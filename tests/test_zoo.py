@@ -125,6 +125,8 @@ def test_train_writes_the_zoo_layout(hopper_run):
     assert "ANQ on Hopper-v4 after 1,500 steps" in result.stdout
     assert "over 2 deterministic episodes (a random policy: " in result.stdout
     assert "gymnasium counts Hopper-v4 solved at 3800; an episode lasts at most 1000 steps)" in result.stdout
+    # ... and says how much of the run its learning phases covered (train_freq 500: at 500, 1000, 1500).
+    assert "3 learning phases, the last at the budget's last step" in result.stdout
 
 
 def test_enjoy_plays_the_trained_agent(hopper_run):
@@ -153,12 +155,14 @@ def test_record_video_offscreen(hopper_run):
 
 def test_continue_training(hopper_run):
     workdir, _ = hopper_run
-    zoo("rl_zoo3.train", "--algo", "anq", "--env", "Hopper-v4", "-n", "500", "--seed", "1", "--eval-freq", "-1",
+    result = zoo("rl_zoo3.train", "--algo", "anq", "--env", "Hopper-v4", "-n", "500", "--seed", "1", "--eval-freq", "-1",
         "-i", "logs/anq/Hopper-v4_1/Hopper-v4.zip", "-params", *TINY, "normalize:True",
         cwd=workdir)
     continued = ANQ.load(workdir / "logs" / "anq" / "Hopper-v4_2" / "Hopper-v4.zip")
     # The memory of the first run plus the 500 new steps, and the encoder it was loaded with.
     assert len(continued.memory) == 2000
+    # The verdict counts this run's own phase (the one at its 500th step), not the first run's three.
+    assert "; 1 learning phase, the last at the budget's last step" in result.stdout
     assert continued.policy.net_arch == [32, 32]
     first = ANQ.load(workdir / "logs" / "anq" / "Hopper-v4_1" / "Hopper-v4.zip")
     keys = first.memory.live_keys()
@@ -548,8 +552,23 @@ def test_paper_preset_by_name(tmp_path):
 def test_a_zoo_run_too_short_to_learn_says_so(tmp_path):
     # -conf paper learns every 40,000 steps: a 2,000-step run never learns, and must say so
     result = zoo("rl_zoo3.train", "--algo", "anq", "--env", "Pendulum-v1", "-n", "2000", "--seed", "0",
-                 "--eval-freq", "-1", "-conf", "paper", "-params", "buffer_size:5000", cwd=tmp_path)
+                 "--eval-freq", "-1", "--eval-episodes", "2", "-conf", "paper", "-params", "buffer_size:5000",
+                 cwd=tmp_path)
     assert "learn() will run no learning phase" in result.stderr and "train_freq=40000" in result.stderr
+    # The verdict, at the end, says it too: its return is a random agent's.
+    verdict = next(line for line in result.stdout.splitlines() if line.startswith("ANQ on Pendulum-v1"))
+    assert verdict.endswith("; NO learning phase ran (the first comes after train_freq=40,000 steps per env), "
+                            "so the agent acted uniformly at random: raise -n or lower train_freq")
+
+
+def test_the_verdict_says_which_steps_no_learning_phase_used():
+    from sb3_anq.zoo.verdict import learning_note
+
+    assert learning_note(3, 0, 500, 1) == "; 3 learning phases, the last at the budget's last step"
+    # A budget of 1,200 steps with a phase every 500: the last 200 (per env, times the envs) were never learnt from.
+    assert learning_note(2, 200, 500, 2) == ("; 2 learning phases, but the last 400 steps came after the last one "
+                                            "(train_freq=500 per env) and no phase learnt from them")
+    assert learning_note(0, 2000, 40_000, 1).startswith("; NO learning phase ran")
 
 
 def test_fast_offscreen_rendering_wrapper():

@@ -6,7 +6,8 @@ evaluated on ``--eval-episodes`` episodes (the zoo's option, 5 by default; 0 ski
 evaluation env, deterministic as the zoo's own evaluations are (except on Atari and MiniGrid), and one line
 gives the mean return beside what a return means on that task: a uniformly random policy's over as
 many episodes, gymnasium's ``reward_threshold`` (the return at which gymnasium counts the task
-solved) and the episode's step limit.
+solved) and the episode's step limit. A run whose policy never learnt, or whose last steps no
+learning phase used, says so on that line: its return is then not what the budget's steps can teach.
 """
 
 from __future__ import annotations
@@ -46,17 +47,30 @@ class RandomPolicy:
         return np.stack([self.action_space.sample() for _ in range(len(observation))]), None
 
 
+def learning_note(n_phases: int, steps_after_last_phase: int, train_freq: int, n_envs: int) -> str:
+    """What the run's learning phases covered: none (a random agent), all its steps, or all but the last ones."""
+    if n_phases == 0:
+        return (f"; NO learning phase ran (the first comes after train_freq={train_freq:,} steps per env), "
+                "so the agent acted uniformly at random: raise -n or lower train_freq")
+    phases = f"{n_phases} learning phase{'s' if n_phases > 1 else ''}"
+    if steps_after_last_phase == 0:
+        return f"; {phases}, the last at the budget's last step"
+    return (f"; {phases}, but the last {steps_after_last_phase * n_envs:,} steps came after the last one "
+            f"(train_freq={train_freq:,} per env) and no phase learnt from them")
+
+
 def verdict(env_id: str, n_timesteps: int, seconds: float, returns: np.ndarray, random_returns: np.ndarray,
-            deterministic: bool) -> str:
+            deterministic: bool, learning: str = "") -> str:
     """The one line: steps, speed, the mean return over the evaluation episodes, and what it means on the task."""
     mode = "deterministic" if deterministic else "stochastic"
     return (f"ANQ on {env_id} after {n_timesteps:,} steps ({seconds:.0f} s, {n_timesteps / max(seconds, 1e-9):.0f} steps/s): "
             f"mean return {np.mean(returns):.1f} +- {np.std(returns):.1f} over {len(returns)} {mode} episodes "
-            f"(a random policy: {np.mean(random_returns):.1f}; {task_reference(env_id)})")
+            f"(a random policy: {np.mean(random_returns):.1f}; {task_reference(env_id)}){learning}")
 
 
 def learn_with_verdict(manager: Any, model: Any, original_learn: Any) -> None:
     """The zoo's ``learn``, then the evaluation and its line (skipped with ``--eval-episodes 0``)."""
+    phases_before = model._n_learning_phases  # a resumed run counts only its own phases
     start = time.perf_counter()
     original_learn(manager, model)
     seconds = time.perf_counter() - start
@@ -79,5 +93,7 @@ def learn_with_verdict(manager: Any, model: Any, original_learn: Any) -> None:
         return
     finally:
         eval_env.close()
+    learning = learning_note(model._n_learning_phases - phases_before, model._steps_since_learning,
+                             model.train_freq.frequency, model.env.num_envs)
     print(verdict(manager.env_name.gym_id, int(model.num_timesteps), seconds, np.asarray(returns),
-                  np.asarray(random_returns), manager.deterministic_eval))
+                  np.asarray(random_returns), manager.deterministic_eval, learning))
