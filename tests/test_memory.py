@@ -218,6 +218,31 @@ def test_the_graph_codec_is_exact(n_rows):
     assert again.serialize().tobytes() == index.serialize().tobytes()
 
 
+def test_few_queries_search_on_one_thread_with_the_same_neighbours(monkeypatch):
+    """Acting's searches (fewer than SERIAL_SEARCH_BELOW queries) run on one OpenMP thread, then the setting is back."""
+    import faiss
+    from sb3_anq.memory import index as index_module
+
+    x = np.random.default_rng(0).normal(size=(2_000, 8)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    index = HNSWIndex(8, 16, 10, 16)
+    index.add(x)
+    single = [index.search(x[:n].copy(), 10) for n in (1, 100)]
+    threads_seen = []
+    search_c = index._search_c
+    monkeypatch.setattr(index, "_search_c", lambda *args: (threads_seen.append(faiss.omp_get_max_threads()), search_c(*args)))
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(2)
+    try:
+        several = [index.search(x[:n].copy(), 10) for n in (1, 100)]
+        assert threads_seen == [1, 2] and faiss.omp_get_max_threads() == 2  # 100 queries: the threads set
+    finally:
+        faiss.omp_set_num_threads(before)
+    assert index_module.SERIAL_SEARCH_BELOW <= 100
+    for (sims, ids), (sims2, ids2) in zip(single, several):
+        assert np.array_equal(ids, ids2) and np.array_equal(sims, sims2)
+
+
 def test_sb3_add_and_sample_api():
     import torch as th
 

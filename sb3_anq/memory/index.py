@@ -22,6 +22,27 @@ import faiss
 import numpy as np
 from faiss import swig_ptr
 
+#: Searches of fewer queries than this (acting's, one query an env) run on one OpenMP thread. FAISS
+#: parallelises a search over its queries, so a few gain nothing from more threads, and on a machine
+#: whose cores are busy every step's parallel region waits at its barrier for threads that wait
+#: for a core (benchmarks/threads.py measures a run beside busy processes). One thread or several,
+#: a search returns the same neighbours: each query is searched on one thread either way.
+SERIAL_SEARCH_BELOW = 32
+
+
+@contextlib.contextmanager
+def _one_thread_if_few(n_queries: int) -> Iterator[None]:
+    """Run the block on one OpenMP thread when it searches fewer than ``SERIAL_SEARCH_BELOW`` queries."""
+    threads = faiss.omp_get_max_threads() if n_queries < SERIAL_SEARCH_BELOW else 1
+    if threads == 1:
+        yield
+        return
+    faiss.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(threads)
+
 
 class HNSWIndex:
     """
@@ -64,10 +85,11 @@ class HNSWIndex:
         sims = np.empty((n, k), dtype=np.float32)
         ids = np.empty((n, k), dtype=np.int64)
         # search_c with preallocated outputs: skips the wrapper's checks and allocations.
-        if params is None:
-            self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids))
-        else:
-            self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids), params)
+        with _one_thread_if_few(n):
+            if params is None:
+                self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids))
+            else:
+                self._search_c(n, swig_ptr(queries), k, swig_ptr(sims), swig_ptr(ids), params)
         return sims, ids
 
     def search_from(
@@ -85,7 +107,7 @@ class HNSWIndex:
         entry_ids = np.ascontiguousarray(entry_ids, dtype=np.int32)  # locals: swig_ptr holds no reference
         # FAISS's HNSW keeps similarities (not negated distances) for inner-product indexes.
         entry_sims = np.ascontiguousarray(np.einsum("ij,ij->i", queries, entry_vectors), dtype=np.float32)
-        with self._candidates_for(k):
+        with self._candidates_for(k), _one_thread_if_few(n):
             self.faiss_index.search_level_0(
                 n, swig_ptr(queries), k, swig_ptr(entry_ids), swig_ptr(entry_sims), swig_ptr(sims), swig_ptr(ids), 1, 1, params
             )
