@@ -133,6 +133,10 @@ FIGURES: tuple[Figure, ...] = (
                    "--n-timesteps 100000 --seeds 0"),
     Figure("other", "results/other_tasks/MountainCarContinuous-v0", 100_000, "the entry (small-scale preset)",
            readme=False, command="(the same command)"),
+    Figure("other", "results/first_run_invertedpendulum/InvertedPendulum-v4", 20_000,
+           "the entry (elite_ars, one ARS direction a batch; README command 1)",
+           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
+                   "5 6 7 8 9 --jobs 1 --threads 1 --eval-freq 5000 --out results/first_run_invertedpendulum"),
 )
 
 PENDING = "not in results/ yet"
