@@ -298,7 +298,7 @@ def readme_table(root: Path | None = None) -> str:
             continue
         c = cells(figure, root)
         reference = (", ".join(f"{a.upper()} {published(figure.env, a).split(' ')[0]}" for a in ("ppo", "trpo", "a2c")
-                               if published(figure.env, a) != "-") if figure.algo == "anq" else "-")
+                               if published(figure.env, a) != "-") if figure.algo == "anq" else "") or "-"
         name = f"**{c['mean']}**" if figure.algo == "anq" and c["mean"] != PENDING else c["mean"]
         lines.append(f"| {figure.env} | {_steps(figure.steps)} | {'ANQ' if figure.algo == 'anq' else 'PPO'}, "
                      f"{figure.what.removeprefix('PPO, ')} | {name} | {c['n']} | {c['machine']} | {c['commit']} "

@@ -106,6 +106,7 @@ def _patch_runs(manager: type) -> None:
       worker is failed and tried again (``sb3_anq.zoo.tuning``);
     - ``-i model.zip``: the memory of that file, never a ``replay_buffer.pkl`` of another point of
       the run; ``--save-replay-buffer`` writes the pickle atomically (``sb3_anq.zoo.resume``);
+    - training runs FAISS on as many threads as torch (the zoo's ``--num-threads``);
     - the end of training: an evaluation and a one-line verdict (``sb3_anq.zoo.verdict``);
     - ``--trial-id 0`` loads trial 0's parameters (the zoo skips them: ``if ... and self.trial_id:``).
     """
@@ -151,6 +152,12 @@ def _patch_runs(manager: type) -> None:
     def learn(self: Any, model: Any) -> None:
         if self.algo != ALGO_NAME:
             return original_learn(self, model)
+        import faiss
+        import torch
+
+        # The zoo's --num-threads sets torch's threads; FAISS's (the learning phases' index builds and
+        # all-row searches) follow them, so that one flag holds a run to its share of the cores.
+        faiss.omp_set_num_threads(torch.get_num_threads())
         from sb3_anq.zoo.verdict import learn_with_verdict
 
         return learn_with_verdict(self, model, original_learn)
