@@ -133,8 +133,10 @@ FIGURES: tuple[Figure, ...] = (
                    "--n-timesteps 100000 --seeds 0"),
     Figure("other", "results/other_tasks/MountainCarContinuous-v0", 100_000, "the entry (small-scale preset)",
            readme=False, command="(the same command)"),
+    # Run at 5cc97b0, where this candidate was InvertedPendulum's entry; not kept by its rule (docs/results.md).
     Figure("other", "results/first_run_invertedpendulum/InvertedPendulum-v4", 20_000,
-           "the entry (elite_ars, one ARS direction a batch; README command 1)",
+           "issue 44's candidate for README command 1 (elite_ars, one ARS direction a batch, a phase every "
+           "1,000 steps), not kept",
            command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
                    "5 6 7 8 9 --jobs 1 --threads 1 --eval-freq 5000 --out results/first_run_invertedpendulum"),
 )

@@ -86,19 +86,14 @@ Humanoid-v5: *tuned-norm-small
 
 # Small-scale preset (benchmarks/learning.py's "small") for the small tasks: a learning phase every
 # 2,000 steps on a 100,000-row memory, 50 encoder minibatches per phase.
-# InvertedPendulum (README command 1 solves it in 20,000 steps): the preset with a phase every 1,000
-# steps and the elite regression with an ARS correction that takes a step after every antithetic pair
-# of episodes (one direction a batch): a correction linear in the state balances the pole, and short
-# early episodes give it many steps within 20k env steps (docs/results.md, "InvertedPendulum-v4 at 20k").
-InvertedPendulum-v4: &small-mujoco-ars
+InvertedPendulum-v4: &small-mujoco
   n_timesteps: !!float 1e5
   policy: 'MlpPolicy'
   buffer_size: 100000
-  train_freq: 1000
+  train_freq: 2000
   gradient_steps: 50
-  policy_kwargs: "dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1))"
   env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
-InvertedPendulum-v5: *small-mujoco-ars
+InvertedPendulum-v5: *small-mujoco
 
 Pendulum-v1:
   n_timesteps: !!float 5e4
