@@ -569,6 +569,8 @@ def test_the_verdict_says_which_steps_no_learning_phase_used():
     assert learning_note(2, 200, 500, 2) == ("; 2 learning phases, but the last 400 steps came after the last one "
                                             "(train_freq=500 per env) and no phase learnt from them")
     assert learning_note(0, 2000, 40_000, 1).startswith("; NO learning phase ran")
+    # Resumed from a trained file: no phase in this run, but the agent acts from the loaded memory.
+    assert "acts from the memory it was loaded with" in learning_note(0, 300, 500, 1, indexed=True)
 
 
 def test_fast_offscreen_rendering_wrapper():

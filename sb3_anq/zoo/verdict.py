@@ -47,8 +47,14 @@ class RandomPolicy:
         return np.stack([self.action_space.sample() for _ in range(len(observation))]), None
 
 
-def learning_note(n_phases: int, steps_after_last_phase: int, train_freq: int, n_envs: int) -> str:
-    """What the run's learning phases covered: none (a random agent), all its steps, or all but the last ones."""
+def learning_note(n_phases: int, steps_after_last_phase: int, train_freq: int, n_envs: int, indexed: bool = False) -> str:
+    """
+    What the run's learning phases covered: none (a random agent, or with ``indexed`` the memory the
+    run was loaded with), all its steps, or all but the last ones.
+    """
+    if n_phases == 0 and indexed:  # -i model.zip with a budget shorter than train_freq
+        return (f"; no learning phase ran in this run (the first comes after train_freq={train_freq:,} steps per env): "
+                "the agent acts from the memory it was loaded with")
     if n_phases == 0:
         return (f"; NO learning phase ran (the first comes after train_freq={train_freq:,} steps per env), "
                 "so the agent acted uniformly at random: raise -n or lower train_freq")
@@ -94,6 +100,6 @@ def learn_with_verdict(manager: Any, model: Any, original_learn: Any) -> None:
     finally:
         eval_env.close()
     learning = learning_note(model._n_learning_phases - phases_before, model._steps_since_learning,
-                             model.train_freq.frequency, model.env.num_envs)
+                             model.train_freq.frequency, model.env.num_envs, model.replay_buffer.is_indexed)
     print(verdict(manager.env_name.gym_id, int(model.num_timesteps), seconds, np.asarray(returns),
                   np.asarray(random_returns), manager.deterministic_eval, learning))
