@@ -105,6 +105,12 @@ FIGURES: tuple[Figure, ...] = (
                    "--n-timesteps 100000 --seeds 0"),
     Figure("other", "results/other_tasks/MountainCarContinuous-v0", 100_000, "the entry (small-scale preset)",
            readme=False, command="(the same command)"),
+    # Run at 5cc97b0, where this candidate was InvertedPendulum's entry; not kept by its rule (docs/results.md).
+    Figure("other", "results/first_run_invertedpendulum/InvertedPendulum-v4", 20_000,
+           "issue 44's candidate for README command 1 (elite_ars, one ARS direction a batch, a phase every "
+           "1,000 steps), not kept",
+           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
+                   "5 6 7 8 9 --jobs 1 --threads 1 --eval-freq 5000 --out results/first_run_invertedpendulum"),
 )
 
 PENDING = "not in results/ yet"
@@ -221,7 +227,7 @@ def readme_table(root: Path | None = None) -> str:
             continue
         c = cells(figure, root)
         reference = (", ".join(f"{a.upper()} {published(figure.env, a).split(' ')[0]}" for a in ("ppo", "trpo", "a2c")
-                               if published(figure.env, a) != "-") if figure.algo == "anq" else "-")
+                               if published(figure.env, a) != "-") if figure.algo == "anq" else "") or "-"
         name = f"**{c['mean']}**" if figure.algo == "anq" and c["mean"] != PENDING else c["mean"]
         lines.append(f"| {figure.env} | {_steps(figure.steps)} | {'ANQ' if figure.algo == 'anq' else 'PPO'}, "
                      f"{figure.what.removeprefix('PPO, ')} | {name} | {c['n']} | {c['machine']} | {c['commit']} "
