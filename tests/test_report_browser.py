@@ -381,7 +381,6 @@ def _assert_printed_numbers_make_the_action(step: dict, low, high, where: str) -
 
     half = 5e-5
     weights = np.array([row["weight"] for row in step["rows"]])
-    actions = np.array([row["action"] for row in step["rows"]])
     action = np.array(step["action"])
     if step["sum"] is None:  # one row's own action: weight 1 on the chosen row, 0 on every other
         assert sorted(weights.tolist()) == [0.0] * (len(weights) - 1) + [1.0], f"{where}: weights {weights}"
