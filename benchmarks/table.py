@@ -66,11 +66,11 @@ ARS_300K = Figure("hopper", "results/hopper_ars_300k/Hopper-v4", 300_000,
                           "--n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out results/hopper_ars_300k")
 FIGURES: tuple[Figure, ...] = (
     ARS_300K,
-    Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the elite entry of 0.2 (250,000-row memory)",
+    Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the elite rule, the 0.2.0 entry (250,000-row memory)",
            labels=("anq", "anq-m250"), readme=False,
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
                    "--seeds 0 1 2 3 4 5 6 7 8 9"),
-    Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the elite entry of 0.2 (250,000-row memory)",
+    Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the elite rule, the 0.2.0 entry (250,000-row memory)",
            labels=("anq", "anq-m250"),
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2"),
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the entry (elite, normalised inputs)",
@@ -107,7 +107,7 @@ FIGURES: tuple[Figure, ...] = (
            readme=False, command="(the same command)"),
     # Run at 5cc97b0, where this candidate was InvertedPendulum's entry; not kept by its rule (docs/results.md).
     Figure("other", "results/first_run_invertedpendulum/InvertedPendulum-v4", 20_000,
-           "issue 44's candidate for README command 1 (elite_ars, one ARS direction a batch, a phase every "
+           "a candidate entry for README command 1 (elite_ars, one ARS direction a batch, a phase every "
            "1,000 steps), not kept",
            command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
                    "5 6 7 8 9 --jobs 1 --threads 1 --eval-freq 5000 --out results/first_run_invertedpendulum"),

@@ -25,7 +25,7 @@ from benchmarks.table import ARS_300K, ROOT, Figure, _counted, load_seeds, probl
 
 #: The entry of 0.2 on the machine kind the options ran on (Intel Xeon): the baseline they pair with.
 ENTRY_XEON = Figure("hopper", "research/results/hopper_entry_300k_xeon/Hopper-v4", 300_000,
-                    "the elite entry of 0.2 (acting_rule elite) on Intel Xeon", readme=False,
+                    "the elite rule, the 0.2.0 entry (acting_rule elite), on Intel Xeon", readme=False,
                     command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
                             "--seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out research/results/hopper_entry_300k_xeon")
 AWR_300K = Figure("hopper", "research/results/hopper_awr_300k/Hopper-v4", 300_000,
@@ -43,15 +43,36 @@ OFFSETS_300K = tuple(
                        f"acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, offset={o}))\"" for o in ("-0.25", "-0.75"))
                    + " --n-timesteps 300000 --seeds 0 1 2 3 --jobs 2 --out research/results/hopper_offset_300k")
     for offset in ("-0.25", "-0.75"))
+
+
+def _ars_offset(label: str, rule: str, offset: str, seeds: str, out: str) -> str:
+    """The command of an ARS-offset arm (``research/ars_offset.py``): its rule with the offset and noise-free pairs."""
+    return (f"python -m benchmarks.compare --envs Hopper-v4 --algos {label} --variant {label}=anq --hyperparams "
+            f"\"{label}:policy_kwargs:dict(acting_rule='research.ars_offset.{rule}', acting_rule_kwargs=dict("
+            f"elite_episodes=10, elite_neighbors=16, alive_bonus_offset={offset}, noise_free_pairs=True))\" "
+            f"--n-timesteps 300000 --seeds {seeds} --jobs 2 --out {out}")
+
+
+ARS_OFFSET_SCREEN = tuple(
+    Figure("hopper", "research/results/hopper_ars_offset_screen/Hopper-v4", 300_000,
+           f"ARS scored with the offset {offset} a step, noise-free pairs (research/ars_offset.py), a screen",
+           labels=(label,), readme=False,
+           command=_ars_offset(label, "OffsetARS", offset, "11 13", "research/results/hopper_ars_offset_screen"))
+    for label, offset in (("anq-ars-off1", "-1.0"), ("anq-ars-off05", "-0.5")))
+ARS_OFFSET_300K = Figure("hopper", "research/results/hopper_ars_offset_300k/Hopper-v4", 300_000,
+                         "ARS scored with the offset -1 a step, noise-free pairs (research/ars_offset.py)",
+                         labels=("anq-ars-off1",), readme=False,
+                         command=_ars_offset("anq-ars-off1", "OffsetARS", "-1.0", "0 1 2 3 4 5 6 7 8 9",
+                                             "research/results/hopper_ars_offset_300k"))
 #: Every run folder of research/results/ is one of these.
-FIGURES: tuple[Figure, ...] = (ENTRY_XEON, AWR_300K, *OFFSETS_300K)
+FIGURES: tuple[Figure, ...] = (ENTRY_XEON, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K)
 
 
 def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Callable[[np.ndarray, np.ndarray], str]:
     """A screen on the first ``seeds`` paired seeds: ``passes(option finals, entry finals)``."""
     def decide(option: np.ndarray, entry: np.ndarray) -> str:
         if len(option) < seeds:
-            return f"screen in progress ({len(option)} of {seeds} seeds)"
+            return f"screen unfinished: {len(option)} of its {seeds} seeds measured"
         return "screen passed" if passes(option[:seeds], entry[:seeds]) else "screen not passed"
     return decide
 
@@ -62,7 +83,7 @@ def judged(option: np.ndarray, entry: np.ndarray) -> str:
     if len(difference) >= 4 and difference[:4].mean() < -100:
         return "stopped for futility"
     if len(difference) < 10:
-        return f"in progress ({len(difference)} of 10 seeds)"
+        return f"unjudged: {len(difference)} of its 10 seeds measured"
     mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
     return "kept" if mean >= 100 and mean >= 1.5 * se else "not kept"
 
@@ -90,6 +111,13 @@ PAIRED: tuple[Paired, ...] = (
            screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
     Paired(OPTION_3, ARS_300K, ENTRY_XEON, "judged: seeds 0-9, paired mean difference >= +100 and >= 1.5 SE; "
            "futile below -100 after seeds 0-3", judged),
+    *(Paired(f"ARS scored with the offset {offset} a step, noise-free pairs, a screen (research/ars_offset.py)", figure,
+             ENTRY_XEON, "screen: seeds 11 and 13, the higher arm's mean >= 1200 (the research page)",
+             screen(2, lambda o, e: bool(o.mean() >= 1200)))
+      for offset, figure in zip(("-1", "-0.5"), ARS_OFFSET_SCREEN)),
+    Paired("ARS scored with the offset -1 a step, noise-free pairs (research/ars_offset.py)", ARS_OFFSET_300K, ENTRY_XEON,
+           "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
+           "futile below a mean of 1100 after seeds 0-3", judged),
 )
 
 
@@ -105,7 +133,7 @@ def options_table(root: Path | None = None) -> str:
         pairs = [(o, entry_by_seed[o.seed]) for o in option if o.seed in entry_by_seed
                  and entry_by_seed[o.seed].cpu == o.cpu]
         if not pairs:
-            verdict = "entry not measured on this machine kind yet" if option else "not run yet"
+            verdict = "the entry is not measured on this machine kind" if option else "not measured"
             cells = "-", " / ".join(f"{o.final:.0f}" for o in option) or "-", "-", "-", verdict
         else:
             o_finals, e_finals = (np.array([p[i].final for p in pairs]) for i in (0, 1))

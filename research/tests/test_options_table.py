@@ -46,7 +46,7 @@ def test_options_pair_with_the_entry_by_seed_and_take_their_rules_verdict(tmp_pa
     row = options_table.options_table(tmp_path).splitlines()[2]
     # differences -100 and +600: mean +250, SE = std (ddof 1) 495 / sqrt(2)
     assert row.startswith("| option x | seeds 0-1, paired mean > 0 | 0, 1 | 900 / 1000 | 1000 / 400 | +250 ± 350 | screen passed |")
-    assert rule(np.array([900.0]), np.array([1000.0])) == "screen in progress (1 of 2 seeds)"
+    assert rule(np.array([900.0]), np.array([1000.0])) == "screen unfinished: 1 of its 2 seeds measured"
 
 
 def test_the_judged_rule_keeps_a_gain_of_100_at_one_and_a_half_standard_errors():
@@ -54,4 +54,4 @@ def test_the_judged_rule_keeps_a_gain_of_100_at_one_and_a_half_standard_errors()
     assert options_table.judged(entry + np.array([150, 250] * 5), entry) == "kept"  # +200, SE 16
     assert options_table.judged(entry + np.array([-300, 500] * 5), entry) == "not kept"  # +100, SE 133
     assert options_table.judged(entry[:4] - 150, entry[:4]) == "stopped for futility"
-    assert options_table.judged(entry[:6] + 300, entry[:6]) == "in progress (6 of 10 seeds)"
+    assert options_table.judged(entry[:6] + 300, entry[:6]) == "unjudged: 6 of its 10 seeds measured"
