@@ -69,8 +69,14 @@ BASE_REPLAY_SCREEN = Figure("hopper", "research/results/hopper_ars_base_screen/H
                             "(research/ars_offset.py), a screen", labels=("anq-ars-base",), readme=False,
                             command=_ars_offset("anq-ars-base", "BaseReplayARS", "-1.0", "11 13",
                                                 "research/results/hopper_ars_base_screen"))
+BASE_REPLAY_300K = Figure("hopper", "research/results/hopper_ars_base_300k/Hopper-v4", 300_000,
+                          "the elite replaying its base actions, ARS scored with the offset -1, noise-free pairs "
+                          "(research/ars_offset.py)", labels=("anq-ars-base",), readme=False,
+                          command=_ars_offset("anq-ars-base", "BaseReplayARS", "-1.0", "0 1 2 3 4 5 6 7 8 9",
+                                              "research/results/hopper_ars_base_300k"))
 #: Every run folder of research/results/ is one of these.
-FIGURES: tuple[Figure, ...] = (ENTRY_XEON, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN)
+FIGURES: tuple[Figure, ...] = (ENTRY_XEON, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN,
+                               BASE_REPLAY_300K)
 
 
 def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Callable[[np.ndarray, np.ndarray], str]:
@@ -126,6 +132,9 @@ PAIRED: tuple[Paired, ...] = (
     Paired("the elite replaying its base actions, a screen (research/ars_offset.py)", BASE_REPLAY_SCREEN, ENTRY_XEON,
            "screen: seeds 11 and 13, mean >= 1200 and above the offset -1 arm's (1442)",
            screen(2, lambda o, e: bool(o.mean() >= 1200 and o.mean() > 1442))),
+    Paired("the elite replaying its base actions (research/ars_offset.py)", BASE_REPLAY_300K, ENTRY_XEON,
+           "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
+           "futile below a mean of 1100 after seeds 0-3", judged),
 )
 
 
