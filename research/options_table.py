@@ -99,6 +99,19 @@ def judged(option: np.ndarray, entry: np.ndarray) -> str:
     return "kept" if mean >= 100 and mean >= 1.5 * se else "not kept"
 
 
+def judged_hopping(option: np.ndarray, entry: np.ndarray) -> str:
+    """The ARS-offset arms' ten seeds: kept if the mean is >= 1500 with >= 7 seeds above 1200 and the paired
+    difference >= +300 and >= 1.5 SE; futile if the mean of seeds 0-3 is below 1100."""
+    if len(option) >= 4 and option[:4].mean() < 1100:
+        return "stopped for futility"
+    if len(option) < 10:
+        return f"unjudged: {len(option)} of its 10 seeds measured"
+    difference = option - entry
+    mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
+    kept = option.mean() >= 1500 and (option > 1200).sum() >= 7 and mean >= 300 and mean >= 1.5 * se
+    return "kept" if kept else "not kept"
+
+
 @dataclass(frozen=True)
 class Paired:
     """An option's runs against the entry's, paired by seed: the differences decide by ``rule``."""
@@ -128,13 +141,13 @@ PAIRED: tuple[Paired, ...] = (
       for offset, figure in zip(("-1", "-0.5"), ARS_OFFSET_SCREEN)),
     Paired("ARS scored with the offset -1 a step, noise-free pairs (research/ars_offset.py)", ARS_OFFSET_300K, ENTRY_XEON,
            "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
-           "futile below a mean of 1100 after seeds 0-3", judged),
+           "futile below a mean of 1100 after seeds 0-3", judged_hopping),
     Paired("the elite replaying its base actions, a screen (research/ars_offset.py)", BASE_REPLAY_SCREEN, ENTRY_XEON,
            "screen: seeds 11 and 13, mean >= 1200 and above the offset -1 arm's (1442)",
            screen(2, lambda o, e: bool(o.mean() >= 1200 and o.mean() > 1442))),
     Paired("the elite replaying its base actions (research/ars_offset.py)", BASE_REPLAY_300K, ENTRY_XEON,
            "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
-           "futile below a mean of 1100 after seeds 0-3", judged),
+           "futile below a mean of 1100 after seeds 0-3", judged_hopping),
 )
 
 

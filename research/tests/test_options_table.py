@@ -55,3 +55,12 @@ def test_the_judged_rule_keeps_a_gain_of_100_at_one_and_a_half_standard_errors()
     assert options_table.judged(entry + np.array([-300, 500] * 5), entry) == "not kept"  # +100, SE 133
     assert options_table.judged(entry[:4] - 150, entry[:4]) == "stopped for futility"
     assert options_table.judged(entry[:6] + 300, entry[:6]) == "unjudged: 6 of its 10 seeds measured"
+
+
+def test_the_hopping_rule_keeps_only_a_mean_of_1500_with_seven_seeds_above_1200_and_a_paired_win():
+    from research.options_table import judged_hopping
+    entry = np.full(10, 1050.0)
+    assert judged_hopping(np.full(4, 1000.0), entry[:4]) == "stopped for futility"
+    assert judged_hopping(np.full(6, 2000.0), entry[:6]) == "unjudged: 6 of its 10 seeds measured"
+    assert judged_hopping(np.array([2500.0] * 6 + [1000.0] * 4), entry) == "not kept"  # six above 1200
+    assert judged_hopping(np.array([2000.0] * 7 + [1000.0] * 3), entry) == "kept"
