@@ -116,19 +116,19 @@ def judged_hopping(option: np.ndarray, entry: np.ndarray) -> str:
 class Paired:
     """An option's runs against the entry's, paired by seed: the differences decide by ``rule``."""
 
-    name: str  # the option, as the research page numbers it
+    name: str  # the option, by its name on the research page
     option: Figure
     entry: Figure
     rule: str  # in words
     decide: Callable[[np.ndarray, np.ndarray], str]
 
 
-OPTION_3 = "3: the ARS-corrected elite regression (now elite_ars)"
+OPTION_3 = "the ARS-corrected elite regression (now elite_ars)"
 PAIRED: tuple[Paired, ...] = (
-    Paired("1: the advantage-weighted rule (research/awr_rule.py)", AWR_300K, ENTRY_XEON,
+    Paired("the advantage-weighted rule (research/awr_rule.py)", AWR_300K, ENTRY_XEON,
            "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
            screen(2, lambda o, e: o.mean() >= e.mean() - 100 or (o >= 950).any())),
-    *(Paired(f"2: the elite ranked by return {offset} a step (research/offset_rule.py)", figure, ENTRY_XEON,
+    *(Paired(f"the elite ranked by return {offset} a step (research/offset_rule.py)", figure, ENTRY_XEON,
              "screen: seeds 0-3, paired mean difference > 0", screen(4, lambda o, e: (o - e).mean() > 0))
       for offset, figure in zip(("-0.25", "-0.75"), OFFSETS_300K)),
     Paired(OPTION_3, ARS_300K, ENTRY_XEON, "screen: seeds 0-1, mean >= the entry's - 100 or one seed >= 950",
