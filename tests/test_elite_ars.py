@@ -1,4 +1,7 @@
-"""The elite regression with an ARS correction (``acting_rule="elite_ars"``): ``clip(sum_j w_j a_j + M z)``."""
+"""
+The elite regression with an ARS correction (``acting_rule="elite_ars"``): ``clip(sum_j w_j (a_j - c_j) + M z)``,
+``c_j`` the correction row j's action was taken with; the pairs run without noise, scored with the offset.
+"""
 
 import numpy as np
 import pytest
@@ -24,15 +27,49 @@ def model():
     return model
 
 
-def test_the_correction_is_updated_from_antithetic_returns_and_acts_on_top_of_the_regression(model):
-    rule = model.acting_rule
+def test_the_correction_is_updated_from_antithetic_returns_and_acts_on_top_of_the_base_actions(model):
+    rule, memory = model.acting_rule, model.memory
     assert isinstance(rule, EliteARS) and rule.updates >= 1 and np.abs(rule.correction).sum() > 0
+    taken_with = rule.taken_with[rule.elite.keys % memory.capacity]
+    assert (np.abs(taken_with).sum(axis=1) > 0).any()  # some elite rows were taken under a correction
     obs = np.random.default_rng(1).normal(size=(20, 3)).astype(np.float32)
     decision = rule.act(obs)
-    plain = EliteRule.act(rule, obs)
-    expected = rule.elite.standardize(obs) @ rule.correction.T
-    assert np.array_equal(decision.weighted_sum, plain.weighted_sum) and np.allclose(decision.correction, expected)
-    assert np.array_equal(decision.actions, np.clip(plain.weighted_sum + expected, -1, 1).astype(np.float32))
+    near, _, weights = rule.elite.regression_weights(obs, rule.elite_neighbors)
+    stored = memory.action_of(rule.elite.keys)
+    assert np.array_equal(rule.elite.actions, stored)
+    base = np.einsum("nk,nka->na", weights, (stored - taken_with)[near])
+    correction = rule.elite.standardize(obs) @ rule.correction.T
+    assert np.array_equal(decision.actions, np.clip(base + correction, -1, 1).astype(np.float32))
+    assert np.allclose(decision.weighted_sum, np.einsum("nk,nka->na", weights, stored[near]))
+    assert np.allclose(decision.correction, correction - np.einsum("nk,nka->na", weights, taken_with[near]))
+
+
+def test_each_explored_row_records_the_correction_its_action_was_taken_with():
+    """A pair's episode runs without noise: its stored actions are exactly the regression of the base actions plus (M +- nu delta) z."""
+    model = ars_model()
+    model.learn(2300)  # half-way through an episode of 200 steps
+    while not model.acting_rule.running:  # until that episode runs a side of a pair
+        model.learn(200, reset_num_timesteps=False)
+    rule, memory = model.acting_rule, model.memory
+    env, (direction, side) = next(iter(rule.running.items()))
+    episode = int(memory.current_episodes()[env])
+    rows = np.flatnonzero(memory.alive & (memory.episode_ids == episode))
+    assert len(rows) > 0
+    obs = memory.observations[rows].reshape(len(rows), -1)
+    gains = rule.correction + (1.0, -1.0)[side] * rule.exploration * rule.directions[direction]
+    *_, added, before_clip = rule._regression(obs, np.repeat(gains[None], len(obs), axis=0))
+    assert np.allclose(memory.actions[rows].reshape(len(rows), -1), np.clip(before_clip, -1, 1), atol=1e-6)
+    assert np.allclose(rule.taken_with[rows], added, atol=1e-6)
+
+
+def test_a_perturbed_episode_is_scored_by_its_return_plus_the_offset_per_step():
+    rule = ars_model(alive_bonus_offset=-1.0)
+    rule.learn(1000)
+    rule, memory = rule.acting_rule, rule.memory
+    episode = int(memory.episode_ids[memory.alive].min())
+    rows = memory.alive & (memory.episode_ids == episode)
+    by_hand = sum(float(r) for r in memory.rewards[rows]) - 1.0 * int(rows.sum())
+    assert rows.sum() == 200 and rule.score(episode, memory.episode_return(episode)) == pytest.approx(by_hand, abs=1e-9)
 
 
 def test_an_update_follows_ars_v2t_from_the_batchs_returns():
@@ -57,7 +94,8 @@ def test_the_explanation_gives_the_action_with_its_correction(model):
         assert np.allclose(weighted_sum, explanation.weighted_sum, atol=1e-5)
         assert np.array_equal(np.clip(explanation.weighted_sum + explanation.correction, -1, 1).astype(np.float32),
                               explanation.scaled_action)
-    assert "M z = [" in str(explanation) and explanation.to_dict()["combination"].endswith("+ M z, -1, 1))")
+    assert "(M z - sum_j weight_j c_j) = [" in str(explanation)
+    assert explanation.to_dict()["combination"].endswith("+ (M z - sum_j weight_j c_j), -1, 1))")
     assert float(fidelity(model, "Pendulum-v1", n_steps=50, seed=0)) == 1.0
 
 
@@ -91,7 +129,7 @@ def test_the_correction_is_in_scaled_units_everywhere(model, tmp_path):
     why = episode.explanations[0]
     assert np.abs(why.correction).max() > 1e-3  # large enough for a factor of 2 to show at 4 decimals
     text = str(why)
-    assert "In scaled units" in text and np.allclose(numbers(text.split("M z = ")[1])[0], why.correction, atol=5e-5)
+    assert "In scaled units" in text and np.allclose(numbers(text.split("c_j) = ")[1])[0], why.correction, atol=5e-5)
     summary = write_report(model, "Pendulum-v1", tmp_path / "report.html", n_samples=2, top=2, max_steps=20, render=False)
     sections = summary.path.read_text().split("<section><h2>Step ")[1:]
     for step, section in zip(summary.sampled_steps, sections):
@@ -111,6 +149,7 @@ def test_saving_keeps_the_correction_and_learning_goes_on_after_a_load(model, tm
     loaded = ANQ.load(tmp_path / "ars.zip", env=make_vec_env("Pendulum-v1", n_envs=1, seed=1))
     obs = np.random.default_rng(3).normal(size=(5, 3)).astype(np.float32)
     assert np.array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    assert np.array_equal(loaded.acting_rule.taken_with, model.acting_rule.taken_with)
     updates = loaded.acting_rule.updates
     loaded.learn(1600, reset_num_timesteps=False)
     assert loaded.acting_rule.updates > updates
@@ -129,3 +168,5 @@ def test_settings_are_checked():
         ars_model(top_directions=3)
     with pytest.raises(ValueError, match="step_size must be positive"):
         ars_model(step_size=0.0)
+    with pytest.raises(ValueError, match="alive_bonus_offset must be a finite number"):
+        ars_model(alive_bonus_offset=float("nan"))

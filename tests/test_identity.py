@@ -6,7 +6,9 @@ Float kernels differ between CPU models (AVX2 against AVX-512 paths in numpy, to
 file holds the runs of one CPU model and a run is compared only against a file of the CPU running it;
 elsewhere it is skipped and says why. ``identity.npz`` (an Intel Xeon) was recorded at commit 701812f,
 before the acting-rule seam, and holds no ``elite_ars`` run; ``identity-amd-epyc.npz`` holds every run,
-recorded at commit 11bc4e7, before the acting rules were told of episode ends by the algorithm.
+recorded at commit 11bc4e7, before the acting rules were told of episode ends by the algorithm, and again
+(the same runs, the ``elite_ars`` ones changed) when ``elite_ars`` began to run its pairs without noise
+and to regress the elite's actions less the correction they were taken with.
 
 Every change meant to change results records them again (``python -m tests.test_identity FILE`` writes
 the runs of this CPU to ``tests/data/FILE``) and says so in its commit.

@@ -1,4 +1,4 @@
-"""OffsetARS (research.ars_offset): ARS's score with a per-step offset, and its pairs run without noise."""
+"""research.ars_offset: OffsetARS (the stored actions regressed, pairs with or without noise) and BaseReplayARS (elite_ars)."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,6 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_anq import ANQ
 from research.ars_offset import BaseReplayARS, OffsetARS
-from sb3_anq.anq.acting import EliteRule
 
 TINY = dict(buffer_size=5000, train_freq=400, gradient_steps=2, batch_size=64, learning_starts=0)
 ARS = dict(elite_episodes=2, elite_neighbors=4, n_directions=2, top_directions=1, step_size=0.05)
@@ -42,29 +41,25 @@ def test_the_pairs_episodes_are_stored_without_noise(model):
     assert len(rows) > 0
     obs = memory.observations[rows].reshape(len(rows), -1)
     gains = rule.correction + (1.0, -1.0)[side] * rule.exploration * rule.directions[direction]
-    expected = rule._correct(EliteRule.act(rule, obs), obs, np.repeat(gains[None], len(obs), axis=0)).actions
+    *_, before_clip = rule._regression(obs, np.repeat(gains[None], len(obs), axis=0))
     stored = memory.actions[rows].reshape(len(rows), -1)
-    assert np.allclose(stored, expected, atol=1e-4), (env, rows[:3])  # float32 against float64 sums
+    assert np.allclose(stored, np.clip(before_clip, -1, 1), atol=1e-4), (env, rows[:3])  # float32 against float64 sums
 
 
-def test_without_the_option_it_is_the_entrys_rule():
-    plain = offset_model()
-    plain.learn(1200)
-    reference = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0,
-                    policy_kwargs=dict(acting_rule="elite_ars", acting_rule_kwargs=ARS), **TINY)
-    reference.learn(1200)
-    assert np.array_equal(plain.acting_rule.correction, reference.acting_rule.correction)
-    assert np.array_equal(plain.memory.actions[:1200], reference.memory.actions[:1200])
+def test_the_offset_arm_regresses_the_stored_actions_themselves(model):
+    rule = model.acting_rule
+    assert np.abs(rule.taken_with).sum() > 0 and np.array_equal(rule._replayed, model.memory.action_of(rule.elite.keys))
 
 
-def test_the_base_replay_elite_regresses_the_actions_less_their_correction():
-    rule = dict(acting_rule=BaseReplayARS, acting_rule_kwargs={**ARS, "elite_episodes": 6, "alive_bonus_offset": -1.0,
-                                                               "noise_free_pairs": True})
-    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, policy_kwargs=rule, **TINY)
-    model.learn(4000)
-    rule, memory = model.acting_rule, model.memory
-    elite, stored = rule.elite, memory.action_of(rule.elite.keys)
-    applied = rule.applied[elite.keys % memory.capacity]
-    corrected = np.abs(applied).sum(axis=1) > 0
-    assert rule.updates >= 1 and 0 < corrected.sum() < len(corrected)  # rows of pairs and of uncorrected episodes
-    assert np.array_equal(elite.actions, stored - applied)
+def test_the_base_replay_arm_is_elite_ars():
+    kwargs = {**ARS, "elite_episodes": 6, "alive_bonus_offset": -1.0}
+    models = [ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, **TINY,
+                  policy_kwargs=dict(acting_rule=rule, acting_rule_kwargs=extra)) for rule, extra in
+              ((BaseReplayARS, {**kwargs, "noise_free_pairs": True}), ("elite_ars", kwargs))]
+    for model in models:
+        model.learn(2400)
+    assert models[0].acting_rule.updates >= 1
+    assert np.array_equal(models[0].memory.actions, models[1].memory.actions)
+    assert np.array_equal(models[0].acting_rule.correction, models[1].acting_rule.correction)
+    with pytest.raises(ValueError, match="noise_free_pairs must be True"):
+        BaseReplayARS(None, None, noise_free_pairs=False)
