@@ -72,8 +72,9 @@ class Explanation:
     the action is the stored action of ``chosen``. Where it combines them, the action is
     ``unscale(clip(weighted_sum, -1, 1))`` with ``weighted_sum = sum of e.weight * e.scaled_action``
     (``chosen``: the row of largest weight), or ``unscale(clip(weighted_sum + correction, -1, 1))``
-    where the rule adds a correction (``elite_ars``: ``M z``, ``M`` the rule's ``correction`` matrix,
-    ``z`` the state standardised by the elite's statistics). Units: ``action`` and each row's
+    where the rule adds a correction (``elite_ars``: ``M z - sum_j w_j c_j``, ``M`` the rule's ``correction``
+    matrix, ``z`` the state standardised by the elite's statistics, ``c_j`` the correction row j's
+    action was taken with). Units: ``action`` and each row's
     ``action`` are in the env's bounds; ``scaled_action``, ``weighted_sum``, ``correction`` and each
     row's ``scaled_action`` in scaled units (the bounds mapped to [-1, 1]), where the rule computes;
     the text, the report and the viewer say so beside each number. When ``random`` is true there was

@@ -33,7 +33,7 @@ class Decision(NamedTuple):
     weights: np.ndarray | None = None  #: (n, k) each row's weight in the action
     #: (n, action_dim) the sum before the clip (scaled units); given whenever ``weights`` is
     weighted_sum: np.ndarray | None = None
-    #: (n, action_dim) a term added to ``weighted_sum`` before the clip (scaled units; :class:`EliteARS`: ``M z``)
+    #: (n, action_dim) a term added to ``weighted_sum`` before the clip (scaled units; :class:`EliteARS`: ``M z - sum_j w_j c_j``)
     correction: np.ndarray | None = None
 
 

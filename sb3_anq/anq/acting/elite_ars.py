@@ -18,24 +18,23 @@ class EliteARS(EliteRule):
     """
     The elite regression plus a linear correction of the state (not in the paper), improved by
     Augmented Random Search (ARS V2-t, Mania et al. 2018). The deterministic action is ``clip(sum_j
-    w_j a_j + M z)``: :class:`EliteRule`'s weighted sum over the stored rows plus a matrix ``M``
-    (action_dim x obs_dim, zero at first) times ``z``, the state standardised by the elite's statistics.
-    Each exploring episode that follows the elite runs one side of an antithetic pair, ``M + nu delta_i``
-    or ``M - nu delta_i`` (``delta_i`` standard normal, ``n_directions`` of them a batch), under the
-    algorithm's action noise. When the batch's ``2 n_directions`` episodes have ended, their returns
-    update ``M += alpha / (b sigma_R) sum_i (r_i+ - r_i-) delta_i`` over the ``b = top_directions``
-    directions of best ``max(r_i+, r_i-)``, ``sigma_R`` the std of those returns. The defaults are ARS's
-    Hopper settings; ``correction`` is ``M``.
+    w_j (a_j - c_j) + M z)``: :class:`EliteRule`'s weighted sum over the elite rows' stored actions
+    ``a_j``, each less ``c_j``, the correction this rule added when it took that action (recorded per
+    memory row as it explores, ``taken_with``; 0 for rows taken without one: the elite's episodes were
+    run under the correction, and regressing their stored actions then adding ``M z`` would count it
+    twice), plus a matrix ``M`` (action_dim x obs_dim, zero at first) times ``z``, the state
+    standardised by the elite's statistics. A decision gives ``weighted_sum = sum_j w_j a_j`` and
+    ``correction = M z - sum_j w_j c_j``.
 
-    As ARS runs and scores its rollouts: the episodes of a pair act without the exploration noise (so
-    that ``r_i+ - r_i-`` measures the perturbation, not the noise), and each is scored by its return
-    plus ``alive_bonus_offset`` per step it lasted (ARS's shift: on Hopper, -1 takes away the survival
-    bonus, which otherwise pays standing still for a thousand steps; the elite is still ranked by the
-    full return). The elite's episodes were themselves run under a correction, so their stored actions
-    already hold it: the regression combines each row's stored action ``a_j`` less ``c_j``, the
-    correction the rule added when it took that action (recorded per memory row as it explores; 0 for
-    the rows it took without one). The action is ``clip(sum_j w_j (a_j - c_j) + M z)``; a decision
-    gives ``weighted_sum = sum_j w_j a_j`` and ``correction = M z - sum_j w_j c_j``.
+    Each exploring episode that follows the elite runs one side of an antithetic pair, ``M + nu delta_i``
+    or ``M - nu delta_i`` (``delta_i`` standard normal, ``n_directions`` of them a batch), without the
+    algorithm's action noise, as ARS's rollouts are run (so that ``r_i+ - r_i-`` measures the
+    perturbation, not the noise). Each is scored by its return plus ``alive_bonus_offset`` per step it
+    lasted (ARS's shift: on Hopper, -1 takes away the survival bonus, which otherwise pays standing
+    still for a thousand steps; the elite is still ranked by the full return). When the batch's ``2
+    n_directions`` episodes have ended, their scores update ``M += alpha / (b sigma_R) sum_i (r_i+ -
+    r_i-) delta_i`` over the ``b = top_directions`` directions of best ``max(r_i+, r_i-)``, ``sigma_R``
+    the std of those scores. The defaults are ARS's Hopper settings; ``correction`` is ``M``.
 
     :param elite_neighbors: the elite rows of the regression (at least 2)
     :param n_directions: perturbations a batch (ARS's N)
