@@ -76,7 +76,7 @@ FIGURES: tuple[Figure, ...] = (
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the entry (elite, normalised inputs)",
            command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo --n-timesteps 300000 "
                    "--seeds 0 1 2 --jobs 2"),
-    Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "PPO, its RL Zoo entry", labels=("ppo",),
+    Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("ppo",),
            algo="ppo", command="(the same command)"),
     Figure("walker2d", "results/walker2d_1m/Walker2d-v4", 1_000_000, "the entry (elite, normalised inputs)",
            command="python -m benchmarks.compare --envs Walker2d-v4 Ant-v4 --algos anq --n-timesteps 1000000 "
@@ -123,6 +123,7 @@ class Seed:
     final: float
     best: float
     train_seconds: float
+    timesteps: int  # env steps trained (fewer than the budget where a wall-clock budget stopped it)
     cpu: str
     commit: str
     config: dict
@@ -165,7 +166,7 @@ def load_seeds(figure: Figure, root: Path | None = None) -> list[Seed] | None:
             raise ValueError(f"{folder}: {label} seed {seed} has no evaluation up to {figure.steps} steps")
         config = config_path(folder, label, seed)
         seeds.append(Seed(label, seed, curve[-1][1], max(v for _, v in curve), done["summary"]["train_seconds"],
-                          _cpu(done), _commit(done),
+                          min(int(done["summary"]["timesteps"]), figure.steps), _cpu(done), _commit(done),
                           load_config(config) if config.exists() else {}))
     return sorted(seeds, key=lambda s: s.seed)
 
@@ -201,7 +202,7 @@ def cells(figure: Figure, root: Path | None = None) -> dict[str, str]:
     """The figure's table cells (every one "not in results/ yet" while its folder is missing)."""
     seeds = load_seeds(figure, root)
     if seeds is None:
-        return {**dict.fromkeys(("n", "per_seed", "best", "minutes", "machine", "commit"), "-"), "mean": PENDING}
+        return {**dict.fromkeys(("n", "per_seed", "best", "minutes", "steps", "machine", "commit"), "-"), "mean": PENDING}
     if not seeds:
         raise ValueError(f"{figure.folder}: no job labelled {figure.labels}")
     finals = [s.final for s in seeds]
@@ -213,9 +214,24 @@ def cells(figure: Figure, root: Path | None = None) -> dict[str, str]:
         "best": _mean_std([s.best for s in seeds]),
         "minutes": f"{min(minutes):.0f}" if round(min(minutes)) == round(max(minutes))
         else f"{min(minutes):.0f}-{max(minutes):.0f}",
+        "steps": _steps_range([s.timesteps for s in seeds]),
         "machine": _counted([s.cpu for s in seeds]),
         "commit": ", ".join(sorted({s.commit for s in seeds})),
     }
+
+
+def _steps_range(values: list[int]) -> str:
+    """Env steps trained over seeds: ``300k``, or ``31k-42k`` where they differ."""
+    low, high = min(values), max(values)
+    return _steps(low) if low == high else f"{round(low, -3) // 1000}k-{round(high, -3) // 1000}k"
+
+
+#: How a zoo algorithm is named in the tables.
+ALGO_NAMES = {"anq": "ANQ", "ppo": "PPO", "trpo": "TRPO", "sac": "SAC", "td3": "TD3", "a2c": "A2C", "ars": "ARS"}
+
+
+def _name(figure: Figure) -> str:
+    return f"{ALGO_NAMES.get(figure.algo, figure.algo.upper())}, {figure.what}"
 
 
 def readme_table(root: Path | None = None) -> str:
@@ -229,9 +245,8 @@ def readme_table(root: Path | None = None) -> str:
         reference = (", ".join(f"{a.upper()} {published(figure.env, a).split(' ')[0]}" for a in ("ppo", "trpo", "a2c")
                                if published(figure.env, a) != "-") if figure.algo == "anq" else "") or "-"
         name = f"**{c['mean']}**" if figure.algo == "anq" and c["mean"] != PENDING else c["mean"]
-        lines.append(f"| {figure.env} | {_steps(figure.steps)} | {'ANQ' if figure.algo == 'anq' else 'PPO'}, "
-                     f"{figure.what.removeprefix('PPO, ')} | {name} | {c['n']} | {c['machine']} | {c['commit']} "
-                     f"| {reference} |")
+        lines.append(f"| {figure.env} | {_steps(figure.steps)} | {_name(figure)} | {name} | {c['n']} | {c['machine']} "
+                     f"| {c['commit']} | {reference} |")
     return "\n".join(lines)
 
 
@@ -245,9 +260,27 @@ def task_table(table: str, root: Path | None = None) -> str:
         if figure.table != table:
             continue
         c = cells(figure, root)
-        lines.append((f"| {figure.env} " if first else "") + f"| {_steps(figure.steps)} | {'ANQ' if figure.algo == 'anq' else 'PPO'}, "
-                     f"{figure.what.removeprefix('PPO, ')} | {c['mean']} | {c['per_seed']} | {c['best']} | {c['n']} "
-                     f"| {c['minutes']} | {c['machine']} | {c['commit']} | `{figure.folder}` |")
+        lines.append((f"| {figure.env} " if first else "") + f"| {_steps(figure.steps)} | {_name(figure)} | {c['mean']} "
+                     f"| {c['per_seed']} | {c['best']} | {c['n']} | {c['minutes']} | {c['machine']} | {c['commit']} "
+                     f"| `{figure.folder}` |")
+        if figure.command and not figure.command.startswith("("):
+            commands.append(figure.command)
+    return "\n".join(lines) + "\n\n```bash\n" + "\n".join(dict.fromkeys(commands)) + "\n```"
+
+
+def side_table(root: Path | None = None) -> str:
+    """The algorithms side by side (``table="side"``): per task and budget, ANQ's entry beside PPO, TRPO and SAC,
+    each with the env steps it trained (fewer where it ran at another's wall-clock) and its training minutes."""
+    lines = ["| task | budget | algorithm, configuration | return, mean ± std | per seed | seeds | env steps trained "
+             "| training min | machine | commit | run folder |", "|---|---:|---|---:|---|---:|---:|---:|---|---|---|"]
+    commands = []
+    for figure in FIGURES:
+        if figure.table != "side":
+            continue
+        c = cells(figure, root)
+        name = f"**{c['mean']}**" if figure.algo == "anq" and c["mean"] != PENDING else c["mean"]
+        lines.append(f"| {figure.env} | {_steps(figure.steps)} | {_name(figure)} | {name} | {c['per_seed']} | {c['n']} "
+                     f"| {c['steps']} | {c['minutes']} | {c['machine']} | {c['commit']} | `{figure.folder}` |")
         if figure.command and not figure.command.startswith("("):
             commands.append(figure.command)
     return "\n".join(lines) + "\n\n```bash\n" + "\n".join(dict.fromkeys(commands)) + "\n```"
@@ -257,7 +290,7 @@ def tables(root: Path | None = None) -> dict[str, str]:
     """{marker name: table text} for every marker this script fills."""
     built = {"readme": readme_table(root)}
     for figure in FIGURES:
-        built.setdefault(figure.table, task_table(figure.table, root))
+        built.setdefault(figure.table, side_table(root) if figure.table == "side" else task_table(figure.table, root))
     return built
 
 

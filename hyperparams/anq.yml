@@ -46,12 +46,14 @@ Tuned: &tuned  # not a task: the settings the entries below build on
   gamma: 0.99
   env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
 # Hopper: the tuned settings plus the elite regression with an ARS correction ('elite_ars', kept by
-# issue 35's ten-seed paired rule over 'elite': docs/results.md). A smaller memory (250,000 rows): a
-# phase costs in proportion to the rows it embeds, indexes and searches; to 250k steps the runs are identical.
+# issue 35's ten-seed paired rule over 'elite'), its ARS scored without the survival bonus
+# (alive_bonus_offset -1, as ARS and the RL Zoo's ARS entry score Hopper; kept by issue 42's ten-seed
+# rule: docs/results.md). A smaller memory (250,000 rows): a phase costs in proportion to the rows it
+# embeds, indexes and searches; to 250k steps the runs are identical.
 Hopper-v4: &tuned-elite-ars
   <<: *tuned
   buffer_size: 250000
-  policy_kwargs: "dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))"
+  policy_kwargs: "dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0))"
 Hopper-v5: *tuned-elite-ars
 # HalfCheetah and the other MuJoCo tasks below Hopper: the tuned settings with normalised inputs.
 HalfCheetah-v4: &tuned-norm

@@ -28,6 +28,11 @@ ENTRY_XEON = Figure("hopper", "research/results/hopper_entry_300k_xeon/Hopper-v4
                     "the elite rule, the 0.2.0 entry (acting_rule elite), on Intel Xeon", readme=False,
                     command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
                             "--seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out research/results/hopper_entry_300k_xeon")
+#: The entry of 0.3.0a0 (elite_ars, its ARS scored by the full return) on AMD EPYC, where the ARS-offset arms ran.
+ENTRY_AMD = Figure("hopper", "research/results/hopper_entry_300k_amd/Hopper-v4", 300_000,
+                   "the 0.3.0a0 entry (acting_rule elite_ars, ARS scored by the full return), on AMD EPYC", readme=False,
+                   command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
+                           "--seeds 0 1 2 3 4 5 6 7 8 9 --jobs 2 --threads 1 --out research/results/hopper_entry_300k_amd")
 AWR_300K = Figure("hopper", "research/results/hopper_awr_300k/Hopper-v4", 300_000,
                   "the advantage-weighted rule (research/awr_rule.py), a screen", labels=("anq-awr",), readme=False,
                   command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-awr --variant anq-awr=anq --hyperparams "
@@ -75,7 +80,7 @@ BASE_REPLAY_300K = Figure("hopper", "research/results/hopper_ars_base_300k/Hoppe
                           command=_ars_offset("anq-ars-base", "BaseReplayARS", "-1.0", "0 1 2 3 4 5 6 7 8 9",
                                               "research/results/hopper_ars_base_300k"))
 #: Every run folder of research/results/ is one of these.
-FIGURES: tuple[Figure, ...] = (ENTRY_XEON, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN,
+FIGURES: tuple[Figure, ...] = (ENTRY_XEON, ENTRY_AMD, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN,
                                BASE_REPLAY_300K)
 
 
@@ -114,11 +119,11 @@ def judged_hopping(option: np.ndarray, entry: np.ndarray) -> str:
 
 @dataclass(frozen=True)
 class Paired:
-    """An option's runs against the entry's, paired by seed: the differences decide by ``rule``."""
+    """An option's runs against the entry's, paired by seed on one CPU model: the differences decide by ``rule``."""
 
     name: str  # the option, by its name on the research page
     option: Figure
-    entry: Figure
+    entry: Figure | tuple[Figure, ...]  # the entry's runs, on one machine kind or several
     rule: str  # in words
     decide: Callable[[np.ndarray, np.ndarray], str]
 
@@ -139,13 +144,13 @@ PAIRED: tuple[Paired, ...] = (
              ENTRY_XEON, "screen: seeds 11 and 13, the higher arm's mean >= 1200 (the research page)",
              screen(2, lambda o, e: bool(o.mean() >= 1200)))
       for offset, figure in zip(("-1", "-0.5"), ARS_OFFSET_SCREEN)),
-    Paired("ARS scored with the offset -1 a step, noise-free pairs (research/ars_offset.py)", ARS_OFFSET_300K, ENTRY_XEON,
+    Paired("ARS scored with the offset -1 a step, noise-free pairs (research/ars_offset.py)", ARS_OFFSET_300K, (ENTRY_XEON, ENTRY_AMD),
            "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
            "futile below a mean of 1100 after seeds 0-3", judged_hopping),
     Paired("the elite replaying its base actions, a screen (research/ars_offset.py)", BASE_REPLAY_SCREEN, ENTRY_XEON,
            "screen: seeds 11 and 13, mean >= 1200 and above the offset -1 arm's (1442)",
            screen(2, lambda o, e: bool(o.mean() >= 1200 and o.mean() > 1442))),
-    Paired("the elite replaying its base actions (research/ars_offset.py)", BASE_REPLAY_300K, ENTRY_XEON,
+    Paired("the elite replaying its base actions (research/ars_offset.py)", BASE_REPLAY_300K, (ENTRY_XEON, ENTRY_AMD),
            "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
            "futile below a mean of 1100 after seeds 0-3", judged_hopping),
 )
@@ -158,10 +163,10 @@ def options_table(root: Path | None = None) -> str:
              "| machine | commit |", "|---|---|---:|---|---|---:|---|---|---|"]
     commands = []
     for paired in PAIRED:
-        option, entry = load_seeds(paired.option, root) or [], load_seeds(paired.entry, root) or []
-        entry_by_seed = {s.seed: s for s in entry}
-        pairs = [(o, entry_by_seed[o.seed]) for o in option if o.seed in entry_by_seed
-                 and entry_by_seed[o.seed].cpu == o.cpu]
+        entries = paired.entry if isinstance(paired.entry, tuple) else (paired.entry,)
+        option = load_seeds(paired.option, root) or []
+        entry_by_seed = {(s.seed, s.cpu): s for figure in entries for s in load_seeds(figure, root) or []}
+        pairs = [(o, entry_by_seed[o.seed, o.cpu]) for o in option if (o.seed, o.cpu) in entry_by_seed]
         if not pairs:
             verdict = "the entry is not measured on this machine kind" if option else "not measured"
             cells = "-", " / ".join(f"{o.final:.0f}" for o in option) or "-", "-", "-", verdict
@@ -175,7 +180,7 @@ def options_table(root: Path | None = None) -> str:
         machine = _counted([s.cpu for s in option]) if option else "-"
         commit = ", ".join(sorted({s.commit for s in option + [e for _, e in pairs]})) or "-"
         lines.append(f"| {paired.name} | {paired.rule} | {' | '.join(cells)} | {machine} | {commit} |")
-        commands += [figure.command for figure in (paired.option, paired.entry) if figure in FIGURES]
+        commands += [figure.command for figure in (paired.option, *entries) if figure in FIGURES]
     return "\n".join(lines) + "\n\n```bash\n" + "\n".join(dict.fromkeys(commands)) + "\n```"
 
 
