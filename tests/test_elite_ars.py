@@ -170,3 +170,14 @@ def test_settings_are_checked():
         ars_model(step_size=0.0)
     with pytest.raises(ValueError, match="alive_bonus_offset must be a finite number"):
         ars_model(alive_bonus_offset=float("nan"))
+
+
+def test_a_state_saved_before_the_corrections_were_recorded_loads_as_taken_without_one(model):
+    rule = model.acting_rule
+    state = {key: value for key, value in rule.state_dict().items() if key != "taken_with"}
+    old = EliteARS(model.action_space, model.policy.embed, model.policy.n_neighbors, **ARS)
+    old.attach(model.memory, np.random.default_rng(0))
+    old.load_state_dict(state)
+    assert old.taken_with is None and np.array_equal(old._replayed, model.memory.action_of(rule.elite.keys))
+    obs = np.random.default_rng(4).normal(size=(5, 3)).astype(np.float32)
+    assert old.act(obs).actions.shape == (5, 1)
