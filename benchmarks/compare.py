@@ -14,7 +14,9 @@ Scheduling: up to ``--jobs`` jobs at once (default: the number of cores), each w
 job that fails is reported (its log is kept) and the others go on. Finished jobs are recorded in
 ``<runs>/<env>/<algo>/seed<S>/done.json`` with the settings they ran with: running the same command
 again skips them, so a sweep that was interrupted resumes where it stopped (a job that was
-interrupted is moved aside and run again; a job whose settings changed is moved aside and rerun).
+interrupted is moved aside and run again; a job whose settings changed is moved aside and rerun). A
+running job holds a lock on its folder (``running.lock``, held by the harness and by the job's own
+process): a second harness on the same ``--runs`` leaves it alone and reports it as running elsewhere.
 
 Which machine made a number: ``done.json`` also records, under ``machine``, what the job ran on,
 measured in the job's own environment just before it starts (``machine_info``): the CPU model and
@@ -45,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import fcntl
 import json
 import os
 import shutil
@@ -53,6 +56,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -68,12 +72,13 @@ class Job:
     settings: dict
     zoo_algo: str = ""  # the zoo's --algo; differs from ``algo`` (the label) for a --variant
     wait_for: "Job | None" = None  # equal wall-clock: the job whose training time is this one's budget
-    status: str = "pending"  # pending, running, done, failed, skipped
+    status: str = "pending"  # pending, running, done, failed, skipped, elsewhere (running in another harness)
     message: str = ""
     process: "subprocess.Popen | None" = field(default=None, repr=False)
     time_budget_used: float | None = None  # the wall-clock budget it ran under (None: none)
     machine: dict | None = None  # what it ran on (machine_info), recorded in done.json
     started: float = 0.0
+    lock: "IO[str] | None" = field(default=None, repr=False)  # held while it runs (``lock_run``)
 
     @property
     def name(self) -> str:
@@ -188,8 +193,27 @@ def move_aside(path: Path, why: str) -> None:
     print(f"  moved {path} to {target.name} ({why})", flush=True)
 
 
+def lock_run(run_dir: Path) -> IO[str] | None:
+    """
+    An exclusive lock on the job folder ``run_dir`` (created if missing), or None where another
+    process holds it: the job runs in another harness. ``flock`` is released when every holder has
+    closed it or died, so a killed harness or job leaves no stale lock.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handle = open(run_dir / "running.lock", "a")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        return None
+    return handle
+
+
 def check_done(job: Job) -> bool:
-    """True if this job already finished with the same settings (resume); moves stale runs aside."""
+    """
+    True if there is nothing to run for this job: it finished with the same settings (resume), or it
+    is running in another harness (status "elsewhere", left alone). Moves stale runs aside.
+    """
     if not job.run_dir.exists():
         return False
     if job.done_file.exists():
@@ -197,9 +221,16 @@ def check_done(job: Job) -> bool:
         if done.get("settings") == job.settings:
             job.status = "done"
             return True
-        move_aside(job.run_dir, "other-settings")
+        why = "other-settings"
     else:
-        move_aside(job.run_dir, "interrupted")
+        why = "interrupted"
+    lock = lock_run(job.run_dir)
+    if lock is None:
+        job.status, job.message = "elsewhere", "running in another harness (its folder is locked)"
+        print(f"  {job.name}: {job.message}; left alone", flush=True)
+        return True
+    lock.close()
+    move_aside(job.run_dir, why)
     return False
 
 
@@ -372,12 +403,16 @@ def start(job: Job, threads: int) -> None:
     if job.wait_for is not None:
         ref = json.loads((job.wait_for.run_dir / "timing.json").read_text())
         budget = ref["train_seconds"] if budget is None else min(budget, ref["train_seconds"])
-    job.run_dir.mkdir(parents=True, exist_ok=True)
+    job.lock = lock_run(job.run_dir)
+    if job.lock is None:
+        raise RuntimeError(f"{job.name}: its folder {job.run_dir} is locked by another harness")
     job.machine = machine_info(threads)
     env = job_environment(threads)
     log = open(job.run_dir / "output.log", "w")
     job.time_budget_used = budget
-    job.process = subprocess.Popen(job_command(job, budget, threads), stdout=log, stderr=subprocess.STDOUT, env=env)
+    # the job's process holds the lock too: it outlives a harness that is killed
+    job.process = subprocess.Popen(job_command(job, budget, threads), stdout=log, stderr=subprocess.STDOUT, env=env,
+                                   pass_fds=(job.lock.fileno(),))
     job.status = "running"
     job.started = time.time()
     note = f" (wall-clock budget {budget:.0f} s)" if budget is not None else ""
@@ -386,6 +421,9 @@ def start(job: Job, threads: int) -> None:
 
 def finish(job: Job) -> None:
     rc = job.process.returncode
+    if job.lock is not None:
+        job.lock.close()
+        job.lock = None
     took = time.time() - job.started
     summary_file = job.run_dir / "timing.json"
     if rc == 0 and summary_file.exists():
@@ -416,10 +454,11 @@ def run_all(jobs: list[Job], n_parallel: int, threads: int) -> None:
                     running.remove(job)
                     finish(job)
             for job in list(pending):
-                if job.wait_for is not None and job.wait_for.status in ("failed", "skipped"):
+                if job.wait_for is not None and job.wait_for.status in ("failed", "skipped", "elsewhere"):
                     pending.remove(job)
                     job.status = "skipped"
-                    job.message = f"needs {job.wait_for.name}, which failed"
+                    job.message = (f"needs {job.wait_for.name}, which runs in another harness" if job.wait_for.status ==
+                                   "elsewhere" else f"needs {job.wait_for.name}, which failed")
                     print(f"skip {job.name}: {job.message}", flush=True)
             ready = [job for job in pending if job.wait_for is None or job.wait_for.status == "done"]
             while ready and len(running) < n_parallel:

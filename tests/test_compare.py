@@ -97,6 +97,21 @@ def test_resume_skips_done_jobs_and_moves_stale_ones_aside(tmp_path):
     assert len(list(jobs2[("anq", 0)].run_dir.parent.glob("seed0.other-settings-*"))) == 1
 
 
+def test_a_job_running_in_another_harness_is_left_alone(tmp_path):
+    """A second harness on the same --runs folder neither moves a running job aside nor runs it again."""
+    jobs = {(j.algo, j.seed): j for j in compare.build_jobs(_parse(args_for(tmp_path)))}
+    job = jobs[("anq", 0)]
+    held = compare.lock_run(job.run_dir)  # the first harness, with the job running: no done.json yet
+    assert held is not None and compare.lock_run(job.run_dir) is None
+    assert compare.check_done(job) and job.status == "elsewhere" and job.run_dir.exists()
+    with pytest.raises(RuntimeError, match="locked by another harness"):
+        compare.start(job, threads=1)
+    held.close()  # the first harness was killed with its job: the folder is an interrupted run again
+    job.status = "pending"
+    assert not compare.check_done(job) and not job.run_dir.exists()
+    assert len(list(job.run_dir.parent.glob("seed0.interrupted-*"))) == 1
+
+
 def test_report_from_runs(tmp_path):
     args = _parse(args_for(tmp_path, "--seeds", "0", "1"))
     jobs = compare.build_jobs(args)
