@@ -58,7 +58,7 @@ def _fake_folder(root: Path, returns: dict[int, list[float]], commit: str = "abc
                 writer.writerow([label, seed, 1000 * i, 60.0 * i, value, 1.0, 10])
     for seed, values in returns.items():
         done = {"settings": {"n_timesteps": 1000 * len(values), "params": []},
-                "summary": {"train_seconds": 60.0 * len(values)},
+                "summary": {"train_seconds": 60.0 * len(values), "timesteps": 1000 * len(values)},
                 "machine": {"cpu": {"model": "Intel(R) Xeon(R) Processor @ 2.80GHz"}, "sb3_anq_commit": commit}}
         (folder / f"done_{label}_seed{seed}.json").write_text(json.dumps(done))
         (folder / f"config_{label}_seed{seed}.yml").write_text(
@@ -74,6 +74,7 @@ def test_cells_are_mean_and_std_over_seeds_of_the_last_evaluation_within_the_bud
     cells = table.cells(FAKE, tmp_path)
     assert cells["mean"] == "-200 ± 100" and cells["per_seed"] == "-300 / -100" and cells["n"] == "2"
     assert cells["best"] == "-200 ± 100" and cells["minutes"] == "3"  # 3 evaluations of 60 s
+    assert cells["steps"] == "2k"  # trained 3000 steps, counted up to the budget
     assert cells["machine"] == "Intel Xeon" and cells["commit"] == "abcdef1"
     assert table.problems(FAKE, tmp_path) == []
 
