@@ -126,6 +126,7 @@ class Paired:
     entry: Figure | tuple[Figure, ...]  # the entry's runs, on one machine kind or several
     rule: str  # in words
     decide: Callable[[np.ndarray, np.ndarray], str]
+    absolute: bool = False  # the rule reads the option's returns alone (decided where the entry has no pair)
 
 
 OPTION_3 = "the ARS-corrected elite regression (now elite_ars)"
@@ -142,14 +143,14 @@ PAIRED: tuple[Paired, ...] = (
            "futile below -100 after seeds 0-3", judged),
     *(Paired(f"ARS scored with the offset {offset} a step, noise-free pairs, a screen (research/ars_offset.py)", figure,
              ENTRY_XEON, "screen: seeds 11 and 13, the higher arm's mean >= 1200 (the research page)",
-             screen(2, lambda o, e: bool(o.mean() >= 1200)))
+             screen(2, lambda o, e: bool(o.mean() >= 1200)), absolute=True)
       for offset, figure in zip(("-1", "-0.5"), ARS_OFFSET_SCREEN)),
     Paired("ARS scored with the offset -1 a step, noise-free pairs (research/ars_offset.py)", ARS_OFFSET_300K, (ENTRY_XEON, ENTRY_AMD),
            "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
            "futile below a mean of 1100 after seeds 0-3", judged_hopping),
     Paired("the elite replaying its base actions, a screen (research/ars_offset.py)", BASE_REPLAY_SCREEN, ENTRY_XEON,
            "screen: seeds 11 and 13, mean >= 1200 and above the offset -1 arm's (1442)",
-           screen(2, lambda o, e: bool(o.mean() >= 1200 and o.mean() > 1442))),
+           screen(2, lambda o, e: bool(o.mean() >= 1200 and o.mean() > 1442)), absolute=True),
     Paired("the elite replaying its base actions (research/ars_offset.py)", BASE_REPLAY_300K, (ENTRY_XEON, ENTRY_AMD),
            "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
            "futile below a mean of 1100 after seeds 0-3", judged_hopping),
@@ -168,8 +169,10 @@ def options_table(root: Path | None = None) -> str:
         entry_by_seed = {(s.seed, s.cpu): s for figure in entries for s in load_seeds(figure, root) or []}
         pairs = [(o, entry_by_seed[o.seed, o.cpu]) for o in option if (o.seed, o.cpu) in entry_by_seed]
         if not pairs:
-            verdict = "the entry is not measured on this machine kind" if option else "not measured"
-            cells = "-", " / ".join(f"{o.final:.0f}" for o in option) or "-", "-", "-", verdict
+            finals = np.array([o.final for o in option])
+            verdict = ("not measured" if not option else paired.decide(finals, finals) if paired.absolute
+                       else "the entry is not measured on this machine kind")
+            cells = ", ".join(str(o.seed) for o in option) or "-", " / ".join(f"{v:.0f}" for v in finals) or "-", "-", "-", verdict
         else:
             o_finals, e_finals = (np.array([p[i].final for p in pairs]) for i in (0, 1))
             difference = o_finals - e_finals
