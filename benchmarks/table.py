@@ -55,16 +55,28 @@ class Figure:
 
 
 # Run at 30c0eef as an acting rule of the benchmarks (ARSCorrected, under the label anq-ars), since then
-# sb3-anq's elite_ars, bit for bit (the same arithmetic: tests/test_elite_ars.py), and the Hopper entry:
-# the command runs the same configuration today.
+# sb3-anq's elite_ars of 0.3.0a0, bit for bit (the same arithmetic), scoring ARS by the full return; that
+# elite_ars is research.ars_offset.OffsetARS with its defaults today (the same trajectories).
 ARS_300K = Figure("hopper", "results/hopper_ars_300k/Hopper-v4", 300_000,
-                  "the entry (elite_ars: the elite regression with an ARS correction, 250,000-row memory)",
-                  labels=("anq-ars",),
+                  "the 0.3.0a0 entry (elite_ars scoring ARS by the full return, 250,000-row memory)",
+                  labels=("anq-ars",), readme=False,
                   command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-ars --variant anq-ars=anq --hyperparams "
-                          "\"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', "
+                          "\"anq-ars:policy_kwargs:dict(acting_rule='research.ars_offset.OffsetARS', "
                           "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))\" "
                           "--n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 1 --out results/hopper_ars_300k")
+# Run at a87bc38 as research's BaseReplayARS (the arm research/results/ judged), since then elite_ars with
+# alive_bonus_offset -1, the Hopper entry: the same trajectories (docs/research/learning-redesign.md says how
+# that was checked). Its run folder is research's; the command runs the same configuration today.
+HOPPER_ENTRY_300K = dict(
+    folder="research/results/hopper_ars_base_300k/Hopper-v4", steps=300_000, labels=("anq-ars-base",),
+    what="the entry (elite_ars: the elite regression with an ARS correction, ARS scored without the survival "
+         "bonus; 250,000-row memory)",
+    command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-ars-base --variant anq-ars-base=anq --hyperparams "
+            "\"anq-ars-base:policy_kwargs:dict(acting_rule='research.ars_offset.BaseReplayARS', acting_rule_kwargs=dict("
+            "elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0, noise_free_pairs=True))\" "
+            "--n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 2 --out research/results/hopper_ars_base_300k")
 FIGURES: tuple[Figure, ...] = (
+    Figure("hopper", readme=False, **HOPPER_ENTRY_300K),
     ARS_300K,
     Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the elite rule, the 0.2.0 entry (250,000-row memory)",
            labels=("anq", "anq-m250"), readme=False,
