@@ -5,8 +5,8 @@
     python -m benchmarks.table --print    # print every table
 
 Each table sits between marker comments, ``<!-- table:NAME -->`` and ``<!-- /table:NAME -->``:
-``readme`` in README.md (one row per task and budget), one per task in docs/results.md (``hopper``,
-``walker2d``, ``halfcheetah``, ``ant``, ``other``). Every figure is computed here from a run folder written by
+``readme`` in README.md (one row per task and budget), in docs/results.md ``side`` (the algorithms side by
+side) and one per task (``hopper``, ``walker2d``, ``halfcheetah``, ``ant``, ``other``). Every figure is computed here from a run folder written by
 ``benchmarks.compare`` (``results/<run>/<env>/``): per job ``done_<algo>_seed<S>.json`` (settings,
 timing, the machine and ``sb3_anq_commit``), ``config_<algo>_seed<S>.yml`` (the effective
 hyperparameters: the zoo's ``config.yml`` of the run, or ``benchmarks.provenance``'s resolution of it)
@@ -76,6 +76,8 @@ HOPPER_ENTRY_300K = dict(
             "elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0, noise_free_pairs=True))\" "
             "--n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 2 --out research/results/hopper_ars_base_300k")
 FIGURES: tuple[Figure, ...] = (
+    # Side by side (docs/results.md, "Side by side"): each algorithm with its own zoo entry, one machine kind.
+    Figure("side", **HOPPER_ENTRY_300K),
     Figure("hopper", readme=False, **HOPPER_ENTRY_300K),
     ARS_300K,
     Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the elite rule, the 0.2.0 entry (250,000-row memory)",
@@ -123,6 +125,13 @@ FIGURES: tuple[Figure, ...] = (
            "1,000 steps), not kept",
            command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
                    "5 6 7 8 9 --jobs 1 --threads 1 --eval-freq 5000 --out results/first_run_invertedpendulum"),
+    Figure("other", "results/first_run_ip_screen/InvertedPendulum-v4", 20_000,
+           "a second candidate for README command 1 (the first on elite_ars with noise-free pairs and the base "
+           "actions replayed), a screen, not passed", labels=("anq-ip-ars",), readme=False,
+           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars --variant anq-ip-ars=anq "
+                   "--hyperparams anq-ip-ars:train_freq:1000 \"anq-ip-ars:policy_kwargs:dict(acting_rule='elite_ars', "
+                   "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1))\" "
+                   "--n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 --jobs 2 --threads 1 --out results/first_run_ip_screen"),
 )
 
 PENDING = "not in results/ yet"
