@@ -132,6 +132,14 @@ FIGURES: tuple[Figure, ...] = (
                    "--hyperparams anq-ip-ars:train_freq:1000 \"anq-ip-ars:policy_kwargs:dict(acting_rule='elite_ars', "
                    "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1))\" "
                    "--n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 --jobs 2 --threads 1 --out results/first_run_ip_screen"),
+    Figure("other", "results/ip_decay_screen/InvertedPendulum-v4", 20_000,
+           "a third candidate for README command 1 (the second with the noise decayed to 0), a screen, not passed",
+           labels=("anq-ip-ars-decay",), readme=False,
+           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars-decay --variant "
+                   "anq-ip-ars-decay=anq --hyperparams anq-ip-ars-decay:train_freq:1000 anq-ip-ars-decay:noise_std_final:0.0 "
+                   "\"anq-ip-ars-decay:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, "
+                   "elite_neighbors=16, n_directions=1, top_directions=1))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 "
+                   "--jobs 2 --threads 1 --out results/ip_decay_screen"),
 )
 
 PENDING = "not in results/ yet"
