@@ -39,3 +39,40 @@ class BaseReplayARS(EliteARS):
         if not noise_free_pairs:
             raise ValueError("BaseReplayARS is elite_ars, whose pairs run without noise: noise_free_pairs must be True.")
         super().__init__(*args, **kwargs)
+
+
+class StandFirstARS(EliteARS):
+    """
+    ``elite_ars`` whose ``alive_bonus_offset`` applies to a batch only if the elite stood when the
+    batch was drawn (at least half of its episodes reached the time limit: truncated, not fallen);
+    otherwise the batch is scored by the full return, which learns to stand first (the research page,
+    "third round").
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.offset_on = False  # does the running batch's score take the offset?
+
+    def elite_stands(self) -> bool:
+        """At least half of the elite's episodes ended at the time limit."""
+        elite, memory = self.elite, self.memory
+        if elite is None or memory is None:
+            return False
+        truncated = memory.truncated[elite.keys % memory.capacity].reshape(len(elite.keys))
+        episodes, rows = np.unique(elite.episode_ids, return_inverse=True)
+        survived = np.zeros(len(episodes), dtype=bool)
+        np.logical_or.at(survived, rows, truncated)
+        return bool(survived.mean() >= 0.5)
+
+    def _new_batch(self) -> None:
+        super()._new_batch()
+        self.offset_on = self.elite_stands()
+
+    def score(self, episode: int, episode_return: float) -> float:
+        return super().score(episode, episode_return) if self.offset_on else episode_return
+
+    def refresh(self, keys, rows, observations):
+        logged = super().refresh(keys, rows, observations)
+        if self.correction is not None:
+            logged["ars_offset_on"] = float(self.offset_on)
+        return logged

@@ -63,3 +63,24 @@ def test_the_base_replay_arm_is_elite_ars():
     assert np.array_equal(models[0].acting_rule.correction, models[1].acting_rule.correction)
     with pytest.raises(ValueError, match="noise_free_pairs must be True"):
         BaseReplayARS(None, None, noise_free_pairs=False)
+
+
+def test_stand_first_takes_the_offset_only_while_the_elite_stands():
+    from types import SimpleNamespace
+
+    from research.ars_offset import StandFirstARS
+    from sb3_anq.anq.acting.elite import EliteEpisodes
+
+    rule = StandFirstARS(None, None, elite_neighbors=2, alive_bonus_offset=-1.0)
+    truncated = np.zeros(10, dtype=bool)
+    rule.memory = SimpleNamespace(capacity=10, truncated=truncated, alive=np.ones(10, dtype=bool),
+                                  episode_ids=np.array([0] * 4 + [1] * 3 + [2] * 3))
+    rule.elite = EliteEpisodes(np.arange(7), np.zeros((7, 1)), np.zeros((7, 1)), np.zeros(7),
+                               np.array([0] * 4 + [1] * 3), np.zeros(1), np.ones(1))
+    assert not rule.elite_stands()
+    truncated[3] = True  # episode 0 reached the time limit: one of the elite's two
+    assert rule.elite_stands()
+    rule.offset_on = False
+    assert rule.score(0, 40.0) == 40.0
+    rule.offset_on = True
+    assert rule.score(0, 40.0) == 40.0 - 4  # four steps at -1
