@@ -78,6 +78,11 @@ HOPPER_ENTRY_300K = dict(
 FIGURES: tuple[Figure, ...] = (
     # Side by side (docs/results.md, "Side by side"): each algorithm with its own zoo entry, one machine kind.
     Figure("side", **HOPPER_ENTRY_300K),
+    Figure("side", "results/hopper_ppo_trpo_300k/Hopper-v4", 300_000, "its RL Zoo entry", labels=("ppo",), algo="ppo",
+           command="python -m benchmarks.compare --envs Hopper-v4 --algos ppo trpo --n-timesteps 300000 --seeds 0 1 2 3 4 "
+                   "--jobs 2 --threads 1 --out results/hopper_ppo_trpo_300k"),
+    Figure("side", "results/hopper_ppo_trpo_300k/Hopper-v4", 300_000, "its RL Zoo entry", labels=("trpo",), algo="trpo",
+           command="(the same command)"),
     Figure("hopper", readme=False, **HOPPER_ENTRY_300K),
     ARS_300K,
     Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the elite rule, the 0.2.0 entry (250,000-row memory)",
