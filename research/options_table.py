@@ -79,9 +79,17 @@ BASE_REPLAY_300K = Figure("hopper", "research/results/hopper_ars_base_300k/Hoppe
                           "(research/ars_offset.py)", labels=("anq-ars-base",), readme=False,
                           command=_ars_offset("anq-ars-base", "BaseReplayARS", "-1.0", "0 1 2 3 4 5 6 7 8 9",
                                               "research/results/hopper_ars_base_300k"))
+STAND_FIRST_SCREEN = Figure("hopper", "research/results/hopper_stand_first_screen/Hopper-v4", 300_000,
+                            "stand first: the offset only while the elite stands (research/ars_offset.py), a screen",
+                            labels=("anq-stand-first",), readme=False,
+                            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq-stand-first --variant "
+                                    "anq-stand-first=anq --hyperparams \"anq-stand-first:policy_kwargs:dict(acting_rule="
+                                    "'research.ars_offset.StandFirstARS', acting_rule_kwargs=dict(elite_episodes=10, "
+                                    "elite_neighbors=16, alive_bonus_offset=-1.0))\" --n-timesteps 300000 --seeds 4 6 9 "
+                                    "--jobs 1 --threads 1 --out research/results/hopper_stand_first_screen")
 #: Every run folder of research/results/ is one of these.
 FIGURES: tuple[Figure, ...] = (ENTRY_XEON, ENTRY_AMD, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN,
-                               BASE_REPLAY_300K)
+                               BASE_REPLAY_300K, STAND_FIRST_SCREEN)
 
 
 def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Callable[[np.ndarray, np.ndarray], str]:
@@ -154,6 +162,9 @@ PAIRED: tuple[Paired, ...] = (
     Paired("the elite replaying its base actions (research/ars_offset.py)", BASE_REPLAY_300K, (ENTRY_XEON, ENTRY_AMD),
            "judged: seeds 0-9, mean >= 1500, >= 7 seeds above 1200, paired difference >= +300 and >= 1.5 SE; "
            "futile below a mean of 1100 after seeds 0-3", judged_hopping),
+    Paired("stand first, a screen (research/ars_offset.py)", STAND_FIRST_SCREEN, BASE_REPLAY_300K,
+           "screen: seeds 4, 6 and 9, mean >= 1200 (the entry there, the base-replay arm's runs: 614)",
+           screen(3, lambda o, e: bool(o.mean() >= 1200)), absolute=True),
 )
 
 
