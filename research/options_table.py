@@ -87,9 +87,15 @@ STAND_FIRST_SCREEN = Figure("hopper", "research/results/hopper_stand_first_scree
                                     "'research.ars_offset.StandFirstARS', acting_rule_kwargs=dict(elite_episodes=10, "
                                     "elite_neighbors=16, alive_bonus_offset=-1.0))\" --n-timesteps 300000 --seeds 4 6 9 "
                                     "--jobs 1 --threads 1 --out research/results/hopper_stand_first_screen")
+STAND_FIRST_300K = Figure("hopper", "research/results/hopper_stand_first_300k/Hopper-v4", 300_000,
+                          "stand first: the offset only while the elite stands (research/ars_offset.py)",
+                          labels=("anq-stand-first",), readme=False,
+                          command=STAND_FIRST_SCREEN.command.replace("--seeds 4 6 9", "--seeds 0 1 2 3 4 5 6 7 8 9")
+                          .replace("hopper_stand_first_screen", "hopper_stand_first_300k"))
 #: Every run folder of research/results/ is one of these.
 FIGURES: tuple[Figure, ...] = (ENTRY_XEON, ENTRY_AMD, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN,
-                               BASE_REPLAY_300K, STAND_FIRST_SCREEN)
+                               BASE_REPLAY_300K, STAND_FIRST_SCREEN,
+                               STAND_FIRST_300K)
 
 
 def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Callable[[np.ndarray, np.ndarray], str]:
@@ -122,6 +128,19 @@ def judged_hopping(option: np.ndarray, entry: np.ndarray) -> str:
     difference = option - entry
     mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
     kept = option.mean() >= 1500 and (option > 1200).sum() >= 7 and mean >= 300 and mean >= 1.5 * se
+    return "kept" if kept else "not kept"
+
+
+def judged_standing_to_hopping(option: np.ndarray, entry: np.ndarray) -> str:
+    """Stand first's ten seeds: kept if the mean is >= 1800 with >= 8 seeds above 1500 and the paired difference
+    >= +100 and >= 1.5 SE; futile if the mean of seeds 0-3 is below the entry's there by more than 300."""
+    difference = option - entry
+    if len(option) >= 4 and difference[:4].mean() < -300:
+        return "stopped for futility"
+    if len(option) < 10:
+        return f"unjudged: {len(option)} of its 10 seeds measured"
+    mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
+    kept = option.mean() >= 1800 and (option > 1500).sum() >= 8 and mean >= 100 and mean >= 1.5 * se
     return "kept" if kept else "not kept"
 
 
@@ -165,6 +184,10 @@ PAIRED: tuple[Paired, ...] = (
     Paired("stand first, a screen (research/ars_offset.py)", STAND_FIRST_SCREEN, BASE_REPLAY_300K,
            "screen: seeds 4, 6 and 9, mean >= 1200 (the entry there, the base-replay arm's runs: 614)",
            screen(3, lambda o, e: bool(o.mean() >= 1200)), absolute=True),
+    Paired("stand first (research/ars_offset.py)", STAND_FIRST_300K, BASE_REPLAY_300K,
+           "judged: seeds 0-9, mean >= 1800, >= 8 seeds above 1500, paired difference against the entry >= +100 and "
+           ">= 1.5 SE; futile if seeds 0-3 are below the entry's there by more than 300 on average",
+           judged_standing_to_hopping),
 )
 
 
