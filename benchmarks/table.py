@@ -145,6 +145,19 @@ FIGURES: tuple[Figure, ...] = (
                    "\"anq-ip-ars-decay:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, "
                    "elite_neighbors=16, n_directions=1, top_directions=1))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 "
                    "--jobs 2 --threads 1 --out results/ip_decay_screen"),
+    *(Figure("other", "results/ip_step_screen/InvertedPendulum-v4", 20_000,
+             f"a {nth} candidate for README command 1 (the second with an ARS step of {step}), a screen, not passed",
+             labels=(label,), readme=False, command=command)
+      for nth, step, label, command in (
+          ("fourth", "0.02", "anq-ip-ars-a02",
+           "python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars-a02 anq-ip-ars-a04 --variant "
+           "anq-ip-ars-a02=anq anq-ip-ars-a04=anq --hyperparams anq-ip-ars-a02:train_freq:1000 \"anq-ip-ars-a02:policy_kwargs:"
+           "dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, "
+           "top_directions=1, step_size=0.02))\" anq-ip-ars-a04:train_freq:1000 \"anq-ip-ars-a04:policy_kwargs:dict("
+           "acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, "
+           "top_directions=1, step_size=0.04))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 --jobs 1 --threads 1 "
+           "--out results/ip_step_screen"),
+          ("fifth", "0.04", "anq-ip-ars-a04", "(the same command)"))),
 )
 
 PENDING = "not in results/ yet"
