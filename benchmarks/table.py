@@ -83,7 +83,17 @@ FIGURES: tuple[Figure, ...] = (
                    "--jobs 2 --threads 1 --out results/hopper_ppo_trpo_300k"),
     Figure("side", "results/hopper_ppo_trpo_300k/Hopper-v4", 300_000, "its RL Zoo entry", labels=("trpo",), algo="trpo",
            command="(the same command)"),
+    Figure("side", "results/hopper_sac_300k/Hopper-v4", 300_000,
+           "its RL Zoo entry, for the training wall-clock the ANQ entry took on the same seed", labels=("sac",),
+           algo="sac",
+           command="python -m benchmarks.compare --envs Hopper-v4 --algos anq sac --match-wall-clock sac=anq "
+                   "--n-timesteps 300000 --seeds 0 1 2 --jobs 1 --threads 1 --out results/hopper_sac_300k"),
     Figure("hopper", readme=False, **HOPPER_ENTRY_300K),
+    # The entry as it runs today: after the 250,000-row ring first wraps (250k steps) a run can differ from
+    # the same seed at a87bc38 (docs/research/learning-redesign.md); these runs set SAC's wall-clock.
+    Figure("hopper", "results/hopper_sac_300k/Hopper-v4", 300_000,
+           "the entry, as it runs at 2a548a8 (the runs whose training wall-clock SAC was given)", readme=False,
+           command="(the SAC row's command, docs/results.md, \"Side by side\")"),
     ARS_300K,
     Figure("hopper", "results/hopper_300k/Hopper-v4", 300_000, "the elite rule, the 0.2.0 entry (250,000-row memory)",
            labels=("anq", "anq-m250"), readme=False,
