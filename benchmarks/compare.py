@@ -398,14 +398,17 @@ def machine_info(threads: int) -> dict:
     return json.loads(json.dumps(_MACHINE_CACHE[threads]))  # a copy per job
 
 
-def start(job: Job, threads: int) -> None:
+def start(job: Job, threads: int) -> bool:
+    """Start the job's process; False where another harness on the same ``--runs`` started it meanwhile."""
     budget = job.settings["time_budget"]
     if job.wait_for is not None:
         ref = json.loads((job.wait_for.run_dir / "timing.json").read_text())
         budget = ref["train_seconds"] if budget is None else min(budget, ref["train_seconds"])
     job.lock = lock_run(job.run_dir)
     if job.lock is None:
-        raise RuntimeError(f"{job.name}: its folder {job.run_dir} is locked by another harness")
+        job.status, job.message = "elsewhere", "started by another harness (its folder is locked)"
+        print(f"  {job.name}: {job.message}; left alone", flush=True)
+        return False
     job.machine = machine_info(threads)
     env = job_environment(threads)
     log = open(job.run_dir / "output.log", "w")
@@ -417,6 +420,7 @@ def start(job: Job, threads: int) -> None:
     job.started = time.time()
     note = f" (wall-clock budget {budget:.0f} s)" if budget is not None else ""
     print(f"[{time.strftime('%H:%M:%S')}] start {job.name}{note}", flush=True)
+    return True
 
 
 def finish(job: Job) -> None:
@@ -464,8 +468,8 @@ def run_all(jobs: list[Job], n_parallel: int, threads: int) -> None:
             while ready and len(running) < n_parallel:
                 job = ready.pop(0)
                 pending.remove(job)
-                start(job, threads)
-                running.append(job)
+                if start(job, threads):
+                    running.append(job)
             if not ready and not running and pending:
                 raise RuntimeError(f"no job can start: {[j.name for j in pending]}")
             time.sleep(1.0)

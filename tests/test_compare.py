@@ -104,8 +104,8 @@ def test_a_job_running_in_another_harness_is_left_alone(tmp_path):
     held = compare.lock_run(job.run_dir)  # the first harness, with the job running: no done.json yet
     assert held is not None and compare.lock_run(job.run_dir) is None
     assert compare.check_done(job) and job.status == "elsewhere" and job.run_dir.exists()
-    with pytest.raises(RuntimeError, match="locked by another harness"):
-        compare.start(job, threads=1)
+    job.status = "pending"  # it was pending here when the other harness started it: started there, not here
+    assert not compare.start(job, threads=1) and job.status == "elsewhere" and job.process is None
     held.close()  # the first harness was killed with its job: the folder is an interrupted run again
     job.status = "pending"
     assert not compare.check_done(job) and not job.run_dir.exists()
