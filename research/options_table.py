@@ -92,10 +92,17 @@ STAND_FIRST_300K = Figure("hopper", "research/results/hopper_stand_first_300k/Ho
                           labels=("anq-stand-first",), readme=False,
                           command=STAND_FIRST_SCREEN.command.replace("--seeds 4 6 9", "--seeds 0 1 2 3 4 5 6 7 8 9")
                           .replace("hopper_stand_first_screen", "hopper_stand_first_300k"))
+WALKER2D_ENTRY = Figure("walker2d", "results/walker2d_side_300k/Walker2d-v4", 300_000, "the entry", readme=False)
+WALKER2D_ARS_SCREEN = Figure("walker2d", "research/results/walker2d_ars_screen/Walker2d-v4", 300_000,
+                             "elite_ars with the offset -1, a screen", labels=("anq-ars",), readme=False,
+                             command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq-ars --variant anq-ars=anq "
+                                     "--hyperparams \"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs="
+                                     "dict(elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0))\" --n-timesteps "
+                                     "300000 --seeds 0 1 2 --jobs 1 --threads 1 --out research/results/walker2d_ars_screen")
 #: Every run folder of research/results/ is one of these.
 FIGURES: tuple[Figure, ...] = (ENTRY_XEON, ENTRY_AMD, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN,
                                BASE_REPLAY_300K, STAND_FIRST_SCREEN,
-                               STAND_FIRST_300K)
+                               STAND_FIRST_300K, WALKER2D_ARS_SCREEN)
 
 
 def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Callable[[np.ndarray, np.ndarray], str]:
@@ -188,6 +195,8 @@ PAIRED: tuple[Paired, ...] = (
            "judged: seeds 0-9, mean >= 1800, >= 8 seeds above 1500, paired difference against the entry >= +100 and "
            ">= 1.5 SE; futile if seeds 0-3 are below the entry's there by more than 300 on average",
            judged_standing_to_hopping),
+    Paired("Walker2d-v4: elite_ars with the offset -1, a screen (the research page)", WALKER2D_ARS_SCREEN, WALKER2D_ENTRY,
+           "screen: seeds 0-2, paired mean difference >= +100", screen(3, lambda o, e: bool((o - e).mean() >= 100))),
 )
 
 
