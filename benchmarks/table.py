@@ -75,6 +75,9 @@ HOPPER_ENTRY_300K = dict(
             "\"anq-ars-base:policy_kwargs:dict(acting_rule='research.ars_offset.BaseReplayARS', acting_rule_kwargs=dict("
             "elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0, noise_free_pairs=True))\" "
             "--n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 2 --out research/results/hopper_ars_base_300k")
+WALKER2D_ENTRY_300K = dict(
+    folder="results/walker2d_side_300k/Walker2d-v4", steps=300_000, what="the entry (elite, normalised inputs)",
+    command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo trpo --n-timesteps 300000 --seeds 0 1 2 3 4 --jobs 2 --threads 1 --out results/walker2d_side_300k")
 FIGURES: tuple[Figure, ...] = (
     # Side by side (docs/results.md, "Side by side"): each algorithm with its own zoo entry, one machine kind.
     Figure("side", **HOPPER_ENTRY_300K),
@@ -88,6 +91,11 @@ FIGURES: tuple[Figure, ...] = (
            algo="sac",
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq sac --match-wall-clock sac=anq "
                    "--n-timesteps 300000 --seeds 0 1 2 --jobs 1 --threads 1 --out results/hopper_sac_300k"),
+    Figure("side", **WALKER2D_ENTRY_300K),
+    Figure("side", "results/walker2d_side_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("ppo",), algo="ppo",
+           command="(the Walker2d entry's command)"),
+    Figure("side", "results/walker2d_side_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("trpo",), algo="trpo",
+           command="(the same command)"),
     Figure("hopper", readme=False, **HOPPER_ENTRY_300K),
     # The entry as it runs today: after the 250,000-row ring first wraps (250k steps) a run can differ from
     # the same seed at a87bc38 (docs/research/learning-redesign.md); these runs set SAC's wall-clock.
@@ -102,11 +110,12 @@ FIGURES: tuple[Figure, ...] = (
     Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the elite rule, the 0.2.0 entry (250,000-row memory)",
            labels=("anq", "anq-m250"),
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2"),
+    Figure("walker2d", readme=False, **WALKER2D_ENTRY_300K),
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the entry (elite, normalised inputs)",
-           command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo --n-timesteps 300000 "
-                   "--seeds 0 1 2 --jobs 2"),
+           readme=False, command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo --n-timesteps 300000 "
+                                 "--seeds 0 1 2 --jobs 2"),
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("ppo",),
-           algo="ppo", command="(the same command)"),
+           algo="ppo", readme=False, command="(the same command)"),
     Figure("walker2d", "results/walker2d_1m/Walker2d-v4", 1_000_000, "the entry (elite, normalised inputs)",
            command="python -m benchmarks.compare --envs Walker2d-v4 Ant-v4 --algos anq --n-timesteps 1000000 "
                    "--seeds 0 1 2"),
