@@ -114,41 +114,37 @@ def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Call
     return decide
 
 
+def ten_seeds(option: np.ndarray, entry: np.ndarray, futile: Callable[[np.ndarray, np.ndarray], bool],
+              kept: Callable[[np.ndarray, float, float], bool]) -> str:
+    """A ten-seed rule: ``futile(option, entry)`` on seeds 0-3 stops it; on ten seeds ``kept(option, paired mean
+    difference, its SE)`` decides."""
+    if len(option) >= 4 and futile(option[:4], entry[:4]):
+        return "stopped for futility"
+    if len(option) < 10:
+        return f"unjudged: {len(option)} of its 10 seeds measured"
+    difference = option - entry
+    mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
+    return "kept" if kept(option, mean, se) else "not kept"
+
+
 def judged(option: np.ndarray, entry: np.ndarray) -> str:
     """Ten seeds: kept if the paired mean difference is >= +100 and >= 1.5 SE; futile below -100 after 4."""
-    difference = option - entry
-    if len(difference) >= 4 and difference[:4].mean() < -100:
-        return "stopped for futility"
-    if len(difference) < 10:
-        return f"unjudged: {len(difference)} of its 10 seeds measured"
-    mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
-    return "kept" if mean >= 100 and mean >= 1.5 * se else "not kept"
+    return ten_seeds(option, entry, lambda o, e: (o - e).mean() < -100,
+                     lambda o, mean, se: mean >= 100 and mean >= 1.5 * se)
 
 
 def judged_hopping(option: np.ndarray, entry: np.ndarray) -> str:
     """The ARS-offset arms' ten seeds: kept if the mean is >= 1500 with >= 7 seeds above 1200 and the paired
     difference >= +300 and >= 1.5 SE; futile if the mean of seeds 0-3 is below 1100."""
-    if len(option) >= 4 and option[:4].mean() < 1100:
-        return "stopped for futility"
-    if len(option) < 10:
-        return f"unjudged: {len(option)} of its 10 seeds measured"
-    difference = option - entry
-    mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
-    kept = option.mean() >= 1500 and (option > 1200).sum() >= 7 and mean >= 300 and mean >= 1.5 * se
-    return "kept" if kept else "not kept"
+    return ten_seeds(option, entry, lambda o, e: o.mean() < 1100,
+                     lambda o, mean, se: o.mean() >= 1500 and (o > 1200).sum() >= 7 and mean >= 300 and mean >= 1.5 * se)
 
 
 def judged_standing_to_hopping(option: np.ndarray, entry: np.ndarray) -> str:
     """Stand first's ten seeds: kept if the mean is >= 1800 with >= 8 seeds above 1500 and the paired difference
     >= +100 and >= 1.5 SE; futile if the mean of seeds 0-3 is below the entry's there by more than 300."""
-    difference = option - entry
-    if len(option) >= 4 and difference[:4].mean() < -300:
-        return "stopped for futility"
-    if len(option) < 10:
-        return f"unjudged: {len(option)} of its 10 seeds measured"
-    mean, se = difference.mean(), difference.std(ddof=1) / np.sqrt(len(difference))
-    kept = option.mean() >= 1800 and (option > 1500).sum() >= 8 and mean >= 100 and mean >= 1.5 * se
-    return "kept" if kept else "not kept"
+    return ten_seeds(option, entry, lambda o, e: (o - e).mean() < -300,
+                     lambda o, mean, se: o.mean() >= 1800 and (o > 1500).sum() >= 8 and mean >= 100 and mean >= 1.5 * se)
 
 
 @dataclass(frozen=True)
