@@ -17,8 +17,10 @@ load, which the output records (the load average and the other runnable processe
 
 The settings:
 
-- ``default``: no thread variable set: torch, FAISS and OpenBLAS each start one thread per core;
-- ``default, --num-threads 1``: the zoo's option: torch single-threaded, FAISS and OpenBLAS as above;
+- ``default``: no thread variable set, no ``--num-threads``: since sb3-anq 0.3.0 the zoo plugin runs torch
+  and FAISS on one thread (``sb3_anq.zoo.registration.set_threads``); before, each started one thread per
+  core (compare the trees with ``--trees``); OpenBLAS starts one a core either way;
+- ``default, --num-threads 1``: the zoo's option: torch and FAISS single-threaded, OpenBLAS as above;
 - ``OMP_NUM_THREADS=1``: every OpenMP and BLAS pool single-threaded (the harness's ``--threads 1``).
 """
 
@@ -124,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
         + ", ".join(f"{tree} (sb3-anq {tree_commit(tree)})" for tree in args.trees),
         f"# {cpu_name()}, {cores} cores; before the run: load average {load_text}, "
         f"{outside:.1f} other processes runnable on average",
-        f"# job: {' '.join(job_command(args.n_timesteps, args.seed, 'DIR', []))}",
+        f"# job: python {' '.join(job_command(args.n_timesteps, args.seed, 'DIR', [])[1:])}",
     ]
     others = outside
     fair = max(1.0, (others + 1 + args.busy) / cores) / max(1.0, (others + 1) / cores)

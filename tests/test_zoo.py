@@ -585,6 +585,31 @@ def test_the_verdict_says_which_steps_no_learning_phase_used():
     assert "acts from the memory it was loaded with" in learning_note(0, 300, 500, 1, indexed=True)
 
 
+def test_a_zoo_run_gets_one_thread_unless_it_asks_for_more(monkeypatch):
+    import faiss
+    import torch
+
+    from sb3_anq.zoo.registration import set_threads
+
+    before = torch.get_num_threads(), faiss.omp_get_max_threads()
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    try:
+        torch.set_num_threads(2)
+        faiss.omp_set_num_threads(2)
+        set_threads(-1)  # the zoo's default: no --num-threads
+        assert (torch.get_num_threads(), faiss.omp_get_max_threads()) == (1, 1)
+        set_threads(2)
+        assert (torch.get_num_threads(), faiss.omp_get_max_threads()) == (2, 2)
+        # OMP_NUM_THREADS set: torch read it at start-up, and FAISS follows torch
+        monkeypatch.setenv("OMP_NUM_THREADS", "2")
+        faiss.omp_set_num_threads(1)
+        set_threads(-1)
+        assert (torch.get_num_threads(), faiss.omp_get_max_threads()) == (2, 2)
+    finally:
+        torch.set_num_threads(before[0])
+        faiss.omp_set_num_threads(before[1])
+
+
 def test_fast_offscreen_rendering_wrapper():
     import gymnasium as gym
 

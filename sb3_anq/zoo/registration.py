@@ -39,7 +39,8 @@ def _patch_experiment_manager(manager: type) -> None:
     - give each Optuna trial the run's budget as the user attribute ``n_timesteps``, so that the
       sampler keeps ``train_freq`` small enough for several learning phases to happen;
     - read the entries' ``noise_std`` (and ``noise_std_final``) without ``noise_type`` as ANQ's own
-      Gaussian noise (:func:`zoo_action_noise`); with ``noise_type`` the zoo builds its own noise.
+      Gaussian noise (:func:`zoo_action_noise`); with ``noise_type`` the zoo builds its own noise;
+    - run torch and FAISS on ``--num-threads`` threads, one where it is not given (:func:`set_threads`).
     """
     if getattr(manager, "_sb3_anq_patched", False):
         return
@@ -58,6 +59,7 @@ def _patch_experiment_manager(manager: type) -> None:
                 self.config = str(hyperparams_path())
             elif config in PRESETS and not os.path.exists(config):  # -conf paper: a preset by name
                 self.config = str(hyperparams_path(config))
+            set_threads(getattr(self.args, "num_threads", -1))
 
     @functools.wraps(original_objective)
     def objective(self: Any, trial: Any) -> float:
@@ -75,6 +77,26 @@ def _patch_experiment_manager(manager: type) -> None:
     manager.objective = objective
     manager._preprocess_action_noise = _preprocess_action_noise
     manager._sb3_anq_patched = True
+
+
+def set_threads(num_threads: int) -> None:
+    """Torch's and FAISS's threads for an ANQ run of the zoo: ``--num-threads`` where given, else one.
+
+    The libraries' defaults, one thread per core in each of torch's and FAISS's OpenMP pools, make a
+    run whose cores are shared wait at every parallel region for threads that wait for a core: beside
+    two busy processes on 2 cores a small task took 4.7x its time alone at the defaults and 1.6x at one
+    thread, and alone it ran no faster (``benchmarks/threads.py``, ``results/threads_invertedpendulum.txt``).
+    ``--num-threads N`` (or ``OMP_NUM_THREADS``, which the zoo leaves to torch) gives both N threads: on
+    a machine of one's own they halve a learning phase of a large memory (docs/results.md, "Speed").
+    """
+    import faiss
+    import torch
+
+    if num_threads > 0:
+        torch.set_num_threads(num_threads)
+    elif "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(1)
+    faiss.omp_set_num_threads(torch.get_num_threads())
 
 
 def zoo_action_noise(hyperparams: dict[str, Any], action_dim: int) -> dict[str, Any]:
@@ -106,7 +128,6 @@ def _patch_runs(manager: type) -> None:
       worker is failed and tried again (``sb3_anq.zoo.tuning``);
     - ``-i model.zip``: the memory of that file, never a ``replay_buffer.pkl`` of another point of
       the run; ``--save-replay-buffer`` writes the pickle atomically (``sb3_anq.zoo.resume``);
-    - training runs FAISS on as many threads as torch (the zoo's ``--num-threads``);
     - the end of training: an evaluation and a one-line verdict (``sb3_anq.zoo.verdict``);
     - ``--trial-id 0`` loads trial 0's parameters (the zoo skips them: ``if ... and self.trial_id:``).
     """
@@ -152,12 +173,6 @@ def _patch_runs(manager: type) -> None:
     def learn(self: Any, model: Any) -> None:
         if self.algo != ALGO_NAME:
             return original_learn(self, model)
-        import faiss
-        import torch
-
-        # The zoo's --num-threads sets torch's threads; FAISS's (the learning phases' index builds and
-        # all-row searches) follow them, so that one flag holds a run to its share of the cores.
-        faiss.omp_set_num_threads(torch.get_num_threads())
         from sb3_anq.zoo.verdict import learn_with_verdict
 
         return learn_with_verdict(self, model, original_learn)
