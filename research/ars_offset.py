@@ -8,6 +8,8 @@ kept so that their recorded commands run as written (docs/research/learning-rede
   without the exploration noise (otherwise with it).
 - ``BaseReplayARS``: the arm that became ``elite_ars`` (the offset, noise-free pairs and the base
   actions replayed); it is ``elite_ars`` itself.
+- ``StandFirstARS``: the offset only while the elite stands.
+- ``BestCorrectionARS``: the deterministic policy acts with the best correction so far, not the last.
 
 Used as ``policy_kwargs=dict(acting_rule='research.ars_offset.OffsetARS', acting_rule_kwargs=...)``
 from the repository root.
@@ -19,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_anq.anq.acting import EliteARS
+from sb3_anq.anq.acting import Decision, EliteARS
 
 
 class OffsetARS(EliteARS):
@@ -76,3 +78,58 @@ class StandFirstARS(EliteARS):
         if self.correction is not None:
             logged["ars_offset_on"] = float(self.offset_on)
         return logged
+
+
+class BestCorrectionARS(EliteARS):
+    """
+    ``elite_ars`` whose deterministic action (``act``: evaluation, ``predict(deterministic=True)``) takes
+    the correction ``M`` of the batch whose antithetic episodes had the highest mean return (the full
+    return, what an evaluation measures; the later batch on a tie), not the last ``M``: the mean of a
+    batch's ``2 N`` returns estimates the return of the ``M`` they perturbed, and ARS's last steps move
+    ``M`` away from a policy that already solved the task as easily as towards one. Exploring runs from
+    the last ``M`` as ``elite_ars`` does (the research page, "the best correction").
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.returns = np.full((self.n_directions, 2), np.nan)  # the batch's full returns (results holds its scores)
+        self.best_correction: np.ndarray | None = None
+        self.best_return = -np.inf
+
+    def _new_batch(self) -> None:
+        super()._new_batch()
+        self.returns[:] = np.nan
+
+    def episodes_ended(self, envs: np.ndarray, episodes: np.ndarray, returns: np.ndarray) -> None:
+        for env, episode_return in zip(envs.tolist(), returns.tolist()):
+            if env in self.running:
+                self.returns[self.running[env]] = episode_return
+        super().episodes_ended(envs, episodes, returns)
+
+    def _update(self) -> None:
+        assert self.correction is not None
+        if self.returns.mean() >= self.best_return:
+            self.best_return, self.best_correction = float(self.returns.mean()), self.correction.copy()
+        super()._update()
+
+    def act(self, observations: np.ndarray) -> Decision:
+        if self.best_correction is None or self.correction is None:
+            return super().act(observations)
+        last, self.correction = self.correction, self.best_correction
+        try:
+            return super().act(observations)
+        finally:
+            self.correction = last
+
+    def refresh(self, keys, rows, observations):
+        logged = super().refresh(keys, rows, observations)
+        if self.best_correction is not None:
+            logged["ars_best_batch_return"] = self.best_return
+        return logged
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "best_correction": self.best_correction, "best_return": self.best_return}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.best_correction, self.best_return = state["best_correction"], float(state["best_return"])

@@ -84,3 +84,39 @@ def test_stand_first_takes_the_offset_only_while_the_elite_stands():
     assert rule.score(0, 40.0) == 40.0
     rule.offset_on = True
     assert rule.score(0, 40.0) == 40.0 - 4  # four steps at -1
+
+
+def test_the_best_correction_is_the_one_whose_batch_had_the_highest_mean_return():
+    from research.ars_offset import BestCorrectionARS
+
+    rule = BestCorrectionARS(None, None, elite_neighbors=2, n_directions=1, top_directions=1, step_size=0.5)
+    rule.correction, rule.rng = np.zeros((1, 2)), np.random.default_rng(0)
+    corrections = []
+    for returns in ((10.0, 20.0), (5.0, 7.0), (15.0, 15.0)):  # batch means 15, 6 and 15 (a tie: the later)
+        rule._new_batch()
+        rule.running = {0: (0, 0), 1: (0, 1)}
+        corrections.append(rule.correction.copy())
+        rule.episodes_ended(np.array([0, 1]), np.array([0, 1]), np.array(returns))
+    assert rule.updates == 3 and rule.best_return == 15.0
+    assert not np.array_equal(corrections[0], corrections[2])  # the first two batches moved M
+    assert np.array_equal(rule.best_correction, corrections[2])
+
+
+def test_the_best_correction_acts_deterministically_and_the_last_explores():
+    from research.ars_offset import BestCorrectionARS
+    from sb3_anq.anq.acting import EliteARS
+
+    model = ANQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=1, seed=0), seed=0, **TINY,
+                policy_kwargs=dict(acting_rule=BestCorrectionARS, acting_rule_kwargs=ARS))
+    model.learn(3300)
+    rule = model.acting_rule
+    assert rule.updates >= 2 and rule.best_correction is not None
+    assert not np.array_equal(rule.best_correction, rule.correction)
+    observations = model.memory.observations[:5].reshape(5, -1)
+    last = rule.correction
+    decision = rule.act(observations)
+    assert rule.correction is last
+    rule.correction = rule.best_correction
+    expected = EliteARS.act(rule, observations)
+    rule.correction = last
+    assert np.array_equal(decision.actions, expected.actions) and np.array_equal(decision.correction, expected.correction)
