@@ -75,9 +75,16 @@ HOPPER_ENTRY_300K = dict(
             "\"anq-ars-base:policy_kwargs:dict(acting_rule='research.ars_offset.BaseReplayARS', acting_rule_kwargs=dict("
             "elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0, noise_free_pairs=True))\" "
             "--n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 2 --out research/results/hopper_ars_base_300k")
+# Run as the research page's arm (label anq-ars) beside the elite rule's ten seeds; since then the Walker2d entry.
 WALKER2D_ENTRY_300K = dict(
-    folder="results/walker2d_side_300k/Walker2d-v4", steps=300_000, what="the entry (elite, normalised inputs)",
-    command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo trpo --n-timesteps 300000 --seeds 0 1 2 3 4 --jobs 2 --threads 1 --out results/walker2d_side_300k")
+    folder="research/results/walker2d_ars_300k/Walker2d-v4", steps=300_000, labels=("anq-ars",),
+    what="the entry (elite_ars, ARS scored without the survival bonus; normalised inputs)",
+    command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq anq-ars --variant anq-ars=anq --hyperparams "
+            "\"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, "
+            "elite_neighbors=16, alive_bonus_offset=-1.0))\" --n-timesteps 300000 --seeds 0 1 2 3 4 5 6 7 8 9 --jobs 2 "
+            "--threads 1 --out research/results/walker2d_ars_300k")
+WALKER2D_SIDE_COMMAND = ("python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo trpo --n-timesteps 300000 --seeds 0 1 2 "
+                         "3 4 --jobs 2 --threads 1 --out results/walker2d_side_300k")
 FIGURES: tuple[Figure, ...] = (
     # Side by side (docs/results.md, "Side by side"): each algorithm with its own zoo entry, one machine kind.
     Figure("side", **HOPPER_ENTRY_300K),
@@ -93,7 +100,7 @@ FIGURES: tuple[Figure, ...] = (
                    "--n-timesteps 300000 --seeds 0 1 2 --jobs 1 --threads 1 --out results/hopper_sac_300k"),
     Figure("side", **WALKER2D_ENTRY_300K),
     Figure("side", "results/walker2d_side_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("ppo",), algo="ppo",
-           command="(the Walker2d entry's command)"),
+           command=WALKER2D_SIDE_COMMAND),
     Figure("side", "results/walker2d_side_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("trpo",), algo="trpo",
            command="(the same command)"),
     Figure("hopper", readme=False, **HOPPER_ENTRY_300K),
@@ -111,12 +118,15 @@ FIGURES: tuple[Figure, ...] = (
            labels=("anq", "anq-m250"),
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2"),
     Figure("walker2d", readme=False, **WALKER2D_ENTRY_300K),
-    Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the entry (elite, normalised inputs)",
+    Figure("walker2d", "results/walker2d_side_300k/Walker2d-v4", 300_000,
+           "the elite rule, the entry before 0.3.0 (elite, normalised inputs)", readme=False,
+           command="(the PPO and TRPO rows' command, docs/results.md, \"Side by side\")"),
+    Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "the elite rule, the entry before 0.3.0 (elite, normalised inputs)",
            readme=False, command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo --n-timesteps 300000 "
                                  "--seeds 0 1 2 --jobs 2"),
     Figure("walker2d", "results/walker2d_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("ppo",),
            algo="ppo", readme=False, command="(the same command)"),
-    Figure("walker2d", "results/walker2d_1m/Walker2d-v4", 1_000_000, "the entry (elite, normalised inputs)",
+    Figure("walker2d", "results/walker2d_1m/Walker2d-v4", 1_000_000, "the elite rule, the entry before 0.3.0 (elite, normalised inputs)",
            command="python -m benchmarks.compare --envs Walker2d-v4 Ant-v4 --algos anq --n-timesteps 1000000 "
                    "--seeds 0 1 2"),
     Figure("halfcheetah", "results/halfcheetah_1m/HalfCheetah-v4", 1_000_000, "the entry (normalised inputs)",
@@ -177,6 +187,15 @@ FIGURES: tuple[Figure, ...] = (
            "top_directions=1, step_size=0.04))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 --jobs 1 --threads 1 "
            "--out results/ip_step_screen"),
           ("fifth", "0.04", "anq-ip-ars-a04", "(the same command)"))),
+    Figure("other", "results/ip_best_screen/InvertedPendulum-v4", 20_000,
+           "a sixth candidate for README command 1 (the second with the deterministic policy on the best batch's "
+           "correction, research.ars_offset.BestCorrectionARS), a screen, not passed", labels=("anq-ip-ars-best",),
+           readme=False,
+           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars-best --variant "
+                   "anq-ip-ars-best=anq --hyperparams anq-ip-ars-best:train_freq:1000 \"anq-ip-ars-best:policy_kwargs:dict("
+                   "acting_rule='research.ars_offset.BestCorrectionARS', acting_rule_kwargs=dict(elite_episodes=10, "
+                   "elite_neighbors=16, n_directions=1, top_directions=1))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq "
+                   "5000 --jobs 2 --threads 1 --out results/ip_best_screen"),
 )
 
 PENDING = "not in results/ yet"

@@ -60,12 +60,17 @@ HalfCheetah-v4: &tuned-norm
   <<: *tuned
   normalize_observations: True
 HalfCheetah-v5: *tuned-norm
-# Walker2d and Ant: the normalised settings plus the elite acting rule.
-Walker2d-v4: &tuned-norm-elite
+# Walker2d: the normalised settings plus Hopper's elite_ars, its ARS scored without the survival bonus
+# (alive_bonus_offset -1, as the RL Zoo's ARS entry scores Walker2d; kept by the ten-seed paired rule of
+# the research page: docs/results.md, the table of acting rules).
+Walker2d-v4: &tuned-norm-elite-ars
+  <<: *tuned-norm
+  policy_kwargs: "dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0))"
+Walker2d-v5: *tuned-norm-elite-ars
+# Ant: the normalised settings plus the elite acting rule.
+Ant-v4: &tuned-norm-elite
   <<: *tuned-norm
   policy_kwargs: "dict(acting_rule='elite', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))"
-Walker2d-v5: *tuned-norm-elite
-Ant-v4: *tuned-norm-elite
 Ant-v5: *tuned-norm-elite
 # The tasks below: the normalised settings, or the small preset's scale (train_freq 2000,
 # buffer_size 100000, gradient_steps 50) where that measured better. Swimmer takes gamma 0.9999 (as the

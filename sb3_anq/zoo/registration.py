@@ -84,8 +84,9 @@ def set_threads(num_threads: int) -> None:
 
     The libraries' defaults, one thread per core in each of torch's and FAISS's OpenMP pools, make a
     run whose cores are shared wait at every parallel region for threads that wait for a core: beside
-    two busy processes on 2 cores a small task took 4.7x its time alone at the defaults and 1.6x at one
-    thread, and alone it ran no faster (``benchmarks/threads.py``, ``results/threads_invertedpendulum.txt``).
+    two busy processes on 2 cores a small task took 10.1x its time alone at the defaults and 1.65x at
+    one thread, and alone at most a fifth longer at one (``benchmarks/threads.py``,
+    ``results/threads_default_one_thread.txt``).
     ``--num-threads N`` (or ``OMP_NUM_THREADS``, which the zoo leaves to torch) gives both N threads: on
     a machine of one's own they halve a learning phase of a large memory (docs/results.md, "Speed").
     """
