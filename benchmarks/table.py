@@ -103,6 +103,16 @@ FIGURES: tuple[Figure, ...] = (
            command=WALKER2D_SIDE_COMMAND),
     Figure("side", "results/walker2d_side_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("trpo",), algo="trpo",
            command="(the same command)"),
+    Figure("side", "results/halfcheetah_side_300k/HalfCheetah-v4", 300_000, "the entry (normalised inputs)",
+           command="python -m benchmarks.compare --envs HalfCheetah-v4 --algos anq ppo trpo sac --match-wall-clock sac=anq "
+                   "--n-timesteps 300000 --seeds 0 1 2 --jobs 2 --threads 1 --out results/halfcheetah_side_300k"),
+    Figure("side", "results/halfcheetah_side_300k/HalfCheetah-v4", 300_000, "its RL Zoo entry", labels=("ppo",),
+           algo="ppo", command="(the HalfCheetah entry's command)"),
+    Figure("side", "results/halfcheetah_side_300k/HalfCheetah-v4", 300_000, "its RL Zoo entry", labels=("trpo",),
+           algo="trpo", command="(the same command)"),
+    Figure("side", "results/halfcheetah_side_300k/HalfCheetah-v4", 300_000,
+           "its RL Zoo entry, for the training wall-clock the ANQ entry took on the same seed", labels=("sac",),
+           algo="sac", command="(the same command)"),
     Figure("hopper", readme=False, **HOPPER_ENTRY_300K),
     # The entry as it runs today: after the 250,000-row ring first wraps (250k steps) a run can differ from
     # the same seed at a87bc38 (docs/research/learning-redesign.md); these runs set SAC's wall-clock.
@@ -129,6 +139,8 @@ FIGURES: tuple[Figure, ...] = (
     Figure("walker2d", "results/walker2d_1m/Walker2d-v4", 1_000_000, "the elite rule, the entry before 0.3.0 (elite, normalised inputs)",
            command="python -m benchmarks.compare --envs Walker2d-v4 Ant-v4 --algos anq --n-timesteps 1000000 "
                    "--seeds 0 1 2"),
+    Figure("halfcheetah", "results/halfcheetah_side_300k/HalfCheetah-v4", 300_000, "the entry (normalised inputs)",
+           readme=False, command="(the side-by-side table's command)"),
     Figure("halfcheetah", "results/halfcheetah_1m/HalfCheetah-v4", 1_000_000, "the entry (normalised inputs)",
            command="python -m benchmarks.compare --envs HalfCheetah-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2 "
                    "--eval-freq 50000 --fraction 0.3 --jobs 3"),
