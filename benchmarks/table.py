@@ -103,6 +103,13 @@ FIGURES: tuple[Figure, ...] = (
            command=WALKER2D_SIDE_COMMAND),
     Figure("side", "results/walker2d_side_300k/Walker2d-v4", 300_000, "its RL Zoo entry", labels=("trpo",), algo="trpo",
            command="(the same command)"),
+    # The folder holds the SAC jobs; the entry's jobs whose wall-clock they were given are its ten seeds' 0-2.
+    Figure("side", "results/walker2d_sac_300k/Walker2d-v4", 300_000,
+           "its RL Zoo entry, for the training wall-clock the ANQ entry took on the same seed", labels=("sac",), algo="sac",
+           command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq-ars sac --variant anq-ars=anq --hyperparams "
+                   "\"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, "
+                   "elite_neighbors=16, alive_bonus_offset=-1.0))\" --match-wall-clock sac=anq-ars --n-timesteps 300000 "
+                   "--seeds 0 1 2 --jobs 2 --threads 1 --out results/walker2d_sac_300k"),
     Figure("side", "results/halfcheetah_side_300k/HalfCheetah-v4", 300_000, "the entry (normalised inputs)",
            command="python -m benchmarks.compare --envs HalfCheetah-v4 --algos anq ppo trpo sac --match-wall-clock sac=anq "
                    "--n-timesteps 300000 --seeds 0 1 2 --jobs 2 --threads 1 --out results/halfcheetah_side_300k"),
