@@ -108,8 +108,9 @@ class BestCorrectionARS(EliteARS):
 
     def _update(self) -> None:
         assert self.correction is not None
-        if self.returns.mean() >= self.best_return:
-            self.best_return, self.best_correction = float(self.returns.mean()), self.correction.copy()
+        batch_return = float(self.returns.mean())
+        if batch_return >= self.best_return:
+            self.best_return, self.best_correction = batch_return, self.correction.copy()
         super()._update()
 
     def act(self, observations: np.ndarray) -> Decision:
