@@ -113,12 +113,12 @@ def zoo_hyperparams_entry(algo: str, env: str, conf: str | None = None) -> str:
 
 
 def parse_confs(values: list[str]) -> dict[str, str]:
-    """``anq=paper`` -> {"anq": "paper"}: the zoo's -conf (a file, or an sb3-anq preset name) per zoo algo."""
+    """``anq=paper`` -> {"anq": "paper"}: the zoo's -conf (a file, or an sb3-anq preset name) per zoo algo or label."""
     confs: dict[str, str] = {}
     for value in values:
         algo, sep, conf = value.partition("=")
         if not sep or not algo or not conf:
-            raise SystemExit(f"--conf expects ZOO_ALGO=FILE_OR_PRESET (e.g. anq=paper), got {value!r}")
+            raise SystemExit(f"--conf expects ALGO=FILE_OR_PRESET (e.g. anq=paper), got {value!r}")
         confs[algo] = conf
     return confs
 
@@ -151,6 +151,9 @@ def build_jobs(args: argparse.Namespace) -> list[Job]:
     extra = parse_params(args.hyperparams)
     variants = parse_variants(args.variant, args.algos)
     confs = parse_confs(args.conf)
+    for name in confs:
+        if name not in args.algos and name not in variants.values():
+            raise SystemExit(f"--conf names {name!r}, neither a label in --algos {args.algos} nor a zoo algo they run")
     matches: dict[str, str] = {}
     for value in args.match_wall_clock:
         algo, sep, ref = value.partition("=")
@@ -175,8 +178,10 @@ def build_jobs(args: argparse.Namespace) -> list[Job]:
                 }
                 if algo in variants:
                     settings["zoo_algo"] = variants[algo]
-                if variants.get(algo, algo) in confs:  # recorded only when given: older runs stay valid
-                    settings["conf"] = confs[variants.get(algo, algo)]
+                # A label's own -conf, else its zoo algo's; recorded only when given: older runs stay valid.
+                conf = confs.get(algo, confs.get(variants.get(algo, algo)))
+                if conf is not None:
+                    settings["conf"] = conf
                 jobs[(algo, env, seed)] = Job(env, algo, seed, args.runs / env / algo / f"seed{seed}", settings,
                                               zoo_algo=variants.get(algo, algo))
     for (algo, env, seed), job in jobs.items():
@@ -758,8 +763,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="give ALGO the training wall-clock REF took on the same env and seed")
     parser.add_argument("--hyperparams", nargs="*", default=[], metavar="ALGO:KEY:VALUE",
                         help="extra zoo -params for one algo, e.g. anq:train_freq:2000")
-    parser.add_argument("--conf", nargs="*", default=[], metavar="ZOO_ALGO=CONF",
-                        help="the zoo's -conf for one zoo algo: a hyperparameter file, or for anq a preset (anq=paper)")
+    parser.add_argument("--conf", nargs="*", default=[], metavar="ALGO=CONF",
+                        help="the zoo's -conf for one zoo algo or one label of --algos (the label's wins): a "
+                             "hyperparameter file, or for anq a preset (anq=paper, anq-bare=paper)")
     parser.add_argument("--variant", nargs="*", default=[], metavar="LABEL=ALGO",
                         help="LABEL in --algos runs zoo algo ALGO (with its own --hyperparams), e.g. anq-tf5k=anq")
     parser.add_argument("--target-return", type=float, default=None,

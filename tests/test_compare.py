@@ -56,6 +56,14 @@ def test_conf_preset_is_passed_and_recorded_only_when_given(tmp_path):
     assert compare.zoo_hyperparams_entry("anq", "Hopper-v4", "paper") == "-conf paper: own entry"
     with pytest.raises(SystemExit, match="--conf expects"):
         compare.parse_confs(["paper"])
+    # A label's own -conf: the entry and the paper's settings side by side in one sweep.
+    args = _parse(args_for(tmp_path, "--algos", "anq", "anq-bare", "--variant", "anq-bare=anq", "--conf", "anq-bare=paper"))
+    jobs = {j.algo: j for j in compare.build_jobs(args)}
+    assert "conf" not in jobs["anq"].settings and "-conf" not in compare.job_command(jobs["anq"], None, 1)
+    cmd = compare.job_command(jobs["anq-bare"], None, 1)
+    assert cmd[cmd.index("-conf") + 1] == "paper" and cmd[cmd.index("--algo") + 1] == "anq"
+    with pytest.raises(SystemExit, match="--conf names 'sac'"):
+        compare.build_jobs(_parse(args_for(tmp_path, "--algos", "anq", "--conf", "sac=paper")))
 
 
 def write_fake_run(job: compare.Job, returns: list[float], seconds: list[float], timesteps: list[int],
