@@ -108,10 +108,19 @@ WALKER2D_ARS_300K = Figure("walker2d", "research/results/walker2d_ars_300k/Walke
 WALKER2D_ENTRY_10 = Figure("walker2d", "research/results/walker2d_ars_300k/Walker2d-v4", 300_000,
                            "the entry (elite, normalised inputs), the ten seeds the arm pairs with", readme=False,
                            command=WALKER2D_ARS_COMMAND)
+HALFCHEETAH_ENTRY = Figure("halfcheetah", "results/halfcheetah_side_300k/HalfCheetah-v4", 300_000, "the entry", readme=False)
+HALFCHEETAH_ARS_SCREEN = Figure("halfcheetah", "research/results/halfcheetah_ars_screen/HalfCheetah-v4", 300_000,
+                                "elite_ars with the offset 0, a screen", labels=("anq-ars",), readme=False,
+                                command="python -m benchmarks.compare --envs HalfCheetah-v4 --algos anq-ars --variant "
+                                        "anq-ars=anq --hyperparams \"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', "
+                                        "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, alive_bonus_offset=0.0))\" "
+                                        "--n-timesteps 300000 --seeds 0 1 2 --jobs 1 --threads 1 --out "
+                                        "research/results/halfcheetah_ars_screen")
 #: Every run folder of research/results/ is one of these.
 FIGURES: tuple[Figure, ...] = (ENTRY_XEON, ENTRY_AMD, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN,
                                BASE_REPLAY_300K, STAND_FIRST_SCREEN,
-                               STAND_FIRST_300K, WALKER2D_ARS_SCREEN, WALKER2D_ARS_300K, WALKER2D_ENTRY_10)
+                               STAND_FIRST_300K, WALKER2D_ARS_SCREEN, WALKER2D_ARS_300K, WALKER2D_ENTRY_10,
+                               HALFCHEETAH_ARS_SCREEN)
 
 
 def screen(seeds: int, passes: Callable[[np.ndarray, np.ndarray], bool]) -> Callable[[np.ndarray, np.ndarray], str]:
@@ -205,6 +214,9 @@ PAIRED: tuple[Paired, ...] = (
     Paired("Walker2d-v4: elite_ars with the offset -1 (the research page)", WALKER2D_ARS_300K, WALKER2D_ENTRY_10,
            "judged: seeds 0-9, paired mean difference >= +100 and >= 1.5 SE",
            lambda o, e: ten_seeds(o, e, lambda o, e: False, lambda o, mean, se: mean >= 100 and mean >= 1.5 * se)),
+    Paired("HalfCheetah-v4: elite_ars with the offset 0, a screen (the research page)", HALFCHEETAH_ARS_SCREEN,
+           HALFCHEETAH_ENTRY, "screen: seeds 0-2, paired mean difference >= +100",
+           screen(3, lambda o, e: bool((o - e).mean() >= 100))),
 )
 
 
