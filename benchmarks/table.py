@@ -131,8 +131,12 @@ FIGURES: tuple[Figure, ...] = (
            labels=("anq", "anq-m250"), readme=False,
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 300000 "
                    "--seeds 0 1 2 3 4 5 6 7 8 9"),
+    Figure("hopper", "results/hopper_entry_1m/Hopper-v4", 1_000_000,
+           "the entry (elite_ars, ARS scored without the survival bonus; 250,000-row memory)",
+           command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --eval-freq 50000 "
+                   "--seeds 0 1 2 3 4 --jobs 2 --threads 1 --out results/hopper_entry_1m"),
     Figure("hopper", "results/hopper_1m/Hopper-v4", 1_000_000, "the elite rule, the 0.2.0 entry (250,000-row memory)",
-           labels=("anq", "anq-m250"),
+           labels=("anq", "anq-m250"), readme=False,
            command="python -m benchmarks.compare --envs Hopper-v4 --algos anq --n-timesteps 1000000 --seeds 0 1 2"),
     Figure("walker2d", readme=False, **WALKER2D_ENTRY_300K),
     Figure("walker2d", "results/walker2d_side_300k/Walker2d-v4", 300_000,
@@ -215,6 +219,14 @@ FIGURES: tuple[Figure, ...] = (
                    "acting_rule='research.ars_offset.BestCorrectionARS', acting_rule_kwargs=dict(elite_episodes=10, "
                    "elite_neighbors=16, n_directions=1, top_directions=1))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq "
                    "5000 --jobs 2 --threads 1 --out results/ip_best_screen"),
+    Figure("other", "results/ip_best_a02_screen/InvertedPendulum-v4", 20_000,
+           "a seventh candidate for README command 1 (the sixth with an ARS step of 0.02), a screen, not passed",
+           labels=("anq-ip-ars-best-a02",), readme=False,
+           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars-best-a02 --variant "
+                   "anq-ip-ars-best-a02=anq --hyperparams anq-ip-ars-best-a02:train_freq:1000 \"anq-ip-ars-best-a02:"
+                   "policy_kwargs:dict(acting_rule='research.ars_offset.BestCorrectionARS', acting_rule_kwargs=dict("
+                   "elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1, step_size=0.02))\" "
+                   "--n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 --jobs 1 --threads 1 --out results/ip_best_a02_screen"),
 )
 
 PENDING = "not in results/ yet"
