@@ -219,6 +219,10 @@ FIGURES: tuple[Figure, ...] = (
                    "acting_rule='research.ars_offset.BestCorrectionARS', acting_rule_kwargs=dict(elite_episodes=10, "
                    "elite_neighbors=16, n_directions=1, top_directions=1))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq "
                    "5000 --jobs 2 --threads 1 --out results/ip_best_screen"),
+    Figure("other", "results/ip_entry_20k/InvertedPendulum-v4", 20_000, "the entry (the small-scale preset), ten seeds",
+           readme=False,
+           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
+                   "5 6 7 8 9 --eval-freq 5000 --jobs 2 --threads 1 --out results/ip_entry_20k"),
     Figure("other", "results/ip_best_a02_screen/InvertedPendulum-v4", 20_000,
            "a seventh candidate for README command 1 (the sixth with an ARS step of 0.02), a screen, not passed",
            labels=("anq-ip-ars-best-a02",), readme=False,

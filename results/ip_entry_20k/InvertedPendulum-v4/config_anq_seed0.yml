@@ -1,0 +1,13 @@
+!!python/object/apply:collections.OrderedDict
+- - - buffer_size
+    - 100000
+  - - env_wrapper
+    - sb3_anq.zoo.wrappers.FastOffscreenRendering
+  - - gradient_steps
+    - 50
+  - - n_timesteps
+    - 100000.0
+  - - policy
+    - MlpPolicy
+  - - train_freq
+    - 2000
