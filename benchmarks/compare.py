@@ -714,6 +714,10 @@ def write_report(args: argparse.Namespace, jobs: list[Job]) -> None:
     for job in jobs:
         if job.status == "pending" and job.done_file.exists():
             job.status = "done"
+        elif job.status == "done" and not job.done_file.exists():
+            # another harness on the same --runs, with other settings for this label, moved the run aside
+            job.status, job.message = "skipped", (f"its run was moved aside since it finished (another sweep on the same "
+                                                  f"--runs with other settings for {job.algo}?): {job.run_dir}.*")
     rows = load_evaluations(jobs)
     labels, machines = machine_labels(jobs)  # numbered over the whole sweep: M1 is the same machine in every env
     for env in args.envs:

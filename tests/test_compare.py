@@ -148,6 +148,12 @@ def test_report_from_runs(tmp_path):
                                                              "done_sac_seed0.json", "done_sac_seed1.json"]
     assert json.loads((out / "done_anq_seed1.json").read_text()) == json.loads(jobs[2].done_file.read_text())
     assert (out / "curves_wallclock.png").stat().st_size > 1000
+    # A finished run moved aside by another harness (other settings for its label on the same --runs): named, not a crash.
+    moved = next(j for j in jobs if j.algo == "anq" and j.seed == 1)
+    moved.status = "done"
+    compare.move_aside(moved.run_dir, "other-settings")
+    compare.write_report(args, jobs)
+    assert moved.status == "skipped" and "moved aside" in (out / "summary.md").read_text()
 
 
 def _fake_machine(model: str, torch_version: str = "2.13.0") -> dict:
