@@ -176,10 +176,18 @@ FIGURES: tuple[Figure, ...] = (
                    "--n-timesteps 100000 --seeds 0"),
     Figure("other", "results/other_tasks/MountainCarContinuous-v0", 100_000, "the entry (small-scale preset)",
            readme=False, command="(the same command)"),
+    # Run as the second candidate (label anq-ip-ars) against the preset's ten seeds; since then the entry.
+    Figure("other", "results/ip_ars_20k/InvertedPendulum-v4", 20_000,
+           "the entry (elite_ars, one ARS direction a batch, a phase every 1,000 steps)", labels=("anq-ip-ars",),
+           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars --variant anq-ip-ars=anq "
+                   "--hyperparams anq-ip-ars:train_freq:1000 \"anq-ip-ars:policy_kwargs:dict(acting_rule='elite_ars', "
+                   "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1))\" "
+                   "--n-timesteps 20000 --seeds 0 1 2 3 4 5 6 7 8 9 --eval-freq 5000 --jobs 2 --threads 1 "
+                   "--out results/ip_ars_20k"),
     # Run at 5cc97b0, where this candidate was InvertedPendulum's entry; not kept by its rule (docs/results.md).
     Figure("other", "results/first_run_invertedpendulum/InvertedPendulum-v4", 20_000,
            "a candidate entry for README command 1 (elite_ars, one ARS direction a batch, a phase every "
-           "1,000 steps), not kept",
+           "1,000 steps), not kept", readme=False,
            command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
                    "5 6 7 8 9 --jobs 1 --threads 1 --eval-freq 5000 --out results/first_run_invertedpendulum"),
     Figure("other", "results/first_run_ip_screen/InvertedPendulum-v4", 20_000,
@@ -219,7 +227,7 @@ FIGURES: tuple[Figure, ...] = (
                    "acting_rule='research.ars_offset.BestCorrectionARS', acting_rule_kwargs=dict(elite_episodes=10, "
                    "elite_neighbors=16, n_directions=1, top_directions=1))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq "
                    "5000 --jobs 2 --threads 1 --out results/ip_best_screen"),
-    Figure("other", "results/ip_entry_20k/InvertedPendulum-v4", 20_000, "the entry (the small-scale preset), ten seeds",
+    Figure("other", "results/ip_entry_20k/InvertedPendulum-v4", 20_000, "the entry before 0.3.0 (the small-scale preset), ten seeds",
            readme=False,
            command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
                    "5 6 7 8 9 --eval-freq 5000 --jobs 2 --threads 1 --out results/ip_entry_20k"),

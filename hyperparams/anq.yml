@@ -93,14 +93,18 @@ Humanoid-v5: *tuned-norm-small
 
 # Small-scale preset (benchmarks/learning.py's "small") for the small tasks: a learning phase every
 # 2,000 steps on a 100,000-row memory, 50 encoder minibatches per phase.
-InvertedPendulum-v4: &small-mujoco
+# InvertedPendulum (README command 1): the preset with a phase every 1,000 steps and elite_ars taking an
+# ARS step after every antithetic pair (one direction a batch); over ten seeds at 20k it beat the preset
+# by +430 paired (docs/results.md, "InvertedPendulum-v4 at 20k").
+InvertedPendulum-v4: &small-mujoco-ars
   n_timesteps: !!float 1e5
   policy: 'MlpPolicy'
   buffer_size: 100000
-  train_freq: 2000
+  train_freq: 1000
   gradient_steps: 50
+  policy_kwargs: "dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1))"
   env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
-InvertedPendulum-v5: *small-mujoco
+InvertedPendulum-v5: *small-mujoco-ars
 
 Pendulum-v1:
   n_timesteps: !!float 5e4
