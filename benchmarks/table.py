@@ -85,6 +85,11 @@ WALKER2D_ENTRY_300K = dict(
             "--threads 1 --out research/results/walker2d_ars_300k")
 WALKER2D_SIDE_COMMAND = ("python -m benchmarks.compare --envs Walker2d-v4 --algos anq ppo trpo --n-timesteps 300000 --seeds 0 1 2 "
                          "3 4 --jobs 2 --threads 1 --out results/walker2d_side_300k")
+SMALL_TASKS_COMMAND = ("python -m benchmarks.compare --envs InvertedPendulum-v4 InvertedDoublePendulum-v4 Pendulum-v1 "
+                       "MountainCarContinuous-v0 Reacher-v4 Swimmer-v4 --algos anq anq-bare anq-elite --variant anq-bare=anq "
+                       "anq-elite=anq --conf anq-bare=paper --hyperparams \"anq-elite:policy_kwargs:dict(acting_rule='elite', "
+                       "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))\" --n-timesteps 100000 --seeds 0 1 2 3 4 "
+                       "--eval-freq 10000 --jobs 2 --threads 1 --out results/small_tasks_100k")
 FIGURES: tuple[Figure, ...] = (
     # Side by side (docs/results.md, "Side by side"): each algorithm with its own zoo entry, one machine kind.
     Figure("side", **HOPPER_ENTRY_300K),
@@ -166,7 +171,7 @@ FIGURES: tuple[Figure, ...] = (
     Figure("other", "results/other_tasks/Swimmer-v4", 300_000, "the entry (gamma 0.9999)", labels=("anq-g9999",),
            readme=False, command="python -m benchmarks.compare --envs Swimmer-v4 InvertedDoublePendulum-v4 Reacher-v4 "
                                  "--algos anq --n-timesteps 300000 --seeds 0"),
-    Figure("other", "results/other_tasks/InvertedDoublePendulum-v4", 300_000, "the entry (tuned settings)",
+    Figure("other", "results/other_tasks/InvertedDoublePendulum-v4", 300_000, "the tuned settings, the entry before 0.3.0",
            readme=False, command="(the same command)"),
     Figure("other", "results/other_tasks/Reacher-v4", 300_000, "the entry (small-scale preset)",
            labels=("anq-small",), readme=False, command="(the same command)"),
@@ -176,6 +181,18 @@ FIGURES: tuple[Figure, ...] = (
                    "--n-timesteps 100000 --seeds 0"),
     Figure("other", "results/other_tasks/MountainCarContinuous-v0", 100_000, "the entry (small-scale preset)",
            readme=False, command="(the same command)"),
+    *(Figure("other", "results/small_tasks_100k/InvertedDoublePendulum-v4", 100_000, what, labels=(label,), readme=False,
+             command=command)
+      for label, what, command in (
+          ("anq", "the entry before 0.3.0 (tuned settings, normalised inputs), against the bare configuration and "
+                  "the elite rule",
+           SMALL_TASKS_COMMAND.replace("--envs InvertedPendulum-v4 InvertedDoublePendulum-v4 Pendulum-v1 "
+                                       "MountainCarContinuous-v0 Reacher-v4 Swimmer-v4",
+                                       "--envs InvertedDoublePendulum-v4")),
+          ("anq-bare", "the bare configuration (ANQ()'s defaults, the paper's settings: --conf anq-bare=paper), "
+                       "the entry since",
+           "(the same command)"),
+          ("anq-elite", "the entry with the elite rule", "(the same command)"))),
     # Run as the second candidate (label anq-ip-ars) against the preset's ten seeds; since then the entry.
     Figure("other", "results/ip_ars_20k/InvertedPendulum-v4", 20_000,
            "the entry (elite_ars, one ARS direction a batch, a phase every 1,000 steps)", labels=("anq-ip-ars",),

@@ -79,8 +79,13 @@ Swimmer-v4: &tuned-norm-swimmer
   <<: *tuned-norm
   gamma: 0.9999
 Swimmer-v5: *tuned-norm-swimmer
-InvertedDoublePendulum-v4: *tuned-norm
-InvertedDoublePendulum-v5: *tuned-norm
+# InvertedDoublePendulum: the paper's settings (ANQ()'s defaults, as -conf paper gives them); at 100k over
+# five seeds the normalised settings did not beat them (docs/results.md, "The small tasks' entries at 100k").
+InvertedDoublePendulum-v4: &paper-idp
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+  env_wrapper: sb3_anq.zoo.wrappers.FastOffscreenRendering
+InvertedDoublePendulum-v5: *paper-idp
 Reacher-v4: &tuned-norm-small
   <<: *tuned-norm
   buffer_size: 100000

@@ -1,0 +1,25 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 512
+  - - buffer_size
+    - 500000
+  - - env_wrapper
+    - sb3_anq.zoo.wrappers.FastOffscreenRendering
+  - - gamma
+    - 0.99
+  - - gradient_steps
+    - 100
+  - - learning_rate
+    - 0.0003
+  - - n_neighbors
+    - 10
+  - - n_timesteps
+    - 1000000.0
+  - - noise_std
+    - 0.1
+  - - policy
+    - MlpPolicy
+  - - replay_buffer_kwargs
+    - dict(hnsw_m=16, ef_search=10)
+  - - train_freq
+    - 40000
