@@ -90,6 +90,18 @@ SMALL_TASKS_COMMAND = ("python -m benchmarks.compare --envs InvertedPendulum-v4 
                        "anq-elite=anq --conf anq-bare=paper --hyperparams \"anq-elite:policy_kwargs:dict(acting_rule='elite', "
                        "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16))\" --n-timesteps 100000 --seeds 0 1 2 3 4 "
                        "--eval-freq 10000 --jobs 2 --threads 1 --out results/small_tasks_100k")
+
+
+def _ip_candidate(label: str, out: str, rule: str = "elite_ars", extra: str = "", params: str = "",
+                  seeds: str = "5 8 9", jobs: int = 2) -> str:
+    """The command of a candidate for README command 1: ``label`` on InvertedPendulum-v4 at 20k with a phase every
+    1,000 steps and ``rule`` with one ARS direction a batch (``extra``: more of its kwargs; ``params``: more -params)."""
+    return (f"python -m benchmarks.compare --envs InvertedPendulum-v4 --algos {label} --variant {label}=anq "
+            f"--hyperparams {label}:train_freq:1000 {params}\"{label}:policy_kwargs:dict(acting_rule='{rule}', "
+            f"acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1{extra}))\" "
+            f"--n-timesteps 20000 --seeds {seeds} --eval-freq 5000 --jobs {jobs} --threads 1 --out {out}")
+
+
 FIGURES: tuple[Figure, ...] = (
     # Side by side (docs/results.md, "Side by side"): each algorithm with its own zoo entry, one machine kind.
     Figure("side", **HOPPER_ENTRY_300K),
@@ -196,11 +208,7 @@ FIGURES: tuple[Figure, ...] = (
     # Run as the second candidate (label anq-ip-ars) against the preset's ten seeds; since then the entry.
     Figure("other", "results/ip_ars_20k/InvertedPendulum-v4", 20_000,
            "the entry (elite_ars, one ARS direction a batch, a phase every 1,000 steps)", labels=("anq-ip-ars",),
-           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars --variant anq-ip-ars=anq "
-                   "--hyperparams anq-ip-ars:train_freq:1000 \"anq-ip-ars:policy_kwargs:dict(acting_rule='elite_ars', "
-                   "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1))\" "
-                   "--n-timesteps 20000 --seeds 0 1 2 3 4 5 6 7 8 9 --eval-freq 5000 --jobs 2 --threads 1 "
-                   "--out results/ip_ars_20k"),
+           command=_ip_candidate("anq-ip-ars", "results/ip_ars_20k", seeds="0 1 2 3 4 5 6 7 8 9")),
     # Run at 5cc97b0, where this candidate was InvertedPendulum's entry; not kept by its rule (docs/results.md).
     Figure("other", "results/first_run_invertedpendulum/InvertedPendulum-v4", 20_000,
            "a candidate entry for README command 1 (elite_ars, one ARS direction a batch, a phase every "
@@ -210,18 +218,12 @@ FIGURES: tuple[Figure, ...] = (
     Figure("other", "results/first_run_ip_screen/InvertedPendulum-v4", 20_000,
            "a second candidate for README command 1 (the first on elite_ars with noise-free pairs and the base "
            "actions replayed), a screen, not passed", labels=("anq-ip-ars",), readme=False,
-           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars --variant anq-ip-ars=anq "
-                   "--hyperparams anq-ip-ars:train_freq:1000 \"anq-ip-ars:policy_kwargs:dict(acting_rule='elite_ars', "
-                   "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1))\" "
-                   "--n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 --jobs 2 --threads 1 --out results/first_run_ip_screen"),
+           command=_ip_candidate("anq-ip-ars", "results/first_run_ip_screen")),
     Figure("other", "results/ip_decay_screen/InvertedPendulum-v4", 20_000,
            "a third candidate for README command 1 (the second with the noise decayed to 0), a screen, not passed",
            labels=("anq-ip-ars-decay",), readme=False,
-           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars-decay --variant "
-                   "anq-ip-ars-decay=anq --hyperparams anq-ip-ars-decay:train_freq:1000 anq-ip-ars-decay:noise_std_final:0.0 "
-                   "\"anq-ip-ars-decay:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, "
-                   "elite_neighbors=16, n_directions=1, top_directions=1))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 "
-                   "--jobs 2 --threads 1 --out results/ip_decay_screen"),
+           command=_ip_candidate("anq-ip-ars-decay", "results/ip_decay_screen",
+                                 params="anq-ip-ars-decay:noise_std_final:0.0 ")),
     *(Figure("other", "results/ip_step_screen/InvertedPendulum-v4", 20_000,
              f"a {nth} candidate for README command 1 (the second with an ARS step of {step}), a screen, not passed",
              labels=(label,), readme=False, command=command)
@@ -239,11 +241,7 @@ FIGURES: tuple[Figure, ...] = (
            "a sixth candidate for README command 1 (the second with the deterministic policy on the best batch's "
            "correction, research.ars_offset.BestCorrectionARS), a screen, not passed", labels=("anq-ip-ars-best",),
            readme=False,
-           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars-best --variant "
-                   "anq-ip-ars-best=anq --hyperparams anq-ip-ars-best:train_freq:1000 \"anq-ip-ars-best:policy_kwargs:dict("
-                   "acting_rule='research.ars_offset.BestCorrectionARS', acting_rule_kwargs=dict(elite_episodes=10, "
-                   "elite_neighbors=16, n_directions=1, top_directions=1))\" --n-timesteps 20000 --seeds 5 8 9 --eval-freq "
-                   "5000 --jobs 2 --threads 1 --out results/ip_best_screen"),
+           command=_ip_candidate("anq-ip-ars-best", "results/ip_best_screen", rule="research.ars_offset.BestCorrectionARS")),
     Figure("other", "results/ip_entry_20k/InvertedPendulum-v4", 20_000, "the entry before 0.3.0 (the small-scale preset), ten seeds",
            readme=False,
            command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq --n-timesteps 20000 --seeds 0 1 2 3 4 "
@@ -251,11 +249,8 @@ FIGURES: tuple[Figure, ...] = (
     Figure("other", "results/ip_best_a02_screen/InvertedPendulum-v4", 20_000,
            "a seventh candidate for README command 1 (the sixth with an ARS step of 0.02), a screen, not passed",
            labels=("anq-ip-ars-best-a02",), readme=False,
-           command="python -m benchmarks.compare --envs InvertedPendulum-v4 --algos anq-ip-ars-best-a02 --variant "
-                   "anq-ip-ars-best-a02=anq --hyperparams anq-ip-ars-best-a02:train_freq:1000 \"anq-ip-ars-best-a02:"
-                   "policy_kwargs:dict(acting_rule='research.ars_offset.BestCorrectionARS', acting_rule_kwargs=dict("
-                   "elite_episodes=10, elite_neighbors=16, n_directions=1, top_directions=1, step_size=0.02))\" "
-                   "--n-timesteps 20000 --seeds 5 8 9 --eval-freq 5000 --jobs 1 --threads 1 --out results/ip_best_a02_screen"),
+           command=_ip_candidate("anq-ip-ars-best-a02", "results/ip_best_a02_screen",
+                                 rule="research.ars_offset.BestCorrectionARS", extra=", step_size=0.02", jobs=1)),
 )
 
 PENDING = "not in results/ yet"

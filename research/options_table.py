@@ -93,12 +93,19 @@ STAND_FIRST_300K = Figure("hopper", "research/results/hopper_stand_first_300k/Ho
                           command=STAND_FIRST_SCREEN.command.replace("--seeds 4 6 9", "--seeds 0 1 2 3 4 5 6 7 8 9")
                           .replace("hopper_stand_first_screen", "hopper_stand_first_300k"))
 WALKER2D_ENTRY = Figure("walker2d", "results/walker2d_side_300k/Walker2d-v4", 300_000, "the entry", readme=False)
+
+
+def _elite_ars_screen(env: str, offset: str, out: str) -> str:
+    """The command of an elite_ars screen on another locomotion task: seeds 0-2 at 300k with ARS's offset ``offset``."""
+    return (f"python -m benchmarks.compare --envs {env} --algos anq-ars --variant anq-ars=anq --hyperparams "
+            f"\"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs=dict(elite_episodes=10, "
+            f"elite_neighbors=16, alive_bonus_offset={offset}))\" --n-timesteps 300000 --seeds 0 1 2 --jobs 1 --threads 1 "
+            f"--out {out}")
+
+
 WALKER2D_ARS_SCREEN = Figure("walker2d", "research/results/walker2d_ars_screen/Walker2d-v4", 300_000,
                              "elite_ars with the offset -1, a screen", labels=("anq-ars",), readme=False,
-                             command="python -m benchmarks.compare --envs Walker2d-v4 --algos anq-ars --variant anq-ars=anq "
-                                     "--hyperparams \"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs="
-                                     "dict(elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0))\" --n-timesteps "
-                                     "300000 --seeds 0 1 2 --jobs 1 --threads 1 --out research/results/walker2d_ars_screen")
+                             command=_elite_ars_screen("Walker2d-v4", "-1.0", "research/results/walker2d_ars_screen"))
 WALKER2D_ARS_COMMAND = ("python -m benchmarks.compare --envs Walker2d-v4 --algos anq anq-ars --variant anq-ars=anq "
                         "--hyperparams \"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', acting_rule_kwargs=dict("
                         "elite_episodes=10, elite_neighbors=16, alive_bonus_offset=-1.0))\" --n-timesteps 300000 "
@@ -111,11 +118,8 @@ WALKER2D_ENTRY_10 = Figure("walker2d", "research/results/walker2d_ars_300k/Walke
 HALFCHEETAH_ENTRY = Figure("halfcheetah", "results/halfcheetah_side_300k/HalfCheetah-v4", 300_000, "the entry", readme=False)
 HALFCHEETAH_ARS_SCREEN = Figure("halfcheetah", "research/results/halfcheetah_ars_screen/HalfCheetah-v4", 300_000,
                                 "elite_ars with the offset 0, a screen", labels=("anq-ars",), readme=False,
-                                command="python -m benchmarks.compare --envs HalfCheetah-v4 --algos anq-ars --variant "
-                                        "anq-ars=anq --hyperparams \"anq-ars:policy_kwargs:dict(acting_rule='elite_ars', "
-                                        "acting_rule_kwargs=dict(elite_episodes=10, elite_neighbors=16, alive_bonus_offset=0.0))\" "
-                                        "--n-timesteps 300000 --seeds 0 1 2 --jobs 1 --threads 1 --out "
-                                        "research/results/halfcheetah_ars_screen")
+                                command=_elite_ars_screen("HalfCheetah-v4", "0.0",
+                                                          "research/results/halfcheetah_ars_screen"))
 #: Every run folder of research/results/ is one of these.
 FIGURES: tuple[Figure, ...] = (ENTRY_XEON, ENTRY_AMD, AWR_300K, *OFFSETS_300K, *ARS_OFFSET_SCREEN, ARS_OFFSET_300K, BASE_REPLAY_SCREEN,
                                BASE_REPLAY_300K, STAND_FIRST_SCREEN,
